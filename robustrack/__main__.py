@@ -1,0 +1,3 @@
+from robustrack.cli import main
+
+main()

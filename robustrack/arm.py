@@ -1,0 +1,176 @@
+"""Planar two-link arm: dynamics, kinematics and one RK4 step (NOTES.md section 1).
+
+All functions are pure and batch-first: every argument may carry leading batch
+axes ``...`` (trials, sigma points, Monte Carlo samples), which broadcast.
+
+Conventions (units SI):
+
+* ``q``   (..., 2)  joint angles [rad], ``q = [q1, q2]``, q2 is the elbow.
+* ``w``   (..., 2)  joint rates [rad/s].
+* ``x``   (..., 4)  plant state ``[q1, q2, w1, w2]``.
+* ``abd`` (..., 3)  dynamic parameters ``[a, b, d]`` [kg m^2] (the paper's
+  alpha, beta, delta, eq. 18).
+* ``lengths`` (..., 2)  link lengths ``[L1, L2]`` [m].
+* ``u``   (..., 2)  joint torques [N m].
+
+The arm moves in the horizontal plane, so there is no gravity term.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+from robustrack._xp import namespace
+
+Array = Any
+
+__all__ = [
+    "abd_from_physical",
+    "coriolis",
+    "forward_dynamics",
+    "forward_kinematics",
+    "jacobian",
+    "jacobian_det",
+    "jdot_w",
+    "kinetic_energy",
+    "mass_matrix",
+    "plant_derivative",
+    "rk4_step",
+]
+
+
+def abd_from_physical(
+    L1: float, r1: float, r2: float, m1: float, m2: float, I1: float, I2: float
+) -> tuple[float, float, float]:
+    """Independent dynamic parameters (a, b, d) from the 8 physical ones (eq. 18).
+
+    ``a = I1 + I2 + m1 r1^2 + m2 (L1^2 + r2^2)``, ``b = m2 L1 r2``,
+    ``d = I2 + m2 r2^2``, all in kg m^2. (L2 does not enter the dynamics.)
+    """
+    a = I1 + I2 + m1 * r1**2 + m2 * (L1**2 + r2**2)
+    b = m2 * L1 * r2
+    d = I2 + m2 * r2**2
+    return a, b, d
+
+
+def mass_matrix(q: Array, abd: Array) -> Array:
+    """Mass matrix ``M(q)`` (..., 2, 2) [kg m^2]: [[a + 2b c2, d + b c2], [d + b c2, d]]."""
+    xp = namespace(q, abd)
+    c2 = xp.cos(q[..., 1])
+    a, b, d = abd[..., 0], abd[..., 1], abd[..., 2]
+    m11 = a + 2.0 * b * c2
+    m12 = d + b * c2
+    m22 = d + 0.0 * c2
+    return xp.stack([xp.stack([m11, m12], axis=-1), xp.stack([m12, m22], axis=-1)], axis=-2)
+
+
+def coriolis(q: Array, w: Array, abd: Array) -> Array:
+    """Coriolis/centripetal torque ``C(q, w) w`` (..., 2) [N m].
+
+    ``C(q, w) w = b s2 [-(2 w1 w2 + w2^2), w1^2]`` (NOTES.md corrects eq. 25).
+    """
+    xp = namespace(q, w, abd)
+    bs2 = abd[..., 1] * xp.sin(q[..., 1])
+    w1, w2 = w[..., 0], w[..., 1]
+    return xp.stack([-bs2 * (2.0 * w1 * w2 + w2 * w2), bs2 * w1 * w1], axis=-1)
+
+
+def forward_dynamics(q: Array, w: Array, u: Array, abd: Array) -> Array:
+    """Joint accelerations ``dw/dt = M^-1 (u - C w)`` (..., 2) [rad/s^2].
+
+    The 2x2 inverse is written out: det M = a d - d^2 - b^2 c2^2, which is
+    positive for any physical arm (a - d = I1 + m1 r1^2 + m2 L1^2 > b^2 / d).
+    """
+    xp = namespace(q, w, u, abd)
+    a, b, d = abd[..., 0], abd[..., 1], abd[..., 2]
+    c2 = xp.cos(q[..., 1])
+    s2 = xp.sin(q[..., 1])
+    w1, w2 = w[..., 0], w[..., 1]
+    bs2 = b * s2
+    r1 = u[..., 0] + bs2 * (2.0 * w1 * w2 + w2 * w2)
+    r2 = u[..., 1] - bs2 * w1 * w1
+    m11 = a + 2.0 * b * c2
+    m12 = d + b * c2
+    det = m11 * d - m12 * m12
+    return xp.stack([(d * r1 - m12 * r2) / det, (m11 * r2 - m12 * r1) / det], axis=-1)
+
+
+def plant_derivative(x: Array, u: Array, abd: Array) -> Array:
+    """Time derivative of the plant state ``[w, M^-1 (u - C w)]`` (..., 4)."""
+    xp = namespace(x, u, abd)
+    q = x[..., 0:2]
+    w = x[..., 2:4]
+    return xp.concat([w, forward_dynamics(q, w, u, abd)], axis=-1)
+
+
+def rk4_step(x: Array, u: Array, abd: Array, dt: float, substeps: int = 1) -> Array:
+    """Advance the plant by ``dt`` [s] with classic RK4, torque held constant.
+
+    ``substeps`` RK4 steps of ``dt / substeps`` each (the truth may use several,
+    the filter's process model uses one). Returns the new state (..., 4).
+    """
+    h = dt / substeps
+    for _ in range(substeps):
+        k1 = plant_derivative(x, u, abd)
+        k2 = plant_derivative(x + (0.5 * h) * k1, u, abd)
+        k3 = plant_derivative(x + (0.5 * h) * k2, u, abd)
+        k4 = plant_derivative(x + h * k3, u, abd)
+        x = x + (h / 6.0) * (k1 + 2.0 * k2 + 2.0 * k3 + k4)
+    return x
+
+
+def kinetic_energy(x: Array, abd: Array) -> Array:
+    """Kinetic energy ``T = w^T M(q) w / 2`` (...,) [J] (eq. 17)."""
+    xp = namespace(x, abd)
+    w = x[..., 2:4]
+    mw = xp.matmul(mass_matrix(x[..., 0:2], abd), w[..., None])[..., 0]
+    return 0.5 * xp.sum(w * mw, axis=-1)
+
+
+def forward_kinematics(q: Array, lengths: Array) -> Array:
+    """End-effector position ``z = [L1 c1 + L2 c12, L1 s1 + L2 s12]`` (..., 2) [m]."""
+    xp = namespace(q, lengths)
+    q1 = q[..., 0]
+    q12 = q1 + q[..., 1]
+    L1, L2 = lengths[..., 0], lengths[..., 1]
+    return xp.stack([L1 * xp.cos(q1) + L2 * xp.cos(q12), L1 * xp.sin(q1) + L2 * xp.sin(q12)], axis=-1)
+
+
+def jacobian(q: Array, lengths: Array) -> Array:
+    """Jacobian ``J = dz/dq`` (..., 2, 2) [m/rad]."""
+    xp = namespace(q, lengths)
+    q1 = q[..., 0]
+    q12 = q1 + q[..., 1]
+    L1, L2 = lengths[..., 0], lengths[..., 1]
+    s1, c1, s12, c12 = xp.sin(q1), xp.cos(q1), xp.sin(q12), xp.cos(q12)
+    row0 = xp.stack([-L1 * s1 - L2 * s12, -L2 * s12], axis=-1)
+    row1 = xp.stack([L1 * c1 + L2 * c12, L2 * c12], axis=-1)
+    return xp.stack([row0, row1], axis=-2)
+
+
+def jacobian_det(q: Array, lengths: Array) -> Array:
+    """``det J = L1 L2 sin(q2)`` (...,) [m^2]: zero at the elbow singularities q2 = 0, pi."""
+    xp = namespace(q, lengths)
+    return lengths[..., 0] * lengths[..., 1] * xp.sin(q[..., 1])
+
+
+def jdot_w(q: Array, w: Array, lengths: Array) -> Array:
+    """``(dJ/dt) w`` (..., 2) [m/s^2], the velocity-product part of d2z/dt2.
+
+    ``d2z/dt2 = J dw/dt + (dJ/dt) w`` with
+    ``(dJ/dt) w = -[L1 c1 w1^2 + L2 c12 (w1+w2)^2, L1 s1 w1^2 + L2 s12 (w1+w2)^2]``.
+    """
+    xp = namespace(q, w, lengths)
+    q1 = q[..., 0]
+    q12 = q1 + q[..., 1]
+    L1, L2 = lengths[..., 0], lengths[..., 1]
+    w1sq = w[..., 0] * w[..., 0]
+    w12 = w[..., 0] + w[..., 1]
+    w12sq = w12 * w12
+    return xp.stack(
+        [
+            -(L1 * xp.cos(q1) * w1sq + L2 * xp.cos(q12) * w12sq),
+            -(L1 * xp.sin(q1) * w1sq + L2 * xp.sin(q12) * w12sq),
+        ],
+        axis=-1,
+    )

@@ -1,0 +1,458 @@
+"""Scenario models (pydantic v2), YAML loading and validation messages.
+
+``Scenario()`` is the paper's case with both sensors (NOTES.md section 6); a
+YAML file overrides only what differs. Every field carries its unit in its
+name or description. A bad scenario raises :class:`ScenarioError`, whose
+message names the file, the field path and the reason.
+
+Departure from ../shared/STYLE.md: this module imports numpy and the two tiny
+pure modules ``reference`` and ``control`` to run the physical checks (path
+inside the reachable annulus, RK4 step small enough for the closed loop) at
+validation time, so that the formulas live in one place.
+"""
+
+from __future__ import annotations
+
+import math
+from pathlib import Path
+from typing import Annotated, Any, Literal
+
+import numpy as np
+import yaml
+from pydantic import (
+    BaseModel,
+    ConfigDict,
+    Field,
+    ValidationError,
+    ValidationInfo,
+    model_validator,
+)
+
+from robustrack import control, reference
+
+__all__ = [
+    "GAIN_FILE_FORMAT",
+    "Controller",
+    "FilterTuning",
+    "ParamPrior",
+    "Plant",
+    "Prior",
+    "Reference",
+    "Scenario",
+    "ScenarioError",
+    "Sensors",
+    "Simulation",
+    "load_gain_file",
+    "load_scenario",
+]
+
+#: Version of the gain-file format written by ``robustrack synth-gain``.
+GAIN_FILE_FORMAT = 1
+
+#: RK4's stability limit on the negative real axis is |lambda dt| < 2.785; with
+#: the torque held over a step (sampled-data control) the loop needs a margin.
+RK4_POLE_DT_MAX = 1.0
+
+Pos = Annotated[float, Field(gt=0.0)]
+NonNeg = Annotated[float, Field(ge=0.0)]
+Vec2 = tuple[float, float]
+PosVec2 = tuple[Pos, Pos]
+PARAM_NAMES = ("a", "b", "d", "L1", "L2")
+STATE_NAMES = ("q1", "q2", "w1", "w2", *PARAM_NAMES)
+
+
+class ScenarioError(Exception):
+    """An invalid scenario: ``source`` (file or '<scenario>') and ``problems`` [(field, reason)]."""
+
+    def __init__(self, source: str, problems: list[tuple[str, str]]):
+        self.source = source
+        self.problems = problems
+        lines = [f"{source}: {field}: {reason}" if field else f"{source}: {reason}" for field, reason in problems]
+        super().__init__("\n".join(lines))
+
+
+class _Model(BaseModel):
+    model_config = ConfigDict(extra="forbid", frozen=True, validate_default=True)
+
+
+class Plant(_Model):
+    """The true arm (Table 2) and its initial state (Table 3)."""
+
+    L1_m: Pos = Field(0.5, description="length of link 1 [m]")
+    L2_m: Pos = Field(0.5, description="length of link 2 [m]")
+    r1_m: Pos = Field(0.2, description="joint 1 to centre of mass of link 1 [m]")
+    r2_m: Pos = Field(0.25, description="joint 2 to centre of mass of link 2 [m]")
+    m1_kg: Pos = Field(1.5, description="mass of link 1 [kg]")
+    m2_kg: Pos = Field(1.0, description="mass of link 2 [kg]")
+    I1_kgm2: Pos = Field(0.15, description="inertia of link 1 about its centre of mass [kg m^2]")
+    I2_kgm2: Pos = Field(0.1, description="inertia of link 2 about its centre of mass [kg m^2]")
+    q0_rad: Vec2 = Field((0.0, math.pi / 2), description="initial joint angles [rad]")
+    w0_rad_s: Vec2 = Field((0.0, 0.0), description="initial joint rates [rad/s]")
+
+    def abd(self) -> tuple[float, float, float]:
+        """True (a, b, d) [kg m^2] from eq. (18)."""
+        a = self.I1_kgm2 + self.I2_kgm2 + self.m1_kg * self.r1_m**2 + self.m2_kg * (self.L1_m**2 + self.r2_m**2)
+        b = self.m2_kg * self.L1_m * self.r2_m
+        d = self.I2_kgm2 + self.m2_kg * self.r2_m**2
+        return a, b, d
+
+    def params(self) -> tuple[float, float, float, float, float]:
+        """True ``(a, b, d, L1, L2)``: kg m^2, kg m^2, kg m^2, m, m."""
+        return (*self.abd(), self.L1_m, self.L2_m)
+
+
+class ParamPrior(_Model):
+    """Initial estimate of one parameter: an absolute value or an offset from the truth in percent."""
+
+    estimate: float | None = Field(None, description="initial estimate, in the parameter's unit (kg m^2 or m)")
+    offset_pct: float | None = Field(
+        None, description="initial estimate as an offset from the true value [%], e.g. +10 or -10"
+    )
+    std: Pos = Field(
+        description="initial standard deviation, in the parameter's unit; also the half-width "
+        "of the uniform range sampled by synth-gain"
+    )
+
+    @model_validator(mode="after")
+    def _one_of(self) -> ParamPrior:
+        if (self.estimate is None) == (self.offset_pct is None):
+            raise ValueError("give exactly one of 'estimate' (absolute) or 'offset_pct' (percent from the truth)")
+        return self
+
+    def mean(self, truth: float) -> float:
+        """The initial estimate, resolved against the true value."""
+        if self.estimate is not None:
+            return self.estimate
+        assert self.offset_pct is not None  # guaranteed by _one_of
+        return truth * (1.0 + self.offset_pct / 100.0)
+
+
+class Prior(_Model):
+    """The filter's initial estimate and standard deviations (Table 5 as read in NOTES.md section 6)."""
+
+    q_rad: Vec2 = Field((0.001, math.pi / 2 + 0.003), description="initial estimate of q [rad]")
+    q_std_rad: PosVec2 = Field((0.01, 0.01), description="initial std of q [rad]")
+    w_rad_s: Vec2 = Field((0.02, 0.03), description="initial estimate of w [rad/s]")
+    w_std_rad_s: PosVec2 = Field((0.01, 0.01), description="initial std of w [rad/s]")
+    a: ParamPrior = Field(ParamPrior(estimate=0.6845, std=0.06), description="prior of a [kg m^2]")
+    b: ParamPrior = Field(ParamPrior(estimate=0.1375, std=0.01), description="prior of b [kg m^2]")
+    d: ParamPrior = Field(ParamPrior(estimate=0.1463, std=0.01), description="prior of d [kg m^2]")
+    L1: ParamPrior = Field(ParamPrior(estimate=0.45, std=0.05), description="prior of L1 [m]")
+    L2: ParamPrior = Field(ParamPrior(estimate=0.55, std=0.05), description="prior of L2 [m]")
+
+    def param_priors(self) -> tuple[ParamPrior, ...]:
+        """Priors of ``(a, b, d, L1, L2)`` in state order."""
+        return (self.a, self.b, self.d, self.L1, self.L2)
+
+
+class JointSensor(_Model):
+    """Joint encoders: ``[q1, q2] + v``."""
+
+    enabled: bool = Field(True, description="whether the joint sensors are used")
+    std_rad: Pos = Field(0.01, description="noise std of each joint angle [rad] (Table 6)")
+    rate_hz: Pos = Field(100.0, description="sampling rate [Hz]; must divide the step rate 1/dt")
+
+
+class PositionSensor(_Model):
+    """External end-effector position sensor: ``g(q; L1, L2) + nu``."""
+
+    enabled: bool = Field(True, description="whether the position sensor is used")
+    std_m: Pos = Field(0.05, description="noise std per axis [m] (Table 6)")
+    rate_hz: Pos = Field(100.0, description="sampling rate [Hz]; must divide the step rate 1/dt")
+
+
+class Sensors(_Model):
+    """The sensor set. Both enabled is the paper's first study."""
+
+    joint: JointSensor = JointSensor()
+    position: PositionSensor = PositionSensor()
+
+
+class Reference(_Model):
+    """Reference path ``r = r0 + r_amp sin(phi)``, ``phi = phi0 + (omega0 + omega_dot cos(nu t)) t``."""
+
+    r0_m: Pos = Field(0.5, description="mean radius [m]")
+    r_amp_m: NonNeg = Field(0.3, description="radius amplitude [m]")
+    omega0_rad_s: float = Field(0.1, description="base angular rate [rad/s]")
+    omega_dot_rad_s: float = Field(0.01, description="angular-rate amplitude [rad/s]")
+    phi0_rad: float = Field(0.7854, description="initial polar angle [rad]")
+    nu_rad_s: float = Field(0.01, description="frequency of the angular-rate modulation [rad/s]")
+
+    def path(self) -> reference.PathParams:
+        """As the plain dataclass the maths takes."""
+        return reference.PathParams(
+            r0=self.r0_m,
+            r_amp=self.r_amp_m,
+            omega0=self.omega0_rad_s,
+            omega_dot=self.omega_dot_rad_s,
+            phi0=self.phi0_rad,
+            nu=self.nu_rad_s,
+        )
+
+
+Row6 = tuple[float, float, float, float, float, float]
+
+
+class Controller(_Model):
+    """Feedback-linearising controller ``u = M^ J^^-1 (z_ref'' - J^' w^ - K x_e) + f^``."""
+
+    K: tuple[Row6, Row6] = Field(
+        control.PAPER_K,
+        description="gain [K2 K1 K0] (2x6; units 1/s, 1/s^2, 1/s^3 by block), default the paper's",
+    )
+    gain_file: Path | None = Field(
+        None,
+        description="YAML gain file written by 'robustrack synth-gain' (relative to the scenario file); "
+        "when set, K is read from it",
+    )
+    sin_elbow_min: Annotated[float, Field(gt=0.0, lt=1.0)] = Field(
+        0.05, description="|sin q2| below which the Jacobian counts as singular and the trial fails [-]"
+    )
+
+    @model_validator(mode="before")
+    @classmethod
+    def _read_gain_file(cls, data: Any, info: ValidationInfo) -> Any:
+        if not isinstance(data, dict) or data.get("gain_file") is None:
+            return data
+        base = Path((info.context or {}).get("base_dir", "."))
+        path = Path(data["gain_file"])
+        if not path.is_absolute():
+            path = (base / path).resolve()
+        K_file = load_gain_file(path)["K"]
+        if "K" in data and not np.allclose(np.asarray(data["K"], dtype=float), np.asarray(K_file), rtol=0, atol=1e-12):
+            raise ValueError(f"K is given and differs from the K in gain_file {path}: give only one")
+        return {**data, "gain_file": path, "K": K_file}
+
+
+def load_gain_file(path: Path) -> dict[str, Any]:
+    """Read and check a gain file; raise ``ValueError`` naming what is wrong."""
+    if not path.is_file():
+        raise ValueError(f"gain file {path} does not exist")
+    try:
+        data = yaml.safe_load(path.read_text())
+    except yaml.YAMLError as exc:
+        raise ValueError(f"gain file {path} is not valid YAML: {exc}") from None
+    if not isinstance(data, dict) or data.get("robustrack_gain") != GAIN_FILE_FORMAT:
+        raise ValueError(
+            f"gain file {path} is not a robustrack gain file (format {GAIN_FILE_FORMAT}: "
+            "expected a mapping with 'robustrack_gain: 1' and 'K', as written by 'robustrack synth-gain')"
+        )
+    K = np.asarray(data.get("K"), dtype=float) if data.get("K") is not None else None
+    if K is None or K.shape != (2, 6) or not np.all(np.isfinite(K)):
+        raise ValueError(f"gain file {path}: 'K' must be a 2x6 matrix of finite numbers")
+    return {**data, "K": [list(map(float, row)) for row in K]}
+
+
+class ParamNoise(_Model):
+    """Random-walk variance per step of each parameter (``G Q G^T``)."""
+
+    a: NonNeg = Field(1e-10, description="variance per step of a [(kg m^2)^2]")
+    b: NonNeg = Field(1e-10, description="variance per step of b [(kg m^2)^2]")
+    d: NonNeg = Field(1e-10, description="variance per step of d [(kg m^2)^2]")
+    L1: NonNeg = Field(1e-10, description="variance per step of L1 [m^2]")
+    L2: NonNeg = Field(1e-10, description="variance per step of L2 [m^2]")
+
+    def values(self) -> tuple[float, ...]:
+        return (self.a, self.b, self.d, self.L1, self.L2)
+
+
+class FilterTuning(_Model):
+    """Augmented UKF tuning; defaults are justified in docs/filter.md."""
+
+    alpha: Annotated[float, Field(gt=0.0, le=1.0)] = Field(
+        1.0, description="sigma-point spread alpha [-] (1: all weights non-negative for n=9, kappa=0)"
+    )
+    beta: NonNeg = Field(2.0, description="prior-distribution weight beta [-] (2 is optimal for Gaussians)")
+    kappa: float = Field(0.0, description="secondary scaling kappa [-] (the paper: 0)")
+    rate_noise_std_rad_s: NonNeg = Field(0.0, description="process-noise std per step on each joint rate [rad/s]")
+    param_noise_var: ParamNoise = Field(ParamNoise(), description="parameter random-walk variances per step")
+    divergence_sigma: Pos = Field(
+        100.0,
+        description="a trial fails when any state error exceeds this many prior stds, or is not finite [-]",
+    )
+
+
+class Simulation(_Model):
+    """Time grid, trials and logging."""
+
+    dt_s: Pos = Field(0.01, description="control and filter step [s]")
+    duration_s: Pos = Field(100.0, description="simulated time [s]")
+    substeps: Annotated[int, Field(ge=1)] = Field(2, description="RK4 substeps per step for the true plant [-]")
+    trials: Annotated[int, Field(ge=1)] = Field(1, description="Monte Carlo trials run as one batch [-]")
+    seed: Annotated[int, Field(ge=0)] = Field(
+        0, description="base seed; trial k draws its noise from seed + k, so it equals a 1-trial run with that seed"
+    )
+    truth: Literal["fixed", "sampled"] = Field(
+        "fixed",
+        description="'fixed': the true parameters are the plant's (the paper); 'sampled': each trial draws "
+        "its true a, b, d, L1, L2 from N(prior estimate, prior std^2)",
+    )
+    log_every: Annotated[int, Field(ge=1)] = Field(1, description="log every n-th step [-]")
+    log_float32: bool = Field(False, description="store logged time series as float32 (metrics use float64)")
+    log_full_covariance: bool = Field(False, description="log the full 9x9 covariance, not only its diagonal")
+
+    @property
+    def n_steps(self) -> int:
+        return round(self.duration_s / self.dt_s)
+
+
+class Scenario(_Model):
+    """A robustrack scenario. ``Scenario()`` is the paper's both-sensor case."""
+
+    mode: Literal["filter", "perfect"] = Field(
+        "filter",
+        description="'filter': the controller uses the UKF's estimates; 'perfect': it is fed the true "
+        "state and parameters (the paper's Fig. 3)",
+    )
+    plant: Plant = Plant()
+    prior: Prior = Prior()
+    sensors: Sensors = Sensors()
+    reference: Reference = Reference()
+    controller: Controller = Controller()
+    filter: FilterTuning = FilterTuning()
+    simulation: Simulation = Simulation()
+
+    @model_validator(mode="after")
+    def _physical_checks(self) -> Scenario:
+        problems = [*self._check_grid(), *self._check_controller(), *self._check_path(), *self._check_prior()]
+        if self.mode == "filter" and not (self.sensors.joint.enabled or self.sensors.position.enabled):
+            problems.append("sensors: mode 'filter' needs at least one enabled sensor")
+        if problems:
+            raise ValueError("\n".join(problems))
+        return self
+
+    def _check_grid(self) -> list[str]:
+        sim = self.simulation
+        out = []
+        steps = sim.duration_s / sim.dt_s
+        if abs(steps - round(steps)) > 1e-6 * max(1.0, steps):
+            out.append(
+                f"simulation.duration_s: {sim.duration_s} s is not a whole number of steps of dt_s = {sim.dt_s} s"
+            )
+        step_rate = 1.0 / sim.dt_s
+        for name, sensor in (("joint", self.sensors.joint), ("position", self.sensors.position)):
+            if self.mode == "perfect" or not sensor.enabled:
+                continue  # unused sensors need no valid rate
+            ratio = step_rate / sensor.rate_hz
+            if ratio < 1.0 - 1e-9 or abs(ratio - round(ratio)) > 1e-6 * ratio:
+                out.append(
+                    f"sensors.{name}.rate_hz: {sensor.rate_hz} Hz does not divide the step rate "
+                    f"1/dt = {step_rate:g} Hz (use {step_rate:g} Hz divided by a whole number)"
+                )
+        return out
+
+    def _check_controller(self) -> list[str]:
+        A, B0 = control.error_dynamics_matrices()
+        poles = np.linalg.eigvals(A + B0 @ np.asarray(self.controller.K))
+        if np.max(poles.real) >= 0.0:
+            return [
+                f"controller.K: not stabilising, the nominal error dynamics A + B0 K has a pole at "
+                f"{poles[np.argmax(poles.real)]:.4g} (entries of K must make every pole's real part negative)"
+            ]
+        fastest = float(np.max(np.abs(poles)))
+        dt = self.simulation.dt_s
+        if fastest * dt > RK4_POLE_DT_MAX:
+            return [
+                f"simulation.dt_s: {dt} s is too large for this loop: the fastest closed-loop pole is "
+                f"{fastest:.3g} 1/s and |pole| dt = {fastest * dt:.3g}; RK4 is stable only for |pole| dt < 2.785 "
+                f"and the torque is held over a step, so robustrack requires |pole| dt <= {RK4_POLE_DT_MAX} "
+                f"(dt <= {RK4_POLE_DT_MAX / fastest:.3g} s)"
+            ]
+        return []
+
+    def _check_path(self) -> list[str]:
+        sim = self.simulation
+        t = np.linspace(0.0, sim.duration_s, sim.n_steps + 1)
+        r = reference.radius(t, self.reference.path())
+        lo, hi = abs(self.plant.L1_m - self.plant.L2_m), self.plant.L1_m + self.plant.L2_m
+        bad = np.flatnonzero((r <= lo) | (r >= hi))
+        if bad.size:
+            i = int(bad[0])
+            return [
+                f"reference: the path leaves the arm's reachable annulus ({lo:g} m, {hi:g} m) at "
+                f"t = {t[i]:.3f} s, where its radius is {r[i]:.4f} m"
+            ]
+        return []
+
+    def _check_prior(self) -> list[str]:
+        out = []
+        for name, truth, prior in zip(PARAM_NAMES, self.plant.params(), self.prior.param_priors(), strict=True):
+            if prior.mean(truth) <= 0.0:
+                out.append(f"prior.{name}: the initial estimate {prior.mean(truth):g} must be positive")
+        return out
+
+    # --- resolved numbers -------------------------------------------------
+
+    def true_params(self) -> np.ndarray:
+        """True ``[a, b, d, L1, L2]`` (5,)."""
+        return np.asarray(self.plant.params(), dtype=float)
+
+    def prior_mean(self) -> np.ndarray:
+        """Initial estimate of the 9 augmented states (9,), offsets resolved against the truth."""
+        params = [p.mean(t) for p, t in zip(self.prior.param_priors(), self.plant.params(), strict=True)]
+        return np.asarray([*self.prior.q_rad, *self.prior.w_rad_s, *params], dtype=float)
+
+    def prior_std(self) -> np.ndarray:
+        """Initial standard deviations of the 9 augmented states (9,)."""
+        stds = [p.std for p in self.prior.param_priors()]
+        return np.asarray([*self.prior.q_std_rad, *self.prior.w_std_rad_s, *stds], dtype=float)
+
+    def with_overrides(self, **sections: dict[str, Any]) -> Scenario:
+        """A re-validated copy with some fields replaced, e.g. ``simulation={"trials": 10}``."""
+        data = self.model_dump()
+        for section, values in sections.items():
+            data[section] = {**data[section], **values}
+        return validate_scenario(data, source="<overrides>")
+
+    def to_yaml(self) -> str:
+        """The fully resolved scenario as YAML (loads back to an equal scenario)."""
+        return yaml.safe_dump(self.model_dump(mode="json"), sort_keys=False)
+
+
+def _problems(exc: ValidationError) -> list[tuple[str, str]]:
+    out = []
+    for err in exc.errors():
+        loc = ".".join(str(p) for p in err["loc"])
+        msg = err["msg"]
+        if msg.startswith("Value error, "):
+            msg = msg[len("Value error, ") :]
+        if err["type"] == "extra_forbidden":
+            msg = "unknown field (misspelt?); see 'robustrack config schema' for the valid names"
+        elif err["type"] not in ("value_error",) and "input" in err and not isinstance(err["input"], dict):
+            msg = f"{msg} (got {err['input']!r})"
+        if not loc and "\n" in msg:
+            for line in msg.splitlines():
+                field, _, reason = line.partition(": ")
+                out.append((field, reason))
+        else:
+            out.append((loc, msg))
+    return out
+
+
+def validate_scenario(data: Any, source: str = "<scenario>", base_dir: Path | None = None) -> Scenario:
+    """Validate a mapping into a :class:`Scenario` or raise :class:`ScenarioError`."""
+    if data is None:
+        data = {}
+    if not isinstance(data, dict):
+        raise ScenarioError(source, [("", f"the top level must be a mapping of sections, got {type(data).__name__}")])
+    try:
+        return Scenario.model_validate(data, context={"base_dir": base_dir or Path(".")})
+    except ValidationError as exc:
+        raise ScenarioError(source, _problems(exc)) from None
+
+
+def load_scenario(path: str | Path | None) -> Scenario:
+    """Load a YAML scenario file (None: the paper's default) or raise :class:`ScenarioError`."""
+    if path is None:
+        return Scenario()
+    path = Path(path)
+    if not path.is_file():
+        raise ScenarioError(str(path), [("", "no such file")])
+    try:
+        data = yaml.safe_load(path.read_text())
+    except yaml.YAMLError as exc:
+        mark = getattr(exc, "problem_mark", None)
+        where = f" at line {mark.line + 1}, column {mark.column + 1}" if mark is not None else ""
+        problem = getattr(exc, "problem", None) or str(exc)
+        raise ScenarioError(str(path), [("", f"YAML syntax error{where}: {problem}")]) from None
+    return validate_scenario(data, source=str(path), base_dir=path.parent)

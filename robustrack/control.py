@@ -1,0 +1,107 @@
+"""Feedback-linearising tracking controller with an integral error state (NOTES.md section 3).
+
+Error state ``x_e = [e'', e', e]`` (each a 2-vector, so (..., 6)) with
+``e' = z_ref - z``, ``e'' = dz_ref/dt - J w`` and ``e`` the integral of ``e'``.
+The law, built from estimated quantities (hats),
+
+    u = M^ J^^-1 (d2z_ref/dt2 - (dJ^/dt) w^ - K x^_e) + f^,     f = C(q, w) w,
+
+gives ``e''' = K x_e`` when the estimates are exact. ``K = [K2 K1 K0]`` is
+2x6 with negative entries for a stable loop (the paper's K is the default).
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import numpy as np
+
+from robustrack import arm
+from robustrack._xp import namespace
+
+Array = Any
+
+__all__ = [
+    "PAPER_K",
+    "control_law",
+    "error_dynamics_matrices",
+    "error_state",
+    "integrate_error",
+]
+
+#: The paper's robust gain (section 4): K2 = -3.7156 I, K1 = -2.3804 I, K0 = -0.4145 I.
+PAPER_K: tuple[tuple[float, ...], ...] = (
+    (-3.7156, 0.0, -2.3804, 0.0, -0.4145, 0.0),
+    (0.0, -3.7156, 0.0, -2.3804, 0.0, -0.4145),
+)
+
+
+def error_dynamics_matrices() -> tuple[np.ndarray, np.ndarray]:
+    """``A`` (6, 6) and nominal ``B0`` (6, 2) of ``dx_e/dt = A x_e + B U`` (eq. 12).
+
+    ``A = [[0,0,0],[I,0,0],[0,I,0]]`` in 2x2 blocks and ``B0 = [I; 0; 0]``.
+    """
+    eye = np.eye(2)
+    zero = np.zeros((2, 2))
+    A = np.block([[zero, zero, zero], [eye, zero, zero], [zero, eye, zero]])
+    B0 = np.vstack([eye, zero, zero])
+    return A, B0
+
+
+def error_state(
+    z_ref: Array, dz_ref: Array, z_hat: Array, q_hat: Array, w_hat: Array, lengths_hat: Array, e_int: Array
+) -> Array:
+    """Estimated error state ``x^_e = [e'', e', e]`` (..., 6).
+
+    ``e' = z_ref - z^`` [m], ``e'' = dz_ref/dt - J^ w^`` [m/s], ``e = e_int`` [m s].
+    """
+    xp = namespace(z_ref, z_hat, w_hat, e_int)
+    jw = xp.matmul(arm.jacobian(q_hat, lengths_hat), w_hat[..., None])[..., 0]
+    return xp.concat([dz_ref - jw, z_ref - z_hat, e_int], axis=-1)
+
+
+def integrate_error(e_int: Array, z_ref: Array, z_hat: Array, dt: float) -> Array:
+    """Integral error after one step: ``e + dt (z_ref - z^)`` (..., 2) [m s].
+
+    Forward Euler, consistent with the zero-order-hold torque: the torque of
+    step k uses ``e_k``, which holds the errors of steps 0..k-1.
+    """
+    return e_int + dt * (z_ref - z_hat)
+
+
+def control_law(
+    K: Array,
+    x_e: Array,
+    ddz_ref: Array,
+    q_hat: Array,
+    w_hat: Array,
+    abd_hat: Array,
+    lengths_hat: Array,
+    sin_elbow_min: float,
+) -> tuple[Array, Array]:
+    """Joint torque ``u`` (..., 2) [N m] and a singularity flag (...,) bool.
+
+    ``K`` is (2, 6) or (..., 2, 6). Near an elbow singularity
+    (``|sin q2^| < sin_elbow_min``) ``J^`` cannot be inverted safely: the flag
+    is raised and the torque of that row set to zero instead of a huge value;
+    the caller reports the failure.
+    """
+    xp = namespace(x_e, ddz_ref, q_hat, w_hat, abd_hat)
+    J = arm.jacobian(q_hat, lengths_hat)
+    det = J[..., 0, 0] * J[..., 1, 1] - J[..., 0, 1] * J[..., 1, 0]
+    singular = xp.abs(xp.sin(q_hat[..., 1])) < sin_elbow_min
+    safe_det = xp.where(singular, 1.0, det)
+    kx = xp.matmul(K, x_e[..., None])[..., 0]
+    v = ddz_ref - arm.jdot_w(q_hat, w_hat, lengths_hat) - kx
+    # J^-1 v for the 2x2 Jacobian, written out.
+    jinv_v = xp.stack(
+        [
+            (J[..., 1, 1] * v[..., 0] - J[..., 0, 1] * v[..., 1]) / safe_det,
+            (J[..., 0, 0] * v[..., 1] - J[..., 1, 0] * v[..., 0]) / safe_det,
+        ],
+        axis=-1,
+    )
+    M = arm.mass_matrix(q_hat, abd_hat)
+    u = xp.matmul(M, jinv_v[..., None])[..., 0] + arm.coriolis(q_hat, w_hat, abd_hat)
+    u = xp.where(singular[..., None], 0.0 * u, u)
+    return u, singular

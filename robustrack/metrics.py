@@ -1,0 +1,209 @@
+"""Tracking and consistency figures, accumulated from every record of a run.
+
+:class:`MetricsAccumulator` is a sink for :func:`robustrack.simulate.run`: it
+sees every record at full resolution (whatever the logging stride) and keeps
+only running reductions, so memory does not grow with the run. Names are the
+JSON keys of ``robustrack run --json``; units are in the names.
+"""
+
+from __future__ import annotations
+
+import math
+from typing import Any
+
+import numpy as np
+from scipy import stats
+
+from robustrack.config import PARAM_NAMES
+
+__all__ = ["WORST", "MetricsAccumulator", "nees_band", "summarise"]
+
+#: Direction of "worst" for each scalar metric in the summary table.
+WORST: dict[str, str] = {
+    "tracking_error_max_m": "max",
+    "tracking_error_max_after_10s_m": "max",
+    "tracking_error_final_m": "max",
+    "torque_max_Nm": "max",
+    "elbow_min_rad": "min",
+    "elbow_max_rad": "max",
+    "link1_turns": "min",
+    "position_estimate_error_max_m": "max",
+    "position_estimate_error_final_m": "max",
+    "within_3sigma_fraction": "min",
+    "nees_mean": "max",
+}
+
+
+def nees_band(n_states: int, trials: int, level: float = 0.95) -> tuple[float, float]:
+    """Two-sided chi-square band of the NEES averaged over ``trials`` trials.
+
+    ``trials * mean NEES ~ chi2(n_states * trials)`` for a consistent filter.
+    """
+    dof = n_states * trials
+    lo, hi = stats.chi2.ppf([(1 - level) / 2, (1 + level) / 2], dof)
+    return float(lo / trials), float(hi / trials)
+
+
+class MetricsAccumulator:
+    """Running reductions over records ``0 .. n_records - 1`` of ``trials`` trials."""
+
+    def __init__(self, n_records: int, trials: int, dt: float, filter_mode: bool, final_fraction: float = 0.1):
+        self.n_records = n_records
+        self.trials = trials
+        self.dt = dt
+        self.filter_mode = filter_mode
+        self.final_start = n_records - max(1, math.ceil(final_fraction * n_records))
+        self.after_start = round(10.0 / dt)
+        T = trials
+        self.track_max = np.zeros(T)
+        self.track_max_after = np.zeros(T)
+        self.track_final_sum = np.zeros(T)
+        self.torque_max = np.zeros(T)
+        self.elbow_min = np.full(T, np.inf)
+        self.elbow_max = np.full(T, -np.inf)
+        self.q1_first = np.zeros(T)
+        self.q1_last = np.zeros(T)
+        self.final_count = 0
+        self.est_max = np.zeros(T)
+        self.est_final_sum = np.zeros(T)
+        self.inside_count = np.zeros(T)
+        self.nees_sum = np.zeros(T)
+        self.nees_count = np.zeros(T)
+        self.nees_avg_in_band = 0
+        self.nees_avg_steps = 0
+        self.band = nees_band(9, trials)
+        self.last_x_hat = np.full((T, 9), np.nan)
+        self.last_P_diag = np.full((T, 9), np.nan)
+        self.last_truth = np.full((T, 9), np.nan)
+        self.true_params: np.ndarray | None = None
+
+    def set_truth(self, true_params: np.ndarray) -> None:
+        """The trials' true parameters (T, 5), needed for the estimation errors."""
+        self.true_params = np.asarray(true_params)
+
+    def __call__(self, start: int, chunk: dict[str, np.ndarray]) -> None:
+        S = chunk["t"].shape[0]
+        idx = np.arange(start, start + S)
+        track = np.linalg.norm(chunk["z_ref"][:, None, :] - chunk["z"], axis=-1)  # (S, T)
+        self.track_max = np.maximum(self.track_max, track.max(axis=0))
+        after = idx >= self.after_start
+        if after.any():
+            self.track_max_after = np.maximum(self.track_max_after, track[after].max(axis=0))
+        final = idx >= self.final_start
+        self.final_count += int(final.sum())
+        self.track_final_sum += track[final].sum(axis=0)
+        self.torque_max = np.maximum(self.torque_max, np.abs(chunk["u"]).max(axis=(0, 2)))
+        q2 = chunk["q"][..., 1]
+        self.elbow_min = np.minimum(self.elbow_min, q2.min(axis=0))
+        self.elbow_max = np.maximum(self.elbow_max, q2.max(axis=0))
+        if start == 0:
+            self.q1_first = chunk["q"][0, :, 0].copy()
+        self.q1_last = chunk["q"][-1, :, 0].copy()
+        if not self.filter_mode:
+            return
+        assert self.true_params is not None, "set_truth() before the first chunk"
+        est = np.linalg.norm(chunk["z_hat"] - chunk["z"], axis=-1)
+        self.est_max = np.maximum(self.est_max, est.max(axis=0))
+        self.est_final_sum += est[final].sum(axis=0)
+        truth = np.concatenate(
+            [chunk["q"], chunk["w"], np.broadcast_to(self.true_params, (S, *self.true_params.shape))], axis=-1
+        )
+        err = chunk["x_hat"] - truth
+        sd = np.sqrt(chunk["P_diag"])
+        self.inside_count += np.all(np.abs(err) <= 3.0 * sd, axis=-1).sum(axis=0)
+        nees = chunk["nees"]
+        good = np.isfinite(nees)
+        self.nees_sum += np.where(good, nees, 0.0).sum(axis=0)
+        self.nees_count += good.sum(axis=0)
+        all_good = good.all(axis=1)
+        avg = nees[all_good].mean(axis=1)
+        self.nees_avg_steps += int(all_good.sum())
+        self.nees_avg_in_band += int(((avg >= self.band[0]) & (avg <= self.band[1])).sum())
+        self.last_x_hat = chunk["x_hat"][-1]
+        self.last_P_diag = chunk["P_diag"][-1]
+        self.last_truth = truth[-1]
+
+    def per_trial(self, status: list[str]) -> list[dict[str, Any]]:
+        """One dict of metrics per trial; numbers are NaN for failed trials."""
+        out = []
+        n_final = max(self.final_count, 1)
+        for i in range(self.trials):
+            ok = status[i] == "ok"
+
+            def nan_if(v, ok=ok):
+                return float(v) if ok else math.nan
+
+            m: dict[str, Any] = {
+                "tracking_error_max_m": nan_if(self.track_max[i]),
+                "tracking_error_max_after_10s_m": nan_if(self.track_max_after[i]),
+                "tracking_error_final_m": nan_if(self.track_final_sum[i] / n_final),
+                "torque_max_Nm": nan_if(self.torque_max[i]),
+                "elbow_min_rad": nan_if(self.elbow_min[i]),
+                "elbow_max_rad": nan_if(self.elbow_max[i]),
+                "link1_turns": nan_if((self.q1_last[i] - self.q1_first[i]) / (2 * math.pi)),
+            }
+            if self.filter_mode:
+                err = self.last_x_hat[i] - self.last_truth[i]
+                m["position_estimate_error_max_m"] = nan_if(self.est_max[i])
+                m["position_estimate_error_final_m"] = nan_if(self.est_final_sum[i] / n_final)
+                m["param_error_final"] = {n: nan_if(err[4 + j]) for j, n in enumerate(PARAM_NAMES)}
+                m["param_std_final"] = {
+                    n: nan_if(math.sqrt(self.last_P_diag[i, 4 + j])) for j, n in enumerate(PARAM_NAMES)
+                }
+                m["within_3sigma_fraction"] = nan_if(self.inside_count[i] / self.n_records)
+                m["nees_mean"] = nan_if(self.nees_sum[i] / max(self.nees_count[i], 1))
+            m["status"] = status[i]
+            out.append(m)
+        return out
+
+    def run_level(self) -> dict[str, Any]:
+        """Metrics of the whole batch (NEES band for the number of trials)."""
+        if not self.filter_mode:
+            return {}
+        total = self.nees_sum.sum() / max(self.nees_count.sum(), 1)
+        return {
+            "nees_mean": float(total),
+            "nees_band_95": list(self.band),
+            "nees_in_band_fraction": self.nees_avg_in_band / max(self.nees_avg_steps, 1),
+        }
+
+
+def _flatten(m: dict[str, Any]) -> dict[str, float]:
+    out: dict[str, float] = {}
+    for key, val in m.items():
+        if isinstance(val, dict):
+            for sub, v in val.items():
+                out[f"{key}.{sub}"] = v
+        elif isinstance(val, (int, float)) and not isinstance(val, bool):
+            out[key] = float(val)
+    return out
+
+
+def summarise(per_trial: list[dict[str, Any]]) -> dict[str, dict[str, float]]:
+    """Mean, std, median, worst value and worst trial of every scalar metric over the trials that did not fail."""
+    flat = [_flatten(m) for m in per_trial]
+    out: dict[str, dict[str, float]] = {}
+    for key in flat[0]:
+        vals = np.asarray([f[key] for f in flat], dtype=float)
+        good = np.isfinite(vals)
+        if not good.any():
+            out[key] = {"mean": math.nan, "std": math.nan, "median": math.nan, "worst": math.nan, "worst_trial": -1}
+            continue
+        base = key.split(".")[0]
+        direction = WORST.get(base, "absmax")
+        masked = np.where(good, vals, np.nan)
+        if direction == "max":
+            i = int(np.nanargmax(masked))
+        elif direction == "min":
+            i = int(np.nanargmin(masked))
+        else:
+            i = int(np.nanargmax(np.abs(masked)))
+        v = vals[good]
+        out[key] = {
+            "mean": float(v.mean()),
+            "std": float(v.std()),
+            "median": float(np.median(v)),
+            "worst": float(vals[i]),
+            "worst_trial": i,
+        }
+    return out

@@ -1,0 +1,66 @@
+"""The desired end-effector path and its analytic time derivatives (NOTES.md section 2).
+
+Polar form ``r = r0 + r_amp sin(phi)``, ``phi(t) = phi0 + omega(t) t`` with
+``omega(t) = omega0 + omega_dot cos(nu t)``, taken literally (``phi`` is not the
+integral of ``omega``), ``z_ref = r [cos phi, sin phi]``.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Any
+
+from robustrack._xp import namespace
+
+Array = Any
+
+__all__ = ["PathParams", "radius", "reference"]
+
+
+@dataclass(frozen=True)
+class PathParams:
+    """Constants of the reference path; defaults are the paper's (section 4)."""
+
+    r0: float = 0.5  # mean radius [m]
+    r_amp: float = 0.3  # radius amplitude [m]
+    omega0: float = 0.1  # base angular rate [rad/s]
+    omega_dot: float = 0.01  # angular-rate amplitude [rad/s]
+    phi0: float = 0.7854  # initial polar angle [rad]
+    nu: float = 0.01  # frequency of the angular-rate modulation [rad/s]
+
+
+def _phi(t: Array, p: PathParams) -> tuple[Array, Array, Array]:
+    xp = namespace(t)
+    c = xp.cos(p.nu * t)
+    s = xp.sin(p.nu * t)
+    phi = p.phi0 + (p.omega0 + p.omega_dot * c) * t
+    dphi = p.omega0 + p.omega_dot * c - p.omega_dot * p.nu * t * s
+    ddphi = -2.0 * p.omega_dot * p.nu * s - p.omega_dot * p.nu * p.nu * t * c
+    return phi, dphi, ddphi
+
+
+def radius(t: Array, p: PathParams) -> Array:
+    """Distance of the reference point from the shoulder, ``r(t)`` (...,) [m]."""
+    xp = namespace(t)
+    phi, _, _ = _phi(t, p)
+    return p.r0 + p.r_amp * xp.sin(phi)
+
+
+def reference(t: Array, p: PathParams) -> tuple[Array, Array, Array]:
+    """``(z_ref, dz_ref/dt, d2z_ref/dt2)``, each (..., 2), at times ``t`` (...,) [s].
+
+    Units m, m/s, m/s^2. With ``u = [cos phi, sin phi]`` and ``v = [-sin phi, cos phi]``:
+    ``z' = r' u + r phi' v`` and ``z'' = (r'' - r phi'^2) u + (2 r' phi' + r phi'') v``.
+    """
+    xp = namespace(t)
+    phi, dphi, ddphi = _phi(t, p)
+    sp, cp = xp.sin(phi), xp.cos(phi)
+    r = p.r0 + p.r_amp * sp
+    dr = p.r_amp * cp * dphi
+    ddr = -p.r_amp * sp * dphi * dphi + p.r_amp * cp * ddphi
+    u = xp.stack([cp, sp], axis=-1)
+    v = xp.stack([-sp, cp], axis=-1)
+    z = r[..., None] * u
+    dz = dr[..., None] * u + (r * dphi)[..., None] * v
+    ddz = (ddr - r * dphi * dphi)[..., None] * u + (2.0 * dr * dphi + r * ddphi)[..., None] * v
+    return z, dz, ddz

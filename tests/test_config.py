@@ -1,0 +1,98 @@
+"""Scenario validation: defaults are the paper's, and every bad file gets a message naming the field."""
+
+from __future__ import annotations
+
+import math
+from pathlib import Path
+
+import pytest
+import yaml
+from typer.testing import CliRunner
+
+from robustrack.cli import app
+from robustrack.config import Scenario, ScenarioError, load_scenario
+
+ROOT = Path(__file__).resolve().parents[1]
+runner = CliRunner()
+
+
+def test_defaults_are_the_paper() -> None:
+    sc = Scenario()
+    assert sc.plant.abd() == pytest.approx((0.6225, 0.125, 0.1625), abs=1e-15)
+    assert list(sc.prior_mean()) == pytest.approx(
+        [0.001, math.pi / 2 + 0.003, 0.02, 0.03, 0.6845, 0.1375, 0.1463, 0.45, 0.55]
+    )
+    assert list(sc.prior_std()) == pytest.approx([0.01] * 4 + [0.06, 0.01, 0.01, 0.05, 0.05])
+    assert sc.sensors.joint.std_rad == 0.01 and sc.sensors.position.std_m == 0.05
+    assert sc.simulation.dt_s == 0.01 and sc.simulation.duration_s == 100.0
+
+
+def test_offset_percent_resolves_against_truth() -> None:
+    sc = load_scenario(ROOT / "configs" / "both_sensors.yaml")
+    assert list(sc.prior_mean()[4:]) == pytest.approx([0.68475, 0.1375, 0.14625, 0.45, 0.55])
+
+
+@pytest.mark.parametrize("name", sorted(p.name for p in (ROOT / "configs").glob("*.yaml")))
+def test_config_files_load_and_round_trip(name: str) -> None:
+    sc = load_scenario(ROOT / "configs" / name)
+    assert Scenario.model_validate(yaml.safe_load(sc.to_yaml())) == sc
+
+
+BAD = {
+    "unknown_key": ("plant:\n  m3_kg: 1.0\n", "plant.m3_kg", "unknown field"),
+    "misspelt_section": ("sensor:\n  joint: {enabled: false}\n", "sensor", "unknown field"),
+    "wrong_type": ("simulation:\n  trials: many\n", "simulation.trials", "integer"),
+    "out_of_range": ("plant:\n  m1_kg: -1.5\n", "plant.m1_kg", "greater than 0"),
+    "negative_std": ("sensors:\n  position: {std_m: 0}\n", "sensors.position.std_m", "greater than 0"),
+    "rate_not_dividing": ("sensors:\n  joint: {rate_hz: 30}\n", "sensors.joint.rate_hz", "does not divide"),
+    "dt_too_large": ("simulation: {dt_s: 0.5, duration_s: 10}\n", "simulation.dt_s", "RK4"),
+    "path_leaves_annulus": ("reference: {r_amp_m: 0.6}\n", "reference", "leaves the arm's reachable annulus"),
+    "both_estimate_and_offset": ("prior:\n  a: {estimate: 0.6, offset_pct: 10, std: 0.06}\n", "prior.a", "exactly one"),
+    "unstable_gain": (
+        "controller:\n  K: [[1, 0, 0, 0, 0, 0], [0, 1, 0, 0, 0, 0]]\n",
+        "controller.K",
+        "not stabilising",
+    ),
+    "missing_gain_file": ("controller: {gain_file: nowhere.yaml}\n", "controller", "does not exist"),
+    "yaml_syntax": ("plant: {m1_kg: 1.5\n", "", "YAML syntax error at line"),
+    "not_a_mapping": ("- 1\n- 2\n", "", "must be a mapping"),
+}
+
+
+@pytest.mark.parametrize("case", sorted(BAD))
+def test_bad_scenario_file_message_names_file_and_field(case: str, tmp_path: Path) -> None:
+    text, field, reason = BAD[case]
+    path = tmp_path / f"{case}.yaml"
+    path.write_text(text)
+    with pytest.raises(ScenarioError) as info:
+        load_scenario(path)
+    msg = str(info.value)
+    assert str(path) in msg
+    if field:
+        assert f"{field}: " in msg, msg
+    assert reason in msg, msg
+    # The CLI: one clear message, exit code 2, no traceback.
+    res = runner.invoke(app, ["run", str(path), "--no-log"])
+    assert res.exit_code == 2, res.output
+    assert "Traceback" not in res.output and reason.split()[0] in res.output
+
+
+def test_path_message_gives_time_and_radius(tmp_path: Path) -> None:
+    path = tmp_path / "far.yaml"
+    path.write_text("reference: {r0_m: 0.8}\n")
+    with pytest.raises(ScenarioError, match=r"at t = [0-9.]+ s, where its radius is 1\.0"):
+        load_scenario(path)
+
+
+def test_missing_file_exit_code_2() -> None:
+    res = runner.invoke(app, ["run", "no/such/file.yaml"])
+    assert res.exit_code == 2
+    assert "no/such/file.yaml: no such file" in res.output
+
+
+def test_config_show_and_schema() -> None:
+    res = runner.invoke(app, ["config", "show", str(ROOT / "configs" / "joint_only.yaml")])
+    assert res.exit_code == 0
+    assert yaml.safe_load(res.output)["sensors"]["position"]["enabled"] is False
+    res = runner.invoke(app, ["config", "schema"])
+    assert res.exit_code == 0 and '"Scenario"' in res.output and "[kg]" in res.output

@@ -1,0 +1,113 @@
+"""The closed loop: batches equal single trials, seeds reproduce, failures are reported per trial."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import h5py
+import numpy as np
+import pytest
+from conftest import Collect
+
+from robustrack import simulate
+from robustrack.config import Scenario
+from robustrack.log import LogError, read_log
+from robustrack.runner import execute
+
+
+def _run(sc: Scenario, **kw: object) -> Collect:
+    sink = Collect()
+    simulate.run(sc, [sink], **kw)
+    return sink
+
+
+@pytest.mark.parametrize("mode", ["perfect", "filter"])
+def test_batch_equals_single_trials_with_their_seeds(mode: str, short_filter: Scenario) -> None:
+    sc = short_filter.model_copy(update={"mode": mode}).with_overrides(simulation={"trials": 3, "seed": 7})
+    batch = _run(sc)
+    for k in range(3):
+        single = _run(sc.with_overrides(simulation={"trials": 1, "seed": 7 + k}))
+        for name in ("q", "w", "u", "e_int") + (("x_hat", "P_diag", "nees", "y_pos") if mode == "filter" else ()):
+            np.testing.assert_allclose(batch[name][:, k], single[name][:, 0], rtol=0, atol=1e-12, err_msg=name)
+
+
+def test_chunking_does_not_change_results(short_filter: Scenario) -> None:
+    a = _run(short_filter, chunk_steps=250)
+    b = _run(short_filter, chunk_steps=37)
+    np.testing.assert_array_equal(a["x_hat"], b["x_hat"])
+
+
+def test_same_seed_gives_bit_identical_logs(short_filter: Scenario, tmp_path: Path) -> None:
+    sc = short_filter.with_overrides(simulation={"trials": 2})
+    execute(sc, tmp_path / "a.h5")
+    execute(sc, tmp_path / "b.h5")
+    with h5py.File(tmp_path / "a.h5") as fa, h5py.File(tmp_path / "b.h5") as fb:
+        names: list[str] = []
+        fa.visit(lambda n: names.append(n) if isinstance(fa[n], h5py.Dataset) else None)
+        assert "estimate/x" in names and "truth/q" in names
+        for n in names:
+            assert np.array_equal(fa[n][()], fb[n][()], equal_nan=fa[n].dtype.kind == "f"), n
+    other = execute(sc.with_overrides(simulation={"seed": 1}), None)
+    first = read_log(tmp_path / "a.h5")
+    assert other["per_trial"][0]["nees_mean"] != first.metrics["per_trial"][0]["nees_mean"]
+
+
+def test_log_contents_and_stride(short_filter: Scenario, tmp_path: Path) -> None:
+    sc = short_filter.with_overrides(simulation={"trials": 2, "log_every": 10})
+    report = execute(sc, tmp_path / "s.h5")
+    log = read_log(tmp_path / "s.h5")
+    assert log.time.shape == (21,) and log.series["x_hat"].shape == (21, 2, 9)
+    np.testing.assert_allclose(log.time, np.arange(21) * 0.1, atol=1e-12)
+    # Metrics come from every step, not the decimated log: the full-rate maximum is at least the logged one.
+    logged = np.linalg.norm(log.series["z_ref"][:, None] - log.series["z"], axis=-1).max(axis=0)
+    full = [m["tracking_error_max_m"] for m in report["per_trial"]]
+    assert np.all(np.asarray(full) >= logged - 1e-15)
+    assert log.scenario_yaml.startswith("mode: filter")
+    # Joint measurements exist at every step (100 Hz) and are noisy versions of q.
+    assert (log.series["y_joint"] - log.series["q"]).std() == pytest.approx(0.01, rel=0.3)
+
+
+def test_interrupted_run_leaves_no_log(short_filter: Scenario, tmp_path: Path) -> None:
+    def boom(done: int) -> None:
+        raise KeyboardInterrupt
+
+    with pytest.raises(KeyboardInterrupt):
+        execute(short_filter, tmp_path / "x.h5", progress=boom)
+    assert list(tmp_path.iterdir()) == []
+
+
+def test_unfinished_or_foreign_log_is_refused(tmp_path: Path) -> None:
+    with h5py.File(tmp_path / "u.h5", "w") as f:
+        f.attrs["robustrack_schema"] = 1
+        f.attrs["complete"] = False
+    with pytest.raises(LogError, match="unfinished"):
+        read_log(tmp_path / "u.h5")
+    with h5py.File(tmp_path / "o.h5", "w") as f:
+        f.attrs["robustrack_schema"] = 0
+    with pytest.raises(LogError, match="schema version 0"):
+        read_log(tmp_path / "o.h5")
+    (tmp_path / "t.h5").write_text("hello")
+    with pytest.raises(LogError, match="not an HDF5 file"):
+        read_log(tmp_path / "t.h5")
+
+
+def test_forced_covariance_failure_reported_for_that_trial_only(short_filter: Scenario) -> None:
+    sc = short_filter.with_overrides(simulation={"trials": 3})
+    report = execute(sc, None, force_covariance_failure={1: 50})
+    status = [m["status"] for m in report["per_trial"]]
+    assert status[0] == "ok" and status[2] == "ok"
+    assert status[1] == "covariance_not_pd at step 50 (t = 0.50 s)"
+    assert np.isnan(report["per_trial"][1]["nees_mean"])
+    assert np.isfinite(report["per_trial"][2]["nees_mean"])
+    assert report["run"]["trials_failed"] == 1
+
+
+def test_perfect_mode_reproduces_fig3_over_a_turn() -> None:
+    # 100 s as in the paper (the run takes a few seconds).
+    report = execute(Scenario(mode="perfect"), None)
+    m = report["per_trial"][0]
+    assert m["tracking_error_max_m"] < 0.02
+    assert m["torque_max_Nm"] < 0.3
+    assert abs(m["elbow_min_rad"] - 1.28) < 0.02 and abs(m["elbow_max_rad"] - 2.74) < 0.02
+    assert m["link1_turns"] > 1.0
+    assert m["tracking_error_final_m"] < 0.01 * m["tracking_error_max_m"]
