@@ -266,6 +266,12 @@ class FilterTuning(_Model):
     kappa: float = Field(0.0, description="secondary scaling kappa [-] (the paper: 0)")
     rate_noise_std_rad_s: NonNeg = Field(0.0, description="process-noise std per step on each joint rate [rad/s]")
     param_noise_var: ParamNoise = Field(ParamNoise(), description="parameter random-walk variances per step")
+    update_sigma_points: Literal["redraw", "propagated"] = Field(
+        "redraw",
+        description="sigma points of the position update: 'redraw' from the predicted mean and covariance "
+        "(exact on linear models whatever Q; one more Cholesky per step) or 'propagated' from the time update "
+        "(the paper's Table 1 and filterpy; ignores Q in the measurement prediction)",
+    )
     divergence_sigma: Pos = Field(
         100.0,
         description="a trial fails when any state error exceeds this many prior stds, or is not finite [-]",

@@ -144,6 +144,7 @@ def run(
     Q = np.diag([0.0, 0.0, q_rate, q_rate, *scenario.filter.param_noise_var.values()])
     bound = scenario.filter.divergence_sigma * std0
     sig_pred: np.ndarray | None = None  # sigma points of the last time update
+    reuse = scenario.filter.update_sigma_points == "propagated"
 
     e_int = np.zeros((T, 2))
     failure = np.zeros(T, dtype=np.int8)
@@ -186,7 +187,7 @@ def run(
                 y_pos, y_joint = nan2, nan2
                 if pos_every and k % pos_every == 0:
                     y_pos = z_true + pos.std_m * noise[j, :, 2:4]
-                    x_hat, P, ok = ukf.unscented_update(x_hat, P, h_pos, y_pos, R_pos, weights, sig=sig_pred)
+                    x_hat, P, ok = ukf.unscented_update(x_hat, P, h_pos, y_pos, R_pos, weights, sig=sig_pred if reuse else None)
                     fail(~ok, Failure.COVARIANCE_NOT_PD, k)
                 if joint_every and k % joint_every == 0:
                     y_joint = x_true[:, 0:2] + joint.std_rad * noise[j, :, 0:2]
