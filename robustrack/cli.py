@@ -145,6 +145,137 @@ def run(
         _fail("every trial failed (see the status above)", code=1)
 
 
+def _gain_table(report: dict[str, Any]) -> Table:
+    import numpy as np
+
+    from robustrack import control
+
+    p, paper = report["poles"], report["paper"]
+    cert = report["certificate"]
+    table = Table(title=f"gain ({report['method']['kind']}): K = [K2 K1 K0]")
+    table.add_column("quantity", no_wrap=True)
+    table.add_column("this K", justify="right")
+    table.add_column("paper", justify="right")
+    K = np.asarray(report["K"])
+    Kp = np.asarray(control.PAPER_K)
+    for b, name in enumerate(("K2", "K1", "K0")):
+        blk = K[:, 2 * b : 2 * b + 2]
+        table.add_row(
+            f"{name} (k11 k12 k21 k22)",
+            " ".join(f"{v:.4f}" for v in blk.ravel()),
+            " ".join(f"{v:.4g}" for v in Kp[:, 2 * b : 2 * b + 2].ravel()),
+        )
+    table.add_row(
+        "LMI (15) certificate",
+        f"{'feasible' if cert['feasible'] else 'NOT feasible'}, margin {_fmt(cert['margin'])}",
+        "feasible",
+    )
+    if "max_certified_decay" in cert:
+        table.add_row("max certified decay [1/s]", _fmt(cert["max_certified_decay"]), "")
+    table.add_row("slowest pole [1/s]", _fmt(p["slowest"]), _fmt(paper["slowest"]))
+    table.add_row("fastest pole [1/s]", _fmt(p["fastest"]), _fmt(paper["fastest"]))
+    table.add_row("min damping [-]", _fmt(p["min_damping"]), _fmt(paper["min_damping"]))
+    table.add_row("samples stable", f"{100 * p['stable_fraction']:.2f} %", "100 %")
+    nominal = sorted({round(re, 4) for re, _ in p["nominal"]})
+    table.add_row(
+        "nominal poles (real parts)",
+        ", ".join(f"{v:.4g}" for v in nominal),
+        ", ".join(f"{v:.4g}" for v in paper["nominal"]),
+    )
+    if "poles_random_q1" in report:
+        q = report["poles_random_q1"]
+        table.add_row("at random q1: slowest / min damping", f"{_fmt(q['slowest'])} / {_fmt(q['min_damping'])}", "")
+    c = report["cover"]
+    table.add_row(
+        "cover",
+        f"{c['method']}: coverage {c['coverage']:.4f}, sigma_min ratio {c['singular_margin']:.3f}",
+        "not stated",
+    )
+    return table
+
+
+@app.command("synth-gain")
+def synth_gain(
+    scenario: Annotated[Path | None, typer.Argument(help="scenario YAML (its priors set the ranges)")] = None,
+    out: Annotated[Path, typer.Option(help="gain file to write (YAML); the pole cloud goes beside it")] = Path(
+        "results/gain.yaml"
+    ),
+    samples: Annotated[int, typer.Option(help="Monte Carlo samples of the uncertain input matrix")] = 10_000,
+    seed: Annotated[int, typer.Option(help="seed of the samples")] = 0,
+    decay: Annotated[float, typer.Option(help="decay rate alpha: A + B K + alpha I stable [1/s]")] = 0.25,
+    objective: Annotated[str, typer.Option(help="min-gain or feasibility")] = "min-gain",
+    structure: Annotated[str, typer.Option(help="isotropic (2x2 blocks multiples of I) or full")] = "isotropic",
+    polytopic: Annotated[
+        bool, typer.Option("--polytopic/--norm-bounded", help="common S over the hull vertices, or LMI (15)'s cover")
+    ] = True,
+    max_pole: Annotated[float | None, typer.Option(help="pole-magnitude bound |s| < r [1/s]")] = None,
+    min_damping: Annotated[float | None, typer.Option(help="damping-sector bound zeta [-]")] = None,
+    check: Annotated[str | None, typer.Option(help="only certify a K: 'paper' or a gain FILE")] = None,
+    json_out: Annotated[bool, typer.Option("--json", help="print the report as JSON on stdout, nothing else")] = False,
+) -> None:
+    """Synthesise the robust gain K from LMI (15), or certify one, with the Monte Carlo pole cloud (Fig. 2).
+
+    Examples:
+
+      robustrack synth-gain                         # default: min-gain, decay 0.25, polytopic
+
+      robustrack synth-gain --check paper           # certify the paper's K
+
+      robustrack synth-gain --norm-bounded --decay 0.2 --out results/nb.yaml
+    """
+    import numpy as np
+
+    from robustrack import control, gain
+    from robustrack.config import load_gain_file
+    from robustrack.log import write_gain_file, write_pole_cloud
+
+    if objective not in ("min-gain", "feasibility"):
+        _fail(f"--objective: '{objective}' is not one of min-gain, feasibility")
+    if structure not in ("isotropic", "full"):
+        _fail(f"--structure: '{structure}' is not one of isotropic, full")
+    if samples < 10:
+        _fail("--samples: at least 10 samples are needed for a convex hull in 4 dimensions")
+    sc = _load(scenario)
+    given = None
+    if check == "paper":
+        given = np.asarray(control.PAPER_K)
+    elif check is not None:
+        try:
+            given = np.asarray(load_gain_file(Path(check))["K"])
+        except ValueError as exc:
+            _fail(f"--check: {exc}")
+    opts = gain.SynthesisOptions(
+        objective=objective,  # type: ignore[arg-type]
+        decay=decay,
+        structure=structure,  # type: ignore[arg-type]
+        polytopic=polytopic,
+        max_pole_magnitude=max_pole,
+        min_damping=min_damping,
+    )
+    try:
+        report, poles = gain.design(sc, samples, seed, opts, given_K=given)
+    except gain.CoverError as exc:
+        _fail(f"uncertainty cover: {exc}", code=1)
+    except gain.LMIError as exc:
+        _fail(f"{exc} No gain file was written.", code=1)
+    if check is not None:
+        report["method"]["source"] = check
+    poles_path = out.with_name(out.stem + ".poles.h5")
+    report["pole_cloud_file"] = poles_path.name
+    write_pole_cloud(poles_path, poles, report)
+    write_gain_file(out, report)
+    if json_out:
+        sys.stdout.write(json.dumps(report, indent=2) + "\n")
+    else:
+        out_console.print(_gain_table(report))
+        out_console.print(
+            f"sampling + synthesis {report['time_s']['sampling_and_synthesis']:.2f} s, total "
+            f"{report['time_s']['total']:.2f} s; gain file {out}; pole cloud {poles_path}"
+        )
+    if not report["certificate"]["feasible"] or report["poles"]["stable_fraction"] < 1.0:
+        err_console.print("warning: this K is not certified by LMI (15) or does not stabilise every sample")
+
+
 @config_app.command("show")
 def config_show(
     scenario: Annotated[Path | None, typer.Argument(help="scenario YAML file; none: the paper's default")] = None,

@@ -246,11 +246,11 @@ def load_gain_file(path: Path) -> dict[str, Any]:
 class ParamNoise(_Model):
     """Random-walk variance per step of each parameter (``G Q G^T``)."""
 
-    a: NonNeg = Field(1e-10, description="variance per step of a [(kg m^2)^2]")
-    b: NonNeg = Field(1e-10, description="variance per step of b [(kg m^2)^2]")
-    d: NonNeg = Field(1e-10, description="variance per step of d [(kg m^2)^2]")
-    L1: NonNeg = Field(1e-10, description="variance per step of L1 [m^2]")
-    L2: NonNeg = Field(1e-10, description="variance per step of L2 [m^2]")
+    a: NonNeg = Field(1e-12, description="variance per step of a [(kg m^2)^2]")
+    b: NonNeg = Field(1e-12, description="variance per step of b [(kg m^2)^2]")
+    d: NonNeg = Field(1e-12, description="variance per step of d [(kg m^2)^2]")
+    L1: NonNeg = Field(1e-12, description="variance per step of L1 [m^2]")
+    L2: NonNeg = Field(1e-12, description="variance per step of L2 [m^2]")
 
     def values(self) -> tuple[float, ...]:
         return (self.a, self.b, self.d, self.L1, self.L2)

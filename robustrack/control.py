@@ -26,6 +26,7 @@ __all__ = [
     "control_law",
     "error_dynamics_matrices",
     "error_state",
+    "input_gain_matrix",
     "integrate_error",
 ]
 
@@ -105,3 +106,19 @@ def control_law(
     u = xp.matmul(M, jinv_v[..., None])[..., 0] + arm.coriolis(q_hat, w_hat, abd_hat)
     u = xp.where(singular[..., None], 0.0 * u, u)
     return u, singular
+
+
+def input_gain_matrix(q: Array, abd: Array, lengths: Array, abd_hat: Array, lengths_hat: Array) -> Array:
+    """Uncertain input matrix ``I~ = J M^-1 M^ J^^-1`` (..., 2, 2) of the error dynamics (eq. 11).
+
+    ``J, M`` at the true parameters, ``J^, M^`` at the estimated ones, all at
+    joint angles ``q`` (..., 2). With exact estimates ``I~ = I``; under
+    estimation errors ``e''' = I~ K x_e + du``.
+    """
+    xp = namespace(q, abd, abd_hat)
+    J = arm.jacobian(q, lengths)
+    J_hat = arm.jacobian(q, lengths_hat)
+    MinvMh = xp.linalg.solve(arm.mass_matrix(q, abd), arm.mass_matrix(q, abd_hat))
+    # X J^^-1 = (J^^-T X^T)^T: a solve instead of an inverse.
+    right = xp.matrix_transpose(xp.linalg.solve(xp.matrix_transpose(J_hat), xp.matrix_transpose(MinvMh)))
+    return xp.matmul(J, right)

@@ -17,7 +17,18 @@ from typing import Any
 import h5py
 import numpy as np
 
-__all__ = ["SCHEMA_VERSION", "LogError", "LogWriter", "RunLog", "read_log"]
+from robustrack import __version__
+
+__all__ = [
+    "SCHEMA_VERSION",
+    "LogError",
+    "LogWriter",
+    "RunLog",
+    "read_log",
+    "read_pole_cloud",
+    "write_gain_file",
+    "write_pole_cloud",
+]
 
 #: Bump when the layout changes in a way older readers cannot follow.
 SCHEMA_VERSION = 1
@@ -208,3 +219,54 @@ def read_log(path: str | Path) -> RunLog:
             true_params=f["trials/true_params"][()],
             status=status,
         )
+
+
+POLES_FORMAT = 1
+
+
+def write_gain_file(path: Path, report: dict[str, Any]) -> None:
+    """Write a gain file (YAML) that ``controller.gain_file`` accepts; atomically (temp name, then rename)."""
+    import yaml
+
+    from robustrack.config import GAIN_FILE_FORMAT
+
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    doc = {"robustrack_gain": GAIN_FILE_FORMAT, "robustrack_version": __version__, **report}
+    tmp = path.with_name(path.name + ".partial")
+    tmp.write_text(
+        "# Robust gain K = [K2 K1 K0] written by 'robustrack synth-gain'; use it with\n"
+        "# 'controller: {gain_file: <this file>}' in a scenario.\n"
+        + yaml.safe_dump(doc, sort_keys=False, default_flow_style=None)
+    )
+    os.replace(tmp, path)
+
+
+def write_pole_cloud(path: Path, poles: np.ndarray, report: dict[str, Any]) -> None:
+    """Store the Monte Carlo pole cloud (N, 6) and its statistics for ``robustrack plot`` (Fig. 2)."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(path.name + ".partial")
+    with h5py.File(tmp, "w") as f:
+        f.attrs["robustrack_poles"] = POLES_FORMAT
+        f.attrs["robustrack_version"] = __version__
+        f.attrs["report_json"] = json.dumps(report)
+        f.create_dataset("poles_real", data=poles.real, compression="gzip", compression_opts=1)
+        f.create_dataset("poles_imag", data=poles.imag, compression="gzip", compression_opts=1)
+        f.attrs["complete"] = True
+    os.replace(tmp, path)
+
+
+def read_pole_cloud(path: Path) -> tuple[np.ndarray, dict[str, Any]]:
+    """The pole cloud (N, 6) complex and the gain report, or :class:`LogError`."""
+    path = Path(path)
+    if not path.is_file():
+        raise LogError(f"{path}: no such file")
+    try:
+        f = h5py.File(path, "r")
+    except OSError:
+        raise LogError(f"{path}: not an HDF5 file") from None
+    with f:
+        if int(f.attrs.get("robustrack_poles", -1)) != POLES_FORMAT:
+            raise LogError(f"{path}: not a robustrack pole-cloud file (format {POLES_FORMAT})")
+        return f["poles_real"][()] + 1j * f["poles_imag"][()], json.loads(f.attrs["report_json"])

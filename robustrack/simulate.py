@@ -187,7 +187,9 @@ def run(
                 y_pos, y_joint = nan2, nan2
                 if pos_every and k % pos_every == 0:
                     y_pos = z_true + pos.std_m * noise[j, :, 2:4]
-                    x_hat, P, ok = ukf.unscented_update(x_hat, P, h_pos, y_pos, R_pos, weights, sig=sig_pred if reuse else None)
+                    x_hat, P, ok = ukf.unscented_update(
+                        x_hat, P, h_pos, y_pos, R_pos, weights, sig=sig_pred if reuse else None
+                    )
                     fail(~ok, Failure.COVARIANCE_NOT_PD, k)
                 if joint_every and k % joint_every == 0:
                     y_joint = x_true[:, 0:2] + joint.std_rad * noise[j, :, 0:2]

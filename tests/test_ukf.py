@@ -38,7 +38,7 @@ def test_unscented_transform_exact_on_linear_maps(alpha: float) -> None:
     np.testing.assert_allclose(cov, A @ P @ A.T, rtol=1e-7, atol=1e-8)
 
 
-def _kalman(x, P, F, Q, H, R, y):  # noqa: ANN001, ANN202 - the textbook reference
+def _kalman(x, P, F, Q, H, R, y):
     x, P = F @ x, F @ P @ F.T + Q
     S = H @ P @ H.T + R
     K = P @ H.T @ np.linalg.inv(S)

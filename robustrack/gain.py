@@ -1,0 +1,487 @@
+"""Robust gain K by LMI (NOTES.md section 4), certification and the Monte Carlo pole cloud.
+
+The only module that imports cvxpy. Pieces, each a pure function:
+
+* :func:`sample_uncertainty`: N samples of ``I~ = J M^-1 M^ J^^-1`` with the
+  estimated parameters uniform in the prior's ranges and the elbow over the
+  working range (vectorised).
+* :func:`fit_cover`: a norm-bounded cover ``B = B0 + D F E``, ``||F|| <= 1``,
+  of the samples that excludes singular B (else LMI (15) is infeasible for any K).
+* :func:`synthesise`: LMI (15) with options (objective, decay rate, pole
+  regions, gain structure, polytopic formulation), solved by Clarabel.
+* :func:`certify`: the LMI certificate of a given K, with its margin and the
+  largest certified decay rate.
+* :func:`pole_cloud` and :func:`pole_stats`: eigenvalues of ``A + B_i K`` over
+  every sample, as in the paper's Fig. 2.
+
+Pole regions are Chilali-Gahinet LMI regions ``L (x) S + M (x) (A_cl S) +
+M^T (x) (A_cl S)^T < 0``; with the norm-bounded uncertainty each region gets
+its own multiplier by Petersen's lemma (sufficient, so conservative).
+"""
+
+from __future__ import annotations
+
+import math
+import time
+import warnings
+from dataclasses import dataclass, field
+from typing import Any, Literal
+
+import cvxpy as cp
+import numpy as np
+from scipy.spatial import ConvexHull, QhullError
+
+from robustrack import control
+from robustrack.config import Scenario
+
+__all__ = [
+    "CoverError",
+    "LMIError",
+    "NormBoundedCover",
+    "SynthesisOptions",
+    "UncertaintySamples",
+    "certify",
+    "design",
+    "fit_cover",
+    "hull_vertices",
+    "pole_cloud",
+    "pole_stats",
+    "sample_uncertainty",
+    "synthesise",
+]
+
+#: Clarabel tolerances; the strictness margin below is 100x above them.
+SOLVER_TOL = 1e-8
+STRICT = 1e-6
+PAPER_POLES = {"slowest": -0.29, "fastest": -4.8, "min_damping": 0.95, "nominal": [-2.9575, -0.4154, -0.3235]}
+
+
+class CoverError(ValueError):
+    """A cover that cannot be used (it contains a singular B, or does not bound the samples)."""
+
+
+class LMIError(RuntimeError):
+    """An infeasible or inaccurate LMI solve; the message names the constraints and what to try."""
+
+
+@dataclass(frozen=True)
+class UncertaintySamples:
+    """``I~`` samples (N, 2, 2) with the draws behind them."""
+
+    I_tilde: np.ndarray  # (N, 2, 2)
+    q: np.ndarray  # (N, 2) joint angles [rad]
+    params_hat: np.ndarray  # (N, 5) estimated [a, b, d, L1, L2]
+    seed: int
+    elbow_range: tuple[float, float]
+
+
+def elbow_range(scenario: Scenario) -> tuple[float, float]:
+    """Elbow angles [rad] the reference path needs: from its radius range by the law of cosines."""
+    ref = scenario.reference
+    L1, L2 = scenario.plant.L1_m, scenario.plant.L2_m
+
+    def q2(r: float) -> float:
+        return math.acos(max(-1.0, min(1.0, (r * r - L1 * L1 - L2 * L2) / (2 * L1 * L2))))
+
+    return q2(ref.r0_m + ref.r_amp_m), q2(ref.r0_m - ref.r_amp_m)
+
+
+def sample_uncertainty(
+    scenario: Scenario, n: int = 10_000, seed: int = 0, random_q1: bool = False
+) -> UncertaintySamples:
+    """N samples of ``I~``: estimates uniform in prior mean +- prior std, elbow uniform in its working range.
+
+    The true parameters are the plant's. ``random_q1`` draws the shoulder angle
+    uniformly in [0, 2 pi) (needed for a K that is not block-isotropic); else q1 = 0.
+    """
+    rng = np.random.default_rng(seed)
+    mean, half = scenario.prior_mean()[4:], scenario.prior_std()[4:]
+    p_hat = mean + half * rng.uniform(-1.0, 1.0, size=(n, 5))
+    lo, hi = elbow_range(scenario)
+    q2 = rng.uniform(lo, hi, size=n)
+    q1 = rng.uniform(0.0, 2 * np.pi, size=n) if random_q1 else np.zeros(n)
+    q = np.stack([q1, q2], axis=-1)
+    p = scenario.true_params()
+    It = control.input_gain_matrix(q, p[:3], p[3:], p_hat[:, :3], p_hat[:, 3:])
+    return UncertaintySamples(I_tilde=It, q=q, params_hat=p_hat, seed=seed, elbow_range=(lo, hi))
+
+
+def hull_vertices(I_tilde: np.ndarray) -> np.ndarray:
+    """Samples (V, 2, 2) at the vertices of the samples' convex hull in the 4-D space of 2x2 matrices."""
+    flat = I_tilde.reshape(-1, 4)
+    try:
+        return I_tilde[ConvexHull(flat).vertices]
+    except QhullError:  # samples in a lower-dimensional set (e.g. multiples of I): keep them all
+        return I_tilde[np.unique(flat, axis=0, return_index=True)[1]]
+
+
+@dataclass(frozen=True)
+class NormBoundedCover:
+    """``B_top = B0 + D F E`` with ``||F||_2 <= 1`` covering the samples."""
+
+    B0: np.ndarray  # (2, 2)
+    D: np.ndarray  # (2, 2)
+    E: np.ndarray  # (2, 2)
+    method: str
+    coverage: float  # max_i ||D^-1 (I~_i - B0) E^-1||, must be <= 1
+    singular_margin: float  # sigma_min(D^-1 B0 E^-1); > 1 excludes singular B
+
+    @property
+    def excludes_singular(self) -> bool:
+        return self.singular_margin > 1.0
+
+    def D6(self) -> np.ndarray:
+        """D of the 6-state error dynamics, (6, 2): uncertainty enters the e'' rows only."""
+        return np.vstack([self.D, np.zeros((4, 2))])
+
+    def as_dict(self) -> dict[str, Any]:
+        return {
+            "method": self.method,
+            "B0": self.B0.tolist(),
+            "D": self.D.tolist(),
+            "E": self.E.tolist(),
+            "coverage": self.coverage,
+            "singular_margin": self.singular_margin,
+            "excludes_singular": self.excludes_singular,
+        }
+
+
+CoverMethod = Literal["sdp", "additive", "multiplicative"]
+
+
+def _cover_stats(I_tilde: np.ndarray, B0: np.ndarray, D: np.ndarray, E: np.ndarray) -> tuple[float, float]:
+    F = np.linalg.solve(D, I_tilde - B0) @ np.linalg.inv(E)
+    coverage = float(np.linalg.norm(F, 2, axis=(-2, -1)).max())
+    margin = float(np.linalg.svd(np.linalg.solve(D, B0) @ np.linalg.inv(E), compute_uv=False).min())
+    return coverage, margin
+
+
+def fit_cover(I_tilde: np.ndarray, method: CoverMethod = "sdp", check: bool = True) -> NormBoundedCover:
+    """Fit a norm-bounded cover of the samples ``I_tilde`` (N, 2, 2).
+
+    * ``sdp`` (default): ``E = I`` and ``(B0, X = D D^T)`` minimising trace X
+      subject to ``(I~_v - B0)(I~_v - B0)^T <= X`` at every hull vertex v (a
+      Schur-complement LMI; convexity makes the vertices enough). D is then
+      scaled so that the cover bounds every sample.
+    * ``additive``: ``B0 = I``, ``D = rho I``, ``E = I``, rho = max ||I~ - I||.
+    * ``multiplicative``: ``B0 = c I``, ``D = rho c I``, ``E = I`` with c the
+      scalar minimising rho = max ||I~ / c - I||.
+
+    With ``check``, a cover that contains a singular B raises :class:`CoverError`.
+    """
+    eye = np.eye(2)
+    if method == "additive":
+        rho = float(np.linalg.norm(I_tilde - eye, 2, axis=(-2, -1)).max())
+        B0, D, E = eye, rho * eye, eye
+    elif method == "multiplicative":
+        cs = np.linspace(0.5, 2.0, 301)
+        rhos = [np.linalg.norm(I_tilde / c - eye, 2, axis=(-2, -1)).max() for c in cs]
+        c = float(cs[int(np.argmin(rhos))])
+        rho = float(np.min(rhos))
+        B0, D, E = c * eye, rho * c * eye, eye
+    elif method == "sdp":
+        V = hull_vertices(I_tilde)
+        X = cp.Variable((2, 2), symmetric=True, name="X")
+        B0v = cp.Variable((2, 2), name="B0")
+        cons = [cp.bmat([[X, Vi - B0v], [(Vi - B0v).T, eye]]) >> 0 for Vi in V]
+        prob = cp.Problem(cp.Minimize(cp.trace(X)), cons)
+        _solve(prob, "the cover fit (trace X subject to (I~_v - B0)(I~_v - B0)^T <= X at the hull vertices)")
+        B0 = np.asarray(B0v.value)
+        D = np.linalg.cholesky(0.5 * (X.value + X.value.T))
+        E = eye
+        coverage, _ = _cover_stats(I_tilde, B0, D, E)
+        D = D * max(1.0, coverage) * (1.0 + 1e-6)  # bound every sample despite solver tolerance
+    else:
+        raise ValueError(f"unknown cover method {method!r}: use sdp, additive or multiplicative")
+    coverage, margin = _cover_stats(I_tilde, B0, D, E)
+    cover = NormBoundedCover(B0=B0, D=D, E=E, method=method, coverage=coverage, singular_margin=margin)
+    if check:
+        if coverage > 1.0 + 1e-9:
+            raise CoverError(f"the {method} cover does not bound the samples: max ||F_i|| = {coverage:.4g} > 1")
+        if not cover.excludes_singular:
+            raise CoverError(
+                f"the {method} cover B0 + D F E (||F|| <= 1) contains a singular B: sigma_min(D^-1 B0 E^-1) = "
+                f"{margin:.3g} <= 1. With a singular B in the set no K can stabilise every member, so LMI (15) "
+                "would be infeasible for every K; use the 'sdp' cover, which excludes singular B"
+            )
+    return cover
+
+
+@dataclass(frozen=True)
+class SynthesisOptions:
+    """What LMI (15) is solved with; defaults give gains near the paper's."""
+
+    objective: Literal["min-gain", "feasibility"] = "min-gain"
+    decay: float = 0.25  # A + B K + decay I stable for every B of the set [1/s]
+    structure: Literal["isotropic", "full"] = "isotropic"
+    # One common S over the hull vertices: less conservative than the norm-bounded cover (docs/gain.md).
+    polytopic: bool = True
+    max_pole_magnitude: float | None = None  # disk |s| < r [1/s]
+    min_damping: float | None = None  # sector: damping >= zeta [-]
+
+    def as_dict(self) -> dict[str, Any]:
+        return dict(self.__dict__)
+
+
+@dataclass
+class SynthesisResult:
+    K: np.ndarray  # (2, 6)
+    options: SynthesisOptions
+    status: str
+    solve_time_s: float
+    n_constraints: int
+    extras: dict[str, Any] = field(default_factory=dict)
+
+
+def _solve(prob: cp.Problem, what: str, hint: str = "") -> float:
+    t0 = time.perf_counter()
+    try:
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore", UserWarning)  # "may be inaccurate": the status is checked below
+            prob.solve(
+                solver=cp.CLARABEL, tol_gap_abs=SOLVER_TOL, tol_gap_rel=SOLVER_TOL, tol_feas=SOLVER_TOL, max_iter=500
+            )
+    except cp.error.SolverError as exc:
+        raise LMIError(f"{what}: the solver failed ({exc}). {hint}".strip()) from None
+    if prob.status != cp.OPTIMAL:
+        raise LMIError(f"{what}: solver status '{prob.status}'. {hint}".strip())
+    return time.perf_counter() - t0
+
+
+def _regions(decay: float, r: float | None, zeta: float | None) -> list[tuple[str, np.ndarray, np.ndarray]]:
+    """(name, L, M) of each LMI region: Re s < -decay, |s| < r, damping >= zeta."""
+    regions = [(f"decay rate {decay:g} (Re s < -{decay:g})", np.array([[2.0 * decay]]), np.array([[1.0]]))]
+    if r is not None:
+        regions.append((f"pole magnitude < {r:g}", -r * np.eye(2), np.array([[0.0, 1.0], [0.0, 0.0]])))
+    if zeta is not None:
+        th = math.acos(zeta)
+        s, c = math.sin(th), math.cos(th)
+        regions.append((f"damping >= {zeta:g}", np.zeros((2, 2)), np.array([[s, c], [-c, s]])))
+    return regions
+
+
+def _region_constraints(
+    L: np.ndarray,
+    M: np.ndarray,
+    S: cp.Expression,
+    W: cp.Expression,
+    cover: NormBoundedCover,
+    vertices: np.ndarray | None,
+) -> list[cp.Constraint]:
+    A, _ = control.error_dynamics_matrices()
+    k = L.shape[0]
+
+    def lmi(Bv: np.ndarray) -> cp.Expression:
+        AS = A @ S + Bv @ W
+        return np.kron(L, np.eye(6)) @ cp.kron(np.eye(k), S) + cp.kron(M, AS) + cp.kron(M.T, AS.T)
+
+    def sym(X: cp.Expression) -> cp.Expression:
+        return 0.5 * (X + X.T)
+
+    if vertices is not None:  # polytopic: every hull vertex with the common S
+        out = []
+        for Vi in vertices:
+            X = lmi(np.vstack([Vi, np.zeros((4, 2))]))
+            out.append(sym(X) << -STRICT * np.eye(6 * k))
+        return out
+    B0 = np.vstack([cover.B0, np.zeros((4, 2))])
+    D = cover.D6()
+    eps = cp.Variable(nonneg=True)
+    MD = np.kron(M, D)
+    EW = cp.kron(np.eye(k), cover.E @ W)
+    big = cp.bmat([[lmi(B0) + eps * (MD @ MD.T), EW.T], [EW, -eps * np.eye(2 * k)]])
+    return [sym(big) << -STRICT * np.eye(8 * k)]
+
+
+def synthesise(
+    cover: NormBoundedCover, options: SynthesisOptions, vertices: np.ndarray | None = None
+) -> SynthesisResult:
+    """Solve LMI (15) (and the optional pole regions) for K = W S^-1.
+
+    ``vertices`` (V, 2, 2) are needed with ``options.polytopic``. Raises
+    :class:`LMIError` when the problem is infeasible or the solve inaccurate.
+    """
+    eye2 = np.eye(2)
+    if options.structure == "isotropic":
+        S3 = cp.Variable((3, 3), symmetric=True, name="S")
+        w = cp.Variable((1, 3), name="W")
+        S = cp.kron(S3, eye2)
+        W = cp.kron(w, eye2)
+    else:
+        S = cp.Variable((6, 6), symmetric=True, name="S")
+        W = cp.Variable((2, 6), name="W")
+    cons: list[cp.Constraint] = [S >> np.eye(6)]  # LMI (15) is homogeneous: fix the scale of S
+    if options.polytopic and vertices is None:
+        raise ValueError("the polytopic formulation needs the hull vertices")
+    regions = _regions(options.decay, options.max_pole_magnitude, options.min_damping)
+    for _, L, M in regions:
+        cons += _region_constraints(L, M, S, W, cover, vertices if options.polytopic else None)
+    if options.objective == "min-gain":
+        kappa = cp.Variable(name="kappa")
+        cons.append(cp.bmat([[kappa * eye2, W], [W.T, S]]) >> 0)  # K S K^T <= kappa I, S >= I: ||K||^2 <= kappa
+        objective = cp.Minimize(kappa)
+    else:
+        objective = cp.Minimize(0)
+    prob = cp.Problem(objective, cons)
+    names = ", ".join(name for name, _, _ in regions)
+    form = (
+        f"polytopic over {len(vertices)} hull vertices"
+        if options.polytopic and vertices is not None
+        else (f"norm-bounded ({cover.method} cover)")
+    )
+    hint = (
+        "Next: lower --decay, drop the pole-region constraints"
+        + ("" if options.polytopic else ", or try --polytopic (less conservative)")
+        + "."
+    )
+    if options.min_damping is not None:
+        hint += (
+            " Damping-sector constraints are very conservative for this plant: I~ has real eigenvalues but is "
+            "strongly non-normal (singular values about 0.44 to 2.3), so one S for every sample rarely exists; "
+            "check the damping of the pole cloud instead."
+        )
+    seconds = _solve(prob, f"LMI (15) with {names}, {form}", hint)
+    Sv = np.asarray(S.value)
+    Wv = np.asarray(W.value)
+    K = np.linalg.solve(Sv.T, Wv.T).T  # W S^-1
+    return SynthesisResult(K=K, options=options, status=prob.status, solve_time_s=seconds, n_constraints=len(cons))
+
+
+def certify(K: np.ndarray, cover: NormBoundedCover, bisect: bool = True) -> dict[str, Any]:
+    """LMI (15) certificate of a given K over the norm-bounded cover, with its margin.
+
+    With ``W = K S`` the LMI is linear in (S, eps): maximise t with
+    ``LMI <= -t I`` and ``trace S = 1``; t > 0 certifies that ``A + B K`` is
+    stable for every B of the cover. With ``bisect``, also the largest decay
+    rate alpha for which ``A + alpha I + B K`` is certified (14 more solves).
+    """
+    K = np.asarray(K, dtype=float)
+    A, _ = control.error_dynamics_matrices()
+    D = cover.D6()
+    B0 = np.vstack([cover.B0, np.zeros((4, 2))])
+
+    def margin(alpha: float) -> float:
+        S = cp.Variable((6, 6), symmetric=True, name="S")
+        t = cp.Variable(name="t")
+        eps = cp.Variable(nonneg=True, name="eps")
+        W = K @ S
+        X = (A + alpha * np.eye(6)) @ S + B0 @ W
+        EW = cover.E @ W
+        big = cp.bmat([[X + X.T + eps * (D @ D.T), EW.T], [EW, -eps * np.eye(2)]])
+        cons = [S >> 0, cp.trace(S) == 1, eps <= 1e3, 0.5 * (big + big.T) << -t * np.eye(8)]
+        prob = cp.Problem(cp.Maximize(t), cons)
+        _solve(prob, "the LMI (15) certificate of K")
+        return float(t.value)
+
+    form = f"LMI (15), norm-bounded ({cover.method} cover)"
+    try:
+        m0 = margin(0.0)
+    except LMIError as exc:
+        return {"formulation": form, "feasible": False, "margin": math.nan, "note": str(exc)}
+    result: dict[str, Any] = {"formulation": form, "feasible": m0 > STRICT, "margin": m0}
+    if result["feasible"] and bisect:
+        lo, hi = 0.0, 5.0
+        for _ in range(14):
+            mid = 0.5 * (lo + hi)
+            try:
+                ok = margin(mid) > STRICT
+            except LMIError:
+                ok = False
+            lo, hi = (mid, hi) if ok else (lo, mid)
+        result["max_certified_decay"] = lo
+    return result
+
+
+def pole_cloud(K: np.ndarray, I_tilde: np.ndarray) -> np.ndarray:
+    """Eigenvalues (N, 6) of ``A + B_i K`` with ``B_i = [I~_i; 0; 0]`` for every sample."""
+    A, _ = control.error_dynamics_matrices()
+    B = np.concatenate([I_tilde, np.zeros((*I_tilde.shape[:-2], 4, 2))], axis=-2)
+    return np.linalg.eigvals(A + B @ np.asarray(K))
+
+
+def is_block_isotropic(K: np.ndarray, tol: float = 1e-9) -> bool:
+    """Whether each 2x2 block of K is a multiple of I (then the loop is the same at every q1)."""
+    K = np.asarray(K)
+    blocks = [K[:, 2 * j : 2 * j + 2] for j in range(3)]
+    return all(abs(b[0, 1]) < tol and abs(b[1, 0]) < tol and abs(b[0, 0] - b[1, 1]) < tol for b in blocks)
+
+
+def pole_stats(poles: np.ndarray, K: np.ndarray) -> dict[str, Any]:
+    """Slowest and fastest pole (real parts), minimum damping, nominal poles (B = I)."""
+    A, B0 = control.error_dynamics_matrices()
+    nominal = np.linalg.eigvals(A + B0 @ np.asarray(K))
+    nominal = nominal[np.argsort(nominal.real)]
+    damping = -poles.real / np.abs(poles)
+    return {
+        "max_real": float(poles.real.max()),
+        "slowest": float(poles.real.max()),
+        "fastest": float(poles.real.min()),
+        "min_damping": float(damping.min()),
+        "max_magnitude": float(np.abs(poles).max()),
+        "stable_fraction": float(np.mean(np.all(poles.real < 0, axis=-1))),
+        "nominal": [[float(p.real), float(p.imag)] for p in nominal],
+    }
+
+
+def random_q1_samples(samples: UncertaintySamples, seed: int) -> np.ndarray:
+    """``I~`` at random shoulder angles: ``I~(q1) = R(q1) I~(0) R(q1)^T`` since J(q1, q2) = R(q1) J(0, q2)."""
+    q1 = np.random.default_rng(seed).uniform(0.0, 2 * np.pi, size=samples.I_tilde.shape[0])
+    c, s = np.cos(q1), np.sin(q1)
+    R = np.stack([np.stack([c, -s], axis=-1), np.stack([s, c], axis=-1)], axis=-2)
+    return R @ samples.I_tilde @ np.swapaxes(R, -1, -2)
+
+
+def design(
+    scenario: Scenario,
+    n: int = 10_000,
+    seed: int = 0,
+    options: SynthesisOptions | None = None,
+    given_K: np.ndarray | None = None,
+    cover_method: CoverMethod = "sdp",
+) -> tuple[dict[str, Any], np.ndarray]:
+    """Synthesise (or, with ``given_K``, only check) a gain; return its report and pole cloud (N, 6).
+
+    The report holds K, the method and options, the cover, the LMI certificate,
+    the pole statistics (also at random q1 when K is not block-isotropic), the
+    samples' seed and N, and timings. Raises CoverError or LMIError.
+    """
+    options = options or SynthesisOptions()
+    t0 = time.perf_counter()
+    samples = sample_uncertainty(scenario, n, seed)
+    cover = fit_cover(samples.I_tilde, cover_method)
+    vertices = hull_vertices(samples.I_tilde)
+    if given_K is None:
+        res = synthesise(cover, options, vertices)
+        K = res.K
+        method: dict[str, Any] = {"kind": "synthesised", **options.as_dict(), "solve_time_s": res.solve_time_s}
+    else:
+        K = np.asarray(given_K, dtype=float)
+        method = {"kind": "given"}
+    synth_s = time.perf_counter() - t0
+    certificate = certify(K, cover)
+    poles = pole_cloud(K, samples.I_tilde)
+    stats = pole_stats(poles, K)
+    report: dict[str, Any] = {
+        "K": K.tolist(),
+        "method": method,
+        "cover": cover.as_dict(),
+        "hull_vertices": len(vertices),
+        "certificate": certificate,
+        "poles": stats,
+        "block_isotropic": is_block_isotropic(K),
+        "samples": {
+            "n": n,
+            "seed": seed,
+            "elbow_range_rad": list(samples.elbow_range),
+            "I_tilde_eig_range": [
+                float(np.linalg.eigvals(samples.I_tilde).real.min()),
+                float(np.linalg.eigvals(samples.I_tilde).real.max()),
+            ],
+        },
+        "paper": PAPER_POLES,
+        "time_s": {"sampling_and_synthesis": synth_s, "total": time.perf_counter() - t0},
+    }
+    if not report["block_isotropic"]:
+        report["poles_random_q1"] = pole_stats(pole_cloud(K, random_q1_samples(samples, seed + 1)), K)
+    report["time_s"]["total"] = time.perf_counter() - t0
+    return report, poles

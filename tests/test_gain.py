@@ -1,0 +1,156 @@
+"""LMI synthesis and certification against closed forms, and the synth-gain command."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+import yaml
+from scipy import signal
+from typer.testing import CliRunner
+
+from robustrack import control, gain
+from robustrack.cli import app
+from robustrack.config import Scenario, load_scenario
+from robustrack.runner import execute
+
+PAPER_K = np.asarray(control.PAPER_K)
+runner = CliRunner()
+
+
+@pytest.fixture(scope="module")
+def samples() -> gain.UncertaintySamples:
+    return gain.sample_uncertainty(Scenario(), n=3000, seed=1)
+
+
+def test_pole_cloud_equals_cubic_roots_for_scalar_input_gain() -> None:
+    """With I~ = lambda I and isotropic K each pole pair solves s^3 - lambda (k2 s^2 + k1 s + k0) = 0."""
+    lams = np.array([0.3, 1.0, 1.7])
+    poles = gain.pole_cloud(PAPER_K, lams[:, None, None] * np.eye(2))
+    k2, k1, k0 = PAPER_K[0, 0], PAPER_K[0, 2], PAPER_K[0, 4]
+    for lam, p in zip(lams, poles, strict=True):
+        roots = np.roots([1.0, -lam * k2, -lam * k1, -lam * k0])
+        np.testing.assert_allclose(
+            np.sort_complex(np.round(p, 9)), np.sort_complex(np.round(np.repeat(roots, 2), 9)), atol=1e-8
+        )
+
+
+def test_routh_hurwitz_boundary_of_the_scalar_gain() -> None:
+    """The cubic is stable iff lambda k2 k1 > -k0: the cloud's max real part changes sign there."""
+    k2, k1, k0 = PAPER_K[0, 0], PAPER_K[0, 2], PAPER_K[0, 4]
+    lam_star = -k0 / (k2 * k1)
+    below = gain.pole_stats(gain.pole_cloud(PAPER_K, 0.98 * lam_star * np.eye(2)[None]), PAPER_K)
+    above = gain.pole_stats(gain.pole_cloud(PAPER_K, 1.02 * lam_star * np.eye(2)[None]), PAPER_K)
+    assert below["max_real"] > 0 > above["max_real"]
+
+
+def _hinf_norm(K: np.ndarray, c: float, rho: float) -> float:
+    """sup_w ||rho K (jw - A - c B K)^-1 B|| on a dense grid: the bounded-real-lemma quantity of LMI (15)."""
+    A, B = control.error_dynamics_matrices()
+    sys = signal.StateSpace(A + c * B @ K, rho * B, K, np.zeros((2, 2)))
+    w = np.logspace(-4, 3, 4000)
+    H = np.stack([sys.C @ np.linalg.solve(1j * wi * np.eye(6) - sys.A, sys.B) for wi in w])
+    return float(np.linalg.norm(H, 2, axis=(1, 2)).max())
+
+
+@pytest.mark.parametrize("target", [0.8, 1.25])
+def test_certificate_is_the_bounded_real_lemma(target: float) -> None:
+    """For B = c I + rho F the LMI (15) is feasible iff ||rho K (sI - A - c B0 K)^-1 B0||_inf < 1."""
+    c = 1.0
+    unit = _hinf_norm(PAPER_K, c, 1.0)
+    rho = target / unit  # chosen so that the H-infinity norm is `target`
+    cover = gain.NormBoundedCover(
+        B0=c * np.eye(2), D=rho * np.eye(2), E=np.eye(2), method="test", coverage=1.0, singular_margin=c / rho
+    )
+    cert = gain.certify(PAPER_K, cover, bisect=False)
+    assert cert["feasible"] is (target < 1.0), (cert, target)
+
+
+def test_certificate_rejects_a_destabilising_gain() -> None:
+    """Samples with lambda down to 0.02 include unstable loops for the paper's K (lambda* = 0.047)."""
+    lams = np.linspace(0.02, 1.0, 50)
+    cover = gain.fit_cover(lams[:, None, None] * np.eye(2), method="sdp")
+    assert gain.pole_stats(gain.pole_cloud(PAPER_K, lams[:, None, None] * np.eye(2)), PAPER_K)["max_real"] > 0
+    assert gain.certify(PAPER_K, cover, bisect=False)["feasible"] is False
+
+
+def test_cover_bounds_every_sample_and_excludes_singular(samples: gain.UncertaintySamples) -> None:
+    cover = gain.fit_cover(samples.I_tilde)
+    F = np.linalg.solve(cover.D, samples.I_tilde - cover.B0) @ np.linalg.inv(cover.E)
+    assert np.linalg.norm(F, 2, axis=(1, 2)).max() <= 1.0
+    assert cover.excludes_singular and cover.singular_margin > 1.2
+
+
+@pytest.mark.parametrize("method", ["additive", "multiplicative"])
+def test_cover_containing_singular_b_is_refused(method: str) -> None:
+    paper_samples = gain.sample_uncertainty(Scenario())  # the paper's 10,000
+    with pytest.raises(gain.CoverError, match="contains a singular B.*infeasible for every K"):
+        gain.fit_cover(paper_samples.I_tilde, method=method)  # type: ignore[arg-type]
+
+
+def test_input_gain_matrix_is_identity_when_exact_and_rotates_with_q1() -> None:
+    p = Scenario().true_params()
+    q = np.array([[0.0, 2.0], [1.1, 2.0]])
+    It = control.input_gain_matrix(q, p[:3], p[3:], p[:3], p[3:])
+    np.testing.assert_allclose(It, np.broadcast_to(np.eye(2), (2, 2, 2)), atol=1e-12)
+    ph = p * [1.1, 1.1, 0.9, 0.9, 1.1]
+    I0, I1 = control.input_gain_matrix(q, p[:3], p[3:], ph[:3], ph[3:])
+    c, s = np.cos(1.1), np.sin(1.1)
+    R = np.array([[c, -s], [s, c]])
+    np.testing.assert_allclose(I1, R @ I0 @ R.T, atol=1e-12)
+
+
+def test_paper_gain_certified_with_its_reported_poles(samples: gain.UncertaintySamples) -> None:
+    report, poles = gain.design(Scenario(), n=3000, seed=1, given_K=PAPER_K)
+    assert report["certificate"]["feasible"] and report["certificate"]["margin"] > 1e-3
+    assert report["poles"]["slowest"] == pytest.approx(-0.29, abs=0.01)
+    nominal = sorted({round(r, 3) for r, _ in report["poles"]["nominal"]})
+    assert nominal == pytest.approx([-2.958, -0.436, -0.322], abs=1e-3)
+    assert poles.shape == (3000, 6)
+
+
+def test_default_synthesis_certified_stable_and_near_the_paper() -> None:
+    report, _ = gain.design(Scenario())  # the defaults: 10,000 samples, seed 0
+    K = np.asarray(report["K"])
+    assert report["certificate"]["feasible"]
+    assert report["poles"]["stable_fraction"] == 1.0 and report["poles"]["max_real"] < -0.25 + 1e-3
+    ratio = K[0, [0, 2, 4]] / PAPER_K[0, [0, 2, 4]]
+    assert np.all(np.abs(ratio - 1) < 0.3), ratio
+
+
+def test_infeasible_lmi_message_exit_1_and_no_gain_file(tmp_path: Path) -> None:
+    out = tmp_path / "g.yaml"
+    args = ["synth-gain", "--samples", "500", "--decay", "3", "--max-pole", "2", "--out", str(out)]
+    res = runner.invoke(app, args)  # Re s < -3 and |s| < 2 exclude each other
+    assert res.exit_code == 1
+    assert (
+        "decay rate 3" in res.output
+        and "pole magnitude < 2" in res.output
+        and "Next: lower --decay" in res.output
+        and "No gain file" in res.output
+    )
+    assert not out.exists()
+
+
+def test_gain_file_round_trip_into_run(tmp_path: Path) -> None:
+    out = tmp_path / "gain.yaml"
+    res = runner.invoke(app, ["synth-gain", "--samples", "2000", "--out", str(out)])
+    assert res.exit_code == 0, res.output
+    K_file = np.asarray(yaml.safe_load(out.read_text())["K"])
+    (tmp_path / "sc.yaml").write_text(
+        "mode: perfect\ncontroller: {gain_file: gain.yaml}\nsimulation: {duration_s: 1}\n"
+    )
+    sc = load_scenario(tmp_path / "sc.yaml")
+    np.testing.assert_array_equal(np.asarray(sc.controller.K), K_file)
+    report = execute(sc, tmp_path / "run.h5")
+    assert report["per_trial"][0]["status"] == "ok"
+    # The log's resolved scenario carries the K actually used.
+    from robustrack.log import read_log
+
+    logged = yaml.safe_load(read_log(tmp_path / "run.h5").scenario_yaml)
+    np.testing.assert_array_equal(np.asarray(logged["controller"]["K"]), K_file)
+    (tmp_path / "bad.yaml").write_text("robustrack_gain: 1\nK: [[1, 2]]\n")
+    (tmp_path / "sc2.yaml").write_text("controller: {gain_file: bad.yaml}\n")
+    res = runner.invoke(app, ["run", str(tmp_path / "sc2.yaml")])
+    assert res.exit_code == 2 and "2x6 matrix" in res.output
