@@ -85,7 +85,7 @@ def test_cover_bounds_every_sample_and_excludes_singular(samples: gain.Uncertain
 @pytest.mark.parametrize("method", ["additive", "multiplicative"])
 def test_cover_containing_singular_b_is_refused(method: str) -> None:
     paper_samples = gain.sample_uncertainty(Scenario())  # the paper's 10,000
-    with pytest.raises(gain.CoverError, match="contains a singular B.*infeasible for every K"):
+    with pytest.raises(gain.CoverError, match=r"contains a singular B.*infeasible for every K"):
         gain.fit_cover(paper_samples.I_tilde, method=method)  # type: ignore[arg-type]
 
 

@@ -61,7 +61,7 @@ def test_ukf_equals_kalman_filter_on_linear_gaussian_model() -> None:
         truth = F @ truth + rng.multivariate_normal(np.zeros(n), Q)
         y = H @ truth + rng.multivariate_normal(np.zeros(2), R)
         x_kf, P_kf = _kalman(x_kf, P_kf, F, Q, H, R, y)
-        x_u, P_u, sig, ok = ukf.predict(x_u, P_u, lambda s: s @ F.T, Q, w)
+        x_u, P_u, _, _ = ukf.predict(x_u, P_u, lambda s: s @ F.T, Q, w)
         x_u, P_u, _ = ukf.unscented_update(x_u, P_u, lambda s: s @ H.T, y, R, w)  # fresh sigma points
         x_l, P_l, _, _ = ukf.predict(x_l, P_l, lambda s: s @ F.T, Q, w)
         x_l, P_l = ukf.linear_update(x_l, P_l, H, y, R)
