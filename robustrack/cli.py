@@ -276,6 +276,36 @@ def synth_gain(
         err_console.print("warning: this K is not certified by LMI (15) or does not stabilise every sample")
 
 
+@app.command()
+def plot(
+    files: Annotated[list[Path], typer.Argument(help="HDF5 logs of 'run', gain files or .poles.h5 of 'synth-gain'")],
+    out: Annotated[Path, typer.Option(help="directory for the figures")] = Path("results/figures"),
+    fmt: Annotated[str, typer.Option("--format", help="png, pdf or svg")] = "png",
+    trial: Annotated[int, typer.Option(help="trial shown in the single-trial figures")] = 0,
+) -> None:
+    """Make the paper's figures from logs (never re-simulates).
+
+    Examples:
+
+      robustrack plot results/perfect.h5                 # Fig. 3
+
+      robustrack plot results/both_sensors.h5 results/position_only.h5 results/joint_only.h5
+
+      robustrack plot results/gain.yaml --format pdf     # Fig. 2, the pole cloud
+    """
+    from robustrack.log import LogError
+    from robustrack.plot import plot_files
+
+    if fmt not in ("png", "pdf", "svg"):
+        _fail(f"--format: '{fmt}' is not one of png, pdf, svg")
+    try:
+        written = plot_files(files, out, fmt, trial)
+    except LogError as exc:
+        _fail(str(exc))
+    for path in written:
+        out_console.print(str(path))
+
+
 @config_app.command("show")
 def config_show(
     scenario: Annotated[Path | None, typer.Argument(help="scenario YAML file; none: the paper's default")] = None,

@@ -1,0 +1,363 @@
+"""The paper's figures from HDF5 logs and pole-cloud files (never re-simulates).
+
+Every ``fig_*`` function takes what was read from files and returns a
+matplotlib Figure, so tests can compare the plotted line data with the log;
+:func:`plot_files` writes them. Colours follow the paper: first joint or
+parameter blue, second red (a third, d, green). Sizes suit a two-column paper:
+single panels 3.5 in wide, 2x2 grids 7 in, 8 pt text.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from pathlib import Path
+
+import matplotlib
+
+matplotlib.use("Agg")  # headless
+
+import matplotlib.pyplot as plt
+import numpy as np
+from matplotlib.figure import Figure
+
+from robustrack.config import PARAM_NAMES
+from robustrack.log import LogError, RunLog, read_log, read_pole_cloud
+from robustrack.metrics import nees_band
+
+__all__ = [
+    "fig_comparison",
+    "fig_joint_estimation",
+    "fig_nees",
+    "fig_parameters",
+    "fig_pole_cloud",
+    "fig_position_errors",
+    "fig_spread",
+    "fig_tracking",
+    "plot_files",
+]
+
+BLUE, RED, GREEN, GREY = "#1f4fd1", "#d62728", "#2ca02c", "#555555"
+COLOURS = (BLUE, RED, GREEN)
+STYLE = {
+    "font.size": 8,
+    "axes.titlesize": 8,
+    "axes.labelsize": 8,
+    "legend.fontsize": 7,
+    "xtick.labelsize": 7,
+    "ytick.labelsize": 7,
+    "lines.linewidth": 1.0,
+    "axes.grid": True,
+    "grid.alpha": 0.3,
+    "legend.framealpha": 0.85,
+    "savefig.dpi": 200,
+}
+UNITS = {"a": "kg m$^2$", "b": "kg m$^2$", "d": "kg m$^2$", "L1": "m", "L2": "m"}
+
+
+def _grid(rows: int, cols: int, height: float) -> tuple[Figure, np.ndarray]:
+    fig, axes = plt.subplots(rows, cols, figsize=(3.5 * cols, height), squeeze=False, layout="constrained")
+    return fig, axes
+
+
+def _truth9(log: RunLog) -> np.ndarray:
+    s = log.series
+    R, T = s["q"].shape[:2]
+    return np.concatenate([s["q"], s["w"], np.broadcast_to(log.true_params, (R, T, 5))], axis=-1)
+
+
+def fig_tracking(log: RunLog, trial: int = 0) -> Figure:
+    """Fig. 3: (a) desired, tracked (and estimated) path; (b) joint angles; (c) torques; (d) tracking error."""
+    s, t = log.series, log.time
+    with plt.rc_context(STYLE):
+        fig, ax = _grid(2, 2, 5.0)
+        a = ax[0, 0]
+        a.plot(s["z_ref"][:, 0], s["z_ref"][:, 1], color=GREY, ls="--", label="desired")
+        a.plot(s["z"][:, trial, 0], s["z"][:, trial, 1], color=BLUE, label="tracked")
+        if "z_hat" in s:
+            a.plot(s["z_hat"][:, trial, 0], s["z_hat"][:, trial, 1], color=RED, lw=0.6, alpha=0.8, label="estimated")
+        a.set(xlabel="x [m]", ylabel="y [m]", title="(a) end-effector path", aspect="equal")
+        a.legend(loc="best")
+        b = ax[0, 1]
+        b.plot(t, s["q"][:, trial, 0], color=BLUE, label="$q_1$")
+        b.plot(t, s["q"][:, trial, 1], color=RED, label="$q_2$")
+        b.set(xlabel="time [s]", ylabel="angle [rad]", title="(b) joint angles")
+        b.legend(loc="best")
+        c = ax[1, 0]
+        c.plot(t, s["u"][:, trial, 0], color=BLUE, label="$u_1$")
+        c.plot(t, s["u"][:, trial, 1], color=RED, label="$u_2$")
+        c.set(xlabel="time [s]", ylabel="torque [N m]", title="(c) joint torques")
+        c.legend(loc="best")
+        d = ax[1, 1]
+        err = s["z_ref"] - s["z"][:, trial]
+        d.plot(t, err[:, 0], color=BLUE, label="$x_{ref} - x$")
+        d.plot(t, err[:, 1], color=RED, label="$y_{ref} - y$")
+        d.set(xlabel="time [s]", ylabel="error [m]", title="(d) tracking error")
+        d.legend(loc="best")
+        fig.suptitle(f"{log.path.stem}: trajectory tracking (trial {trial})")
+    return fig
+
+
+def fig_position_errors(log: RunLog, trial: int = 0) -> Figure:
+    """Figs. 4, 7, 10: (a) position tracking error z_ref - z, (b) position estimation error z^ - z."""
+    s, t = log.series, log.time
+    with plt.rc_context(STYLE):
+        fig, ax = _grid(2, 1, 4.2)
+        track = s["z_ref"] - s["z"][:, trial]
+        est = s["z_hat"][:, trial] - s["z"][:, trial]
+        for a, e, title, sym in (
+            (ax[0, 0], track, "(a) position tracking error", "ref"),
+            (ax[1, 0], est, "(b) position estimation error", "est"),
+        ):
+            a.plot(t, e[:, 0], color=BLUE, label=f"x ({sym})")
+            a.plot(t, e[:, 1], color=RED, label=f"y ({sym})")
+            a.set(xlabel="time [s]", ylabel="error [m]", title=title)
+            a.legend(loc="upper right")
+        fig.suptitle(f"{log.path.stem}: position errors (trial {trial})")
+    return fig
+
+
+def _err_band(a: plt.Axes, t: np.ndarray, err: np.ndarray, sd: np.ndarray, colour: str, label: str) -> None:
+    """Error line (labelled) and its +-3 sigma bounds (dashed, same colour, unlabelled)."""
+    a.plot(t, err, color=colour, label=label)
+    a.plot(t, 3 * sd, color=colour, ls="--", lw=0.7)
+    a.plot(t, -3 * sd, color=colour, ls="--", lw=0.7)
+
+
+def fig_joint_estimation(log: RunLog, trial: int = 0) -> Figure:
+    """Figs. 5, 8, 11: joint angle and rate estimation errors with their +-3 sigma bounds."""
+    s, t = log.series, log.time
+    err = s["x_hat"][:, trial] - _truth9(log)[:, trial]
+    sd = np.sqrt(s["P_diag"][:, trial])
+    with plt.rc_context(STYLE):
+        fig, ax = _grid(2, 2, 4.6)
+        labels = ("$q_1$", "$q_2$", "$\\omega_1$", "$\\omega_2$")
+        units = ("rad", "rad", "rad/s", "rad/s")
+        for i in range(4):
+            a = ax[i // 2, i % 2]
+            _err_band(a, t, err[:, i], sd[:, i], COLOURS[i % 2], labels[i])
+            a.set(xlabel="time [s]", ylabel=f"error [{units[i]}]", title=f"{labels[i]} estimation error")
+            a.legend(loc="upper right")
+            a.set_ylim(-6 * np.nanmedian(sd[:, i]) - 1e-12, 6 * np.nanmedian(sd[:, i]) + 1e-12)
+        fig.suptitle(f"{log.path.stem}: joint estimation errors (trial {trial}, $\\pm 3\\sigma$ dashed)")
+    return fig
+
+
+def fig_parameters(log: RunLog, trial: int = 0) -> Figure:
+    """Figs. 6, 9, 12: estimates against truth, their stds, errors of a, b, d and of L1, L2 with 3 sigma."""
+    s, t = log.series, log.time
+    est = s["x_hat"][:, trial, 4:]
+    sd = np.sqrt(s["P_diag"][:, trial, 4:])
+    truth = log.true_params[trial]
+    err = est - truth
+    with plt.rc_context(STYLE):
+        fig, ax = _grid(2, 2, 5.0)
+        a = ax[0, 0]
+        for j, name in enumerate(PARAM_NAMES):
+            colour = COLOURS[j] if j < 3 else COLOURS[j - 3]
+            ls = "-" if j < 3 else "-."
+            a.plot(t, est[:, j], color=colour, ls=ls, label=f"${name}$" if j < 3 else f"$L_{j - 2}$")
+            a.axhline(truth[j], color=colour, ls=":", lw=0.7)
+        a.set(xlabel="time [s]", ylabel="estimate [kg m$^2$ or m]", title="(a) estimates (dotted: true)")
+        a.legend(loc="center right", ncol=2)
+        b = ax[0, 1]
+        for j, name in enumerate(PARAM_NAMES):
+            colour = COLOURS[j] if j < 3 else COLOURS[j - 3]
+            b.semilogy(
+                t, sd[:, j], color=colour, ls="-" if j < 3 else "-.", label=f"${name}$" if j < 3 else f"$L_{j - 2}$"
+            )
+        b.set(xlabel="time [s]", ylabel="std [kg m$^2$ or m]", title="(b) standard deviations")
+        b.legend(loc="upper right", ncol=2)
+        c = ax[1, 0]
+        for j in range(3):
+            _err_band(c, t, err[:, j], sd[:, j], COLOURS[j], f"${PARAM_NAMES[j]}$")
+        c.set(xlabel="time [s]", ylabel="error [kg m$^2$]", title="(c) errors of a, b, d ($\\pm 3\\sigma$ dashed)")
+        c.legend(loc="upper right", ncol=2, fontsize=6)
+        d = ax[1, 1]
+        for j in (3, 4):
+            _err_band(d, t, err[:, j], sd[:, j], COLOURS[j - 3], f"$L_{j - 2}$")
+        d.set(xlabel="time [s]", ylabel="error [m]", title="(d) errors of $L_1$, $L_2$ ($\\pm 3\\sigma$ dashed)")
+        d.legend(loc="upper right", ncol=2, fontsize=6)
+        for axis in (c, d):
+            lim = 4 * np.nanmax(sd[len(t) // 10 :, (0, 1, 2) if axis is c else (3, 4)])
+            lim = max(lim, 1.2 * np.nanmax(np.abs(err[len(t) // 10 :, (0, 1, 2) if axis is c else (3, 4)])))
+            axis.set_ylim(-lim, lim)
+        fig.suptitle(f"{log.path.stem}: parameter estimates (trial {trial})")
+    return fig
+
+
+def _spread(a: plt.Axes, t: np.ndarray, values: np.ndarray, colour: str, label: str) -> None:
+    lo, med, hi = np.nanpercentile(values, [5, 50, 95], axis=1)
+    a.fill_between(t, lo, hi, color=colour, alpha=0.25, lw=0, label=f"{label} 5-95 %")
+    a.plot(t, med, color=colour, label=f"{label} median")
+
+
+def fig_spread(log: RunLog) -> Figure:
+    """Multi-trial spread: median and 5-95 % band of the position errors and the parameter errors."""
+    s, t = log.series, log.time
+    T = s["z"].shape[1]
+    err = s["x_hat"] - _truth9(log)
+    with plt.rc_context(STYLE):
+        fig, ax = _grid(2, 2, 5.0)
+        a = ax[0, 0]
+        _spread(a, t, np.linalg.norm(s["z_ref"][:, None] - s["z"], axis=-1), BLUE, "|z_ref - z|")
+        _spread(a, t, np.linalg.norm(s["z_hat"] - s["z"], axis=-1), RED, "|z^ - z|")
+        a.set_yscale("log")
+        a.set(xlabel="time [s]", ylabel="error [m]", title="(a) position tracking and estimation errors")
+        a.legend(loc="upper right")
+        b = ax[0, 1]
+        for j in range(3):
+            _spread(b, t, np.abs(err[..., 4 + j]), COLOURS[j], f"|{PARAM_NAMES[j]} err|")
+        b.set_yscale("log")
+        b.set(xlabel="time [s]", ylabel="|error| [kg m$^2$]", title="(b) errors of a, b, d")
+        b.legend(loc="lower left", ncol=2, fontsize=6)
+        c = ax[1, 0]
+        for j in (3, 4):
+            _spread(c, t, np.abs(err[..., 4 + j]), COLOURS[j - 3], f"|L{j - 2} err|")
+        c.set_yscale("log")
+        c.set(xlabel="time [s]", ylabel="|error| [m]", title="(c) errors of $L_1$, $L_2$")
+        c.legend(loc="lower left", fontsize=6)
+        d = ax[1, 1]
+        _spread(d, t, np.abs(err[..., 0]), BLUE, "|q1 err|")
+        _spread(d, t, np.abs(err[..., 1]), RED, "|q2 err|")
+        d.set_yscale("log")
+        d.set(xlabel="time [s]", ylabel="|error| [rad]", title="(d) joint angle errors")
+        d.legend(loc="lower left", fontsize=6)
+        fig.suptitle(f"{log.path.stem}: spread over {T} trials")
+    return fig
+
+
+def fig_nees(log: RunLog) -> Figure:
+    """Trial-averaged NEES of the 9-state estimate against its 95 % chi-square band."""
+    nees = log.series["nees"]
+    T = nees.shape[1]
+    lo, hi = nees_band(9, T)
+    with plt.rc_context(STYLE):
+        fig, ax = _grid(1, 1, 2.6)
+        a = ax[0, 0]
+        a.plot(log.time, np.nanmean(nees, axis=1), color=BLUE, label=f"mean NEES over {T} trial(s)")
+        a.axhline(9, color=GREY, ls=":", label="expected (9)")
+        a.axhspan(lo, hi, color=GREY, alpha=0.2, label=f"95 % band [{lo:.2f}, {hi:.2f}]")
+        a.set_yscale("log")
+        a.set(xlabel="time [s]", ylabel="NEES [-]", title=f"{log.path.stem}: filter consistency")
+        a.legend(loc="upper right")
+    return fig
+
+
+def fig_pole_cloud(poles: np.ndarray, report: dict, name: str = "gain") -> Figure:
+    """Fig. 2: the Monte Carlo poles of A + B_i K, the nominal poles, the slowest pole and the damping limit.
+
+    Left: every pole; right: a zoom on the slow poles near the imaginary axis.
+    """
+    stats = report["poles"]
+    nominal = np.asarray([complex(r, i) for r, i in stats["nominal"]])
+    flat = poles.ravel()
+    zeta = min(stats["min_damping"], 1.0)
+    th = np.arccos(zeta)
+    with plt.rc_context(STYLE):
+        fig, ax = _grid(1, 2, 3.0)
+        slow_lim = 2.5 * abs(stats["slowest"]) + 0.05
+        for k, a in enumerate(ax[0]):
+            r = np.abs(flat).max() * 1.05 if k == 0 else slow_lim
+            a.plot(flat.real, flat.imag, ".", color=BLUE, ms=1.5, alpha=0.3, label=f"{poles.shape[0]} samples")
+            a.plot(nominal.real, nominal.imag, "x", color=RED, ms=6, mew=1.5, label="nominal ($\\tilde I = I$)")
+            a.axvline(stats["slowest"], color=GREY, ls="--", lw=0.8, label=f"slowest {stats['slowest']:.3g}")
+            for sign in (1, -1):
+                a.plot(
+                    [0, -r * np.cos(th)],
+                    [0, sign * r * np.sin(th)],
+                    color=GREEN,
+                    ls=":",
+                    lw=1.0,
+                    label=f"min damping {zeta:.3f}" if sign == 1 else None,
+                )
+            inside = flat[np.abs(flat) <= r]
+            span = max(np.abs(inside.imag).max() if inside.size else 0.0, 0.1 * r) * 1.4
+            a.set(xlim=(-r, 0.05 * r), ylim=(-span, span), xlabel="real part [1/s]", ylabel="imaginary part [1/s]")
+        ax[0, 0].set_title(f"{name}: all poles of $A + B_i K$")
+        ax[0, 1].set_title("zoom on the slow poles")
+        ax[0, 0].legend(loc="upper left")
+    return fig
+
+
+def _rolling_rms(y: np.ndarray, n: int) -> np.ndarray:
+    """RMS over a centred window of n records (edges use the records available)."""
+    n = max(1, n)
+    c = np.concatenate([[0.0], np.cumsum(y * y)])
+    i = np.arange(y.shape[0])
+    lo, hi = np.maximum(i - n // 2, 0), np.minimum(i + n // 2 + 1, y.shape[0])
+    return np.sqrt((c[hi] - c[lo]) / (hi - lo))
+
+
+def fig_comparison(logs: Sequence[RunLog]) -> Figure:
+    """Several logs on shared axes: position tracking error and each parameter error (trial 0 of each)."""
+    styles = ["-", "--", "-.", ":"]
+    with plt.rc_context(STYLE):
+        fig, ax = plt.subplots(3, 2, figsize=(7.0, 6.4), layout="constrained", sharex=True)
+        panels = [("position tracking error |z_ref - z| [m]", None)] + [
+            (f"{n} error, 1 s RMS [{UNITS[n]}]", 4 + j) for j, n in enumerate(PARAM_NAMES)
+        ]
+        for (title, col), a in zip(panels, ax.ravel(), strict=True):
+            for k, log in enumerate(logs):
+                s = log.series
+                if col is None:
+                    y = np.linalg.norm(s["z_ref"] - s["z"][:, 0], axis=-1)
+                else:
+                    if "x_hat" not in s:
+                        continue
+                    window = max(1, int(round(1.0 / max(log.time[1] - log.time[0], 1e-9))))  # 1 s
+                    y = _rolling_rms(s["x_hat"][:, 0, col] - log.true_params[0, col - 4], window)
+                a.semilogy(
+                    log.time,
+                    np.maximum(y, 1e-12),
+                    ls=styles[k % 4],
+                    color=COLOURS[k % 3] if k < 3 else GREY,
+                    label=log.path.stem,
+                )
+            a.set_title(title)
+            a.set_ylabel("|error|")
+        for a in ax[-1]:
+            a.set_xlabel("time [s]")
+        ax[0, 0].legend(loc="lower left")
+        fig.suptitle("sensor sets compared (trial 0)")
+    return fig
+
+
+def plot_files(paths: Sequence[Path], out: Path, fmt: str = "png", trial: int = 0) -> list[Path]:
+    """Write every figure of every file; return the written paths. Raises LogError on a bad file."""
+    out.mkdir(parents=True, exist_ok=True)
+    written: list[Path] = []
+
+    def save(fig: Figure, name: str) -> None:
+        path = out / f"{name}.{fmt}"
+        fig.savefig(path)
+        plt.close(fig)
+        written.append(path)
+
+    logs: list[RunLog] = []
+    for p in paths:
+        p = Path(p)
+        if p.suffix in (".yaml", ".yml") or p.name.endswith(".poles.h5"):
+            poles_path = p if p.name.endswith(".poles.h5") else p.with_name(p.stem + ".poles.h5")
+            poles, report = read_pole_cloud(poles_path)
+            save(
+                fig_pole_cloud(poles, report, poles_path.name.removesuffix(".poles.h5")),
+                f"{poles_path.name.removesuffix('.poles.h5')}_pole_cloud",
+            )
+            continue
+        log = read_log(p)
+        T = log.series["q"].shape[1]
+        if not 0 <= trial < T:
+            raise LogError(f"{p}: --trial {trial} is out of range (the log has {T} trial(s))")
+        logs.append(log)
+        stem = p.stem
+        save(fig_tracking(log, trial), f"{stem}_tracking")
+        if log.filter_mode:
+            save(fig_position_errors(log, trial), f"{stem}_position_errors")
+            save(fig_joint_estimation(log, trial), f"{stem}_joint_estimation_errors")
+            save(fig_parameters(log, trial), f"{stem}_parameters")
+            save(fig_nees(log), f"{stem}_nees")
+            if T > 1:
+                save(fig_spread(log), f"{stem}_spread")
+    if len(logs) > 1:
+        save(fig_comparison(logs), "comparison")
+    return written
