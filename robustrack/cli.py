@@ -306,6 +306,36 @@ def plot(
         out_console.print(str(path))
 
 
+@app.command()
+def reproduce(
+    out: Annotated[Path, typer.Option(help="output directory (logs, figures, report.md)")] = Path("results"),
+    trials: Annotated[int, typer.Option(help="Monte Carlo trials per sensor case")] = 20,
+    duration: Annotated[float, typer.Option(help="simulated time per run [s]")] = 100.0,
+    configs: Annotated[Path, typer.Option(help="directory holding the four case files")] = Path("configs"),
+) -> None:
+    """Reproduce the whole paper: gain, the four studies, every figure and a claims report.
+
+    Example: robustrack reproduce --duration 100 --trials 20   # writes results/report.md
+    """
+    from robustrack.reproduce import CASES
+    from robustrack.reproduce import reproduce as run_all
+
+    missing = [c for c in CASES if not (configs / f"{c}.yaml").is_file()]
+    if missing:
+        _fail(f"{configs}: missing case file(s) {', '.join(m + '.yaml' for m in missing)} (run from the repository)")
+    try:
+        report, rows = run_all(out, configs, trials, duration, say=lambda m: err_console.print(m))
+    except ScenarioError as exc:
+        _fail(str(exc))
+    table = Table(title="the paper's claims")
+    for col in ("claim", "paper", "measured", "verdict"):
+        table.add_column(col)
+    for row in rows:
+        table.add_row(*row)
+    out_console.print(table)
+    out_console.print(f"report: {report}")
+
+
 @config_app.command("show")
 def config_show(
     scenario: Annotated[Path | None, typer.Argument(help="scenario YAML file; none: the paper's default")] = None,

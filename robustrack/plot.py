@@ -304,7 +304,7 @@ def fig_comparison(logs: Sequence[RunLog]) -> Figure:
                 else:
                     if "x_hat" not in s:
                         continue
-                    window = max(1, int(round(1.0 / max(log.time[1] - log.time[0], 1e-9))))  # 1 s
+                    window = max(1, round(1.0 / max(log.time[1] - log.time[0], 1e-9)))  # 1 s
                     y = _rolling_rms(s["x_hat"][:, 0, col] - log.true_params[0, col - 4], window)
                 a.semilogy(
                     log.time,

@@ -1,0 +1,36 @@
+"""The one-command reproduction writes a report whose claims table matches its runs."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+from typer.testing import CliRunner
+
+from robustrack.cli import app
+
+ROOT = Path(__file__).resolve().parents[1]
+runner = CliRunner()
+
+
+def test_reproduce_end_to_end_short(tmp_path: Path) -> None:
+    res = runner.invoke(
+        app, ["reproduce", "--out", str(tmp_path), "--trials", "2", "--duration", "2", "--configs", str(ROOT / "configs")]
+    )
+    assert res.exit_code == 0, res.output
+    report = (tmp_path / "report.md").read_text()
+    assert "| claim | paper | measured | verdict |" in report
+    for claim in ("Fig. 2: slowest uncertain pole", "Fig. 3: torques below 0.3 N m", "joint only: L1, L2 stay"):
+        assert claim in report
+    # The paper's K: slowest pole -0.29 reproduces whatever the run length.
+    line = next(x for x in report.splitlines() if x.startswith("| Fig. 2: slowest"))
+    assert line.endswith("| reproduced |")
+    images = [x for x in report.splitlines() if x.startswith("![")]
+    assert len(images) >= 15
+    for img in images:
+        assert (tmp_path / img.split("(")[1].rstrip(")")).is_file()
+    assert (tmp_path / "gain.yaml").is_file() and (tmp_path / "both_sensors.h5").is_file()
+
+
+def test_reproduce_needs_the_case_files(tmp_path: Path) -> None:
+    res = runner.invoke(app, ["reproduce", "--configs", str(tmp_path), "--out", str(tmp_path / "o")])
+    assert res.exit_code == 2 and "missing case file" in res.output
