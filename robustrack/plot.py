@@ -104,12 +104,12 @@ def fig_position_errors(log: RunLog, trial: int = 0) -> Figure:
         fig, ax = _grid(2, 1, 4.2)
         track = s["z_ref"] - s["z"][:, trial]
         est = s["z_hat"][:, trial] - s["z"][:, trial]
-        for a, e, title, sym in (
-            (ax[0, 0], track, "(a) position tracking error", "ref"),
-            (ax[1, 0], est, "(b) position estimation error", "est"),
+        for a, e, title in (
+            (ax[0, 0], track, "(a) position tracking error $z_{ref} - z$"),
+            (ax[1, 0], est, "(b) position estimation error $\\hat z - z$"),
         ):
-            a.plot(t, e[:, 0], color=BLUE, label=f"x ({sym})")
-            a.plot(t, e[:, 1], color=RED, label=f"y ({sym})")
+            a.plot(t, e[:, 0], color=BLUE, label="x")
+            a.plot(t, e[:, 1], color=RED, label="y")
             a.set(xlabel="time [s]", ylabel="error [m]", title=title)
             a.legend(loc="upper right")
         fig.suptitle(f"{log.path.stem}: position errors (trial {trial})")

@@ -141,7 +141,7 @@ def claims(runs: dict[str, dict[str, Any]], paper_gain: dict[str, Any], std0: np
             (
                 "both sensors: all 5 parameters converge",
                 "std near 0",
-                "median |err|/prior std "
+                "median abs(err)/prior std "
                 + ", ".join(f"{n} {e:.3f}" for n, e in zip(PARAM_NAMES, err, strict=True))
                 + "; std shrunk "
                 + ", ".join(f"{s:.0f}x" for s in shrink),
@@ -174,7 +174,7 @@ def claims(runs: dict[str, dict[str, Any]], paper_gain: dict[str, Any], std0: np
             (
                 "position only: parameter errors larger but bounded",
                 "larger, bounded",
-                "median |err|/prior std " + ", ".join(f"{n} {e:.3f}" for n, e in zip(PARAM_NAMES, err, strict=True)),
+                "median abs(err)/prior std " + ", ".join(f"{n} {e:.3f}" for n, e in zip(PARAM_NAMES, err, strict=True)),
                 _verdict(bool(np.all(err < 1.0)) and (both_err is None or larger)),
             )
         )
@@ -193,7 +193,7 @@ def claims(runs: dict[str, dict[str, Any]], paper_gain: dict[str, Any], std0: np
             (
                 "joint only: a, b, d converge",
                 "yes",
-                "median |err|/prior std "
+                "median abs(err)/prior std "
                 + ", ".join(f"{n} {e:.3f}" for n, e in zip(PARAM_NAMES[:3], err[:3], strict=True)),
                 _verdict(bool(np.all(err[:3] < 0.1))),
             )
@@ -202,7 +202,7 @@ def claims(runs: dict[str, dict[str, Any]], paper_gain: dict[str, Any], std0: np
             (
                 "joint only: L1, L2 stay at their priors",
                 "unobservable",
-                f"std ratio prior/final L1 {shrink[3]:.3f}, L2 {shrink[4]:.3f}; |err|/prior std "
+                f"std ratio prior/final L1 {shrink[3]:.3f}, L2 {shrink[4]:.3f}; abs(err)/prior std "
                 f"{err[3]:.2f}, {err[4]:.2f} (the prior offsets are 1.0)",
                 _verdict(bool(np.all(shrink[3:] < 1.1) and np.all(np.abs(err[3:] - 1.0) < 0.05))),
             )

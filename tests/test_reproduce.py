@@ -14,7 +14,8 @@ runner = CliRunner()
 
 def test_reproduce_end_to_end_short(tmp_path: Path) -> None:
     res = runner.invoke(
-        app, ["reproduce", "--out", str(tmp_path), "--trials", "2", "--duration", "2", "--configs", str(ROOT / "configs")]
+        app,
+        ["reproduce", "--out", str(tmp_path), "--trials", "2", "--duration", "2", "--configs", str(ROOT / "configs")],
     )
     assert res.exit_code == 0, res.output
     report = (tmp_path / "report.md").read_text()
