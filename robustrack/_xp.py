@@ -3,7 +3,7 @@
 Every numerical function asks for the namespace of its inputs so that the
 same code runs on numpy and on JAX arrays (DEVELOPERS.md, "one maths, two
 array backends"). ``array_api_compat.array_namespace`` costs about 2 us a
-call; numpy inputs take a fast path to the same namespace object.
+call; numpy inputs take a fast path.
 """
 
 from __future__ import annotations
@@ -11,14 +11,18 @@ from __future__ import annotations
 from typing import Any
 
 import array_api_compat
-import array_api_compat.numpy as _np_xp
 import numpy as np
 
 __all__ = ["namespace"]
 
 
 def namespace(*arrays: Any) -> Any:
-    """Return the array-API namespace of ``arrays`` (numpy fast path)."""
-    if all(isinstance(a, (np.ndarray, float, int, np.generic)) for a in arrays):
-        return _np_xp
+    """Return the array-API namespace of ``arrays``.
+
+    numpy (>= 2) arrays get numpy itself, whose main namespace follows the
+    array API standard for every function used here; this skips the wrapper's
+    per-call overhead in the hot loop.
+    """
+    if type(arrays[0]) is np.ndarray or isinstance(arrays[0], np.generic):
+        return np
     return array_api_compat.array_namespace(*(a for a in arrays if not isinstance(a, (float, int))))

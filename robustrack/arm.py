@@ -98,9 +98,21 @@ def forward_dynamics(q: Array, w: Array, u: Array, abd: Array) -> Array:
 def plant_derivative(x: Array, u: Array, abd: Array) -> Array:
     """Time derivative of the plant state ``[w, M^-1 (u - C w)]`` (..., 4)."""
     xp = namespace(x, u, abd)
-    q = x[..., 0:2]
-    w = x[..., 2:4]
-    return xp.concat([w, forward_dynamics(q, w, u, abd)], axis=-1)
+    return _derivative(xp, x, u[..., 0], u[..., 1], abd[..., 0], abd[..., 1], abd[..., 2])
+
+
+def _derivative(xp: Any, x: Array, u1: Array, u2: Array, a: Array, b: Array, d: Array) -> Array:
+    # forward_dynamics written for the RK4 stages: one stack per call, parameters pre-split.
+    q2, w1, w2 = x[..., 1], x[..., 2], x[..., 3]
+    c2 = xp.cos(q2)
+    bs2 = b * xp.sin(q2)
+    bc2 = b * c2
+    r1 = u1 + bs2 * w2 * (2.0 * w1 + w2)
+    r2 = u2 - bs2 * w1 * w1
+    m11 = a + 2.0 * bc2
+    m12 = d + bc2
+    inv_det = 1.0 / (m11 * d - m12 * m12)
+    return xp.stack([w1, w2, (d * r1 - m12 * r2) * inv_det, (m11 * r2 - m12 * r1) * inv_det], axis=-1)
 
 
 def rk4_step(x: Array, u: Array, abd: Array, dt: float, substeps: int = 1) -> Array:
@@ -109,13 +121,16 @@ def rk4_step(x: Array, u: Array, abd: Array, dt: float, substeps: int = 1) -> Ar
     ``substeps`` RK4 steps of ``dt / substeps`` each (the truth may use several,
     the filter's process model uses one). Returns the new state (..., 4).
     """
+    xp = namespace(x, u, abd)
     h = dt / substeps
+    # The parameters and the torque are constant over the step: split them once.
+    args = (u[..., 0], u[..., 1], abd[..., 0], abd[..., 1], abd[..., 2])
     for _ in range(substeps):
-        k1 = plant_derivative(x, u, abd)
-        k2 = plant_derivative(x + (0.5 * h) * k1, u, abd)
-        k3 = plant_derivative(x + (0.5 * h) * k2, u, abd)
-        k4 = plant_derivative(x + h * k3, u, abd)
-        x = x + (h / 6.0) * (k1 + 2.0 * k2 + 2.0 * k3 + k4)
+        k1 = _derivative(xp, x, *args)
+        k2 = _derivative(xp, x + (0.5 * h) * k1, *args)
+        k3 = _derivative(xp, x + (0.5 * h) * k2, *args)
+        k4 = _derivative(xp, x + h * k3, *args)
+        x = x + (h / 6.0) * (k1 + 2.0 * (k2 + k3) + k4)
     return x
 
 

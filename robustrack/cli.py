@@ -68,6 +68,9 @@ def run(
     log_every: Annotated[int | None, typer.Option(help="override simulation.log_every")] = None,
     json_out: Annotated[bool, typer.Option("--json", help="print the metrics as JSON on stdout, nothing else")] = False,
     no_log: Annotated[bool, typer.Option("--no-log", help="write no HDF5 log")] = False,
+    backend: Annotated[str, typer.Option(help="numpy (the reference) or jax (pip install 'robustrack[jax]')")] = (
+        "numpy"
+    ),
 ) -> None:
     """Simulate a scenario's closed loop and write an HDF5 log.
 
@@ -81,6 +84,13 @@ def run(
     """
     from robustrack.runner import execute
 
+    if backend not in ("numpy", "jax"):
+        _fail(f"--backend: '{backend}' is not one of numpy, jax")
+    if backend == "jax":
+        import importlib.util
+
+        if importlib.util.find_spec("jax") is None:  # not imported here: XLA flags are set before JAX starts
+            _fail("--backend jax needs JAX: pip install 'robustrack[jax]'")
     sc = _load(scenario)
     overrides = {
         k: v
@@ -113,12 +123,15 @@ def run(
             task,
             completed=done,
             simt=f"t = {(done - 1) * sc.simulation.dt_s:.1f} / {sc.simulation.duration_s:g} s",
-            rate=f"{done * sc.simulation.trials / elapsed:,.0f} trial-steps/s",
+            rate=f"{done * sc.simulation.trials / elapsed:,.0f} trial-steps/s "
+            f"({done * sc.simulation.dt_s * sc.simulation.trials / elapsed:,.1f} trial-seconds/s)",
         )
 
     try:
         with progress:
-            report = execute(sc, log_path, progress=on_progress, scenario_source=str(scenario or "<default>"))
+            report = execute(
+                sc, log_path, progress=on_progress, scenario_source=str(scenario or "<default>"), backend=backend
+            )
     except KeyboardInterrupt:
         err_console.print("interrupted: no log written (its partial file was removed)")
         raise typer.Exit(130) from None
@@ -130,6 +143,7 @@ def run(
         line = (
             f"backend {r['backend']} on {r['device']}: wall time {r['wall_time_s']:.2f} s, "
             f"{r['us_per_trial_step']:.2f} us per trial-step"
+            + (f" (compile {r['compile_s']:.1f} s)" if r["compile_s"] else "")
         )
         if "nees_mean" in r:
             line += (

@@ -269,8 +269,8 @@ class FilterTuning(_Model):
     update_sigma_points: Literal["redraw", "propagated"] = Field(
         "redraw",
         description="sigma points of the position update: 'redraw' from the predicted mean and covariance "
-        "(exact on linear models whatever Q; one more Cholesky per step) or 'propagated' from the time update "
-        "(the paper's Table 1 and filterpy; ignores Q in the measurement prediction)",
+        "(exact on linear models whatever Q; one more Cholesky per step; as filterpy) or 'propagated' from the "
+        "time update (the paper's Table 1; ignores Q in the measurement prediction)",
     )
     divergence_sigma: Pos = Field(
         100.0,

@@ -49,7 +49,7 @@ def execute(
                 "seed": sim.seed,
                 "trials": sim.trials,
                 "mode": scenario.mode,
-                "backend": "numpy",
+                "backend": run_options.get("backend", "numpy"),
             },
         )
 
@@ -69,9 +69,11 @@ def execute(
             "trials": sim.trials,
             "trials_failed": int(np.sum(result.failure != simulate.Failure.OK)),
             "wall_time_s": result.wall_time_s,
-            "us_per_trial_step": 1e6 * result.wall_time_s / max(steps, 1),
-            "backend": "numpy",
-            "device": f"cpu ({platform.machine()})",
+            # Excluding JAX's one-off compilation, which is reported beside it.
+            "us_per_trial_step": 1e6 * (result.wall_time_s - result.extras.get("compile_s", 0.0)) / max(steps, 1),
+            "backend": result.extras.get("backend", "numpy"),
+            "device": result.extras.get("device", "cpu") + f" ({platform.machine()})",
+            "compile_s": result.extras.get("compile_s", 0.0),
         }
         report = {
             "scenario": scenario_source,

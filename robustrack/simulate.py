@@ -29,7 +29,7 @@ from typing import Any, Protocol
 
 import numpy as np
 
-from robustrack import arm, control, reference, ukf
+from robustrack import closed_loop
 from robustrack.config import Scenario
 
 __all__ = ["Failure", "RunResult", "Sink", "run", "sample_truth", "trial_rngs"]
@@ -104,148 +104,79 @@ def _draw_noise(rngs: list[np.random.Generator], steps: int) -> np.ndarray:
     return np.stack([rng.standard_normal((steps, 4)) for rng in rngs], axis=1)
 
 
+SHARED = ("z_ref", "dz_ref", "ddz_ref")  # records without a trial axis
+
+
 def run(
     scenario: Scenario,
     sinks: Sequence[Sink] = (),
     progress: Callable[[int], None] | None = None,
     chunk_steps: int = 250,
     force_covariance_failure: dict[int, int] | None = None,
+    block_trials: int = 1024,
+    backend: str = "numpy",
 ) -> RunResult:
     """Simulate ``scenario``; stream chunks of records to ``sinks``; return the run's result.
 
-    ``progress(records_done)`` is called after every chunk.
-    ``force_covariance_failure`` {trial: step} corrupts that trial's covariance
-    at that step (for tests of the failure path only).
+    ``backend`` 'numpy' (the reference) or 'jax' (robustrack.backend_jax): the
+    same step function, the same noise. On numpy, trials are processed in
+    blocks of ``block_trials`` (docs/performance.md). ``progress(records_done)``
+    is called after every chunk. ``force_covariance_failure`` {trial: step}
+    corrupts that trial's covariance at that step (fault injection for tests).
     """
     sim = scenario.simulation
-    T, N, dt = sim.trials, sim.n_steps, sim.dt_s
-    filt = scenario.mode == "filter"
-    path = scenario.reference.path()
-    K = np.asarray(scenario.controller.K, dtype=float)
-    sin_min = scenario.controller.sin_elbow_min
+    T, N = sim.trials, sim.n_steps
     noise_rngs, _ = trial_rngs(sim.seed, T)
-    params = sample_truth(scenario)  # (T, 5)
-    abd_true, L_true = params[:, 0:3], params[:, 3:5]
-    x_true = np.broadcast_to(np.asarray([*scenario.plant.q0_rad, *scenario.plant.w0_rad_s]), (T, 4)).copy()
-
-    joint, pos = scenario.sensors.joint, scenario.sensors.position
-    joint_every = round(1.0 / (dt * joint.rate_hz)) if (filt and joint.enabled) else 0
-    pos_every = round(1.0 / (dt * pos.rate_hz)) if (filt and pos.enabled) else 0
-    R_joint = np.eye(2) * joint.std_rad**2
-    R_pos = np.eye(2) * pos.std_m**2
-    H_joint = np.concatenate([np.eye(2), np.zeros((2, 7))], axis=1)
-
-    x0_hat = scenario.prior_mean()
-    std0 = scenario.prior_std()
-    x_hat = np.broadcast_to(x0_hat, (T, 9)).copy()
-    P = np.broadcast_to(np.diag(std0**2), (T, 9, 9)).copy()
-    weights = ukf.ukf_weights(9, scenario.filter.alpha, scenario.filter.beta, scenario.filter.kappa)
-    q_rate = scenario.filter.rate_noise_std_rad_s**2
-    Q = np.diag([0.0, 0.0, q_rate, q_rate, *scenario.filter.param_noise_var.values()])
-    bound = scenario.filter.divergence_sigma * std0
-    sig_pred: np.ndarray | None = None  # sigma points of the last time update
-    reuse = scenario.filter.update_sigma_points == "propagated"
-
-    e_int = np.zeros((T, 2))
-    failure = np.zeros(T, dtype=np.int8)
-    failure_step = np.full(T, -1, dtype=np.int64)
-    force = force_covariance_failure or {}
-
-    def fail(mask: np.ndarray, code: Failure, k: int) -> None:
-        new = mask & (failure == Failure.OK)
-        failure[new] = code
-        failure_step[new] = k
-
-    def process(sig: np.ndarray, u: np.ndarray) -> np.ndarray:
-        # Each sigma point moves with its own a, b, d; parameters are a random walk.
-        x4 = arm.rk4_step(sig[..., 0:4], u[:, None, :], sig[..., 4:7], dt, 1)
-        return np.concatenate([x4, sig[..., 4:]], axis=-1)
-
-    def h_pos(sig: np.ndarray) -> np.ndarray:
-        return arm.forward_kinematics(sig[..., 0:2], sig[..., 7:9])
-
-    t_start = time.perf_counter()
+    truth = sample_truth(scenario)  # (T, 5)
+    corrupt_at: dict[int, np.ndarray] = {}
+    for trial, at in (force_covariance_failure or {}).items():
+        corrupt_at.setdefault(at, np.zeros(T, dtype=bool))[trial] = True
     n_records = N + 1
+    t_start = time.perf_counter()
+    if backend == "jax":
+        from robustrack.backend_jax import run_jax
+
+        failure, failure_step, extras = run_jax(
+            scenario, truth, lambda S: _draw_noise(noise_rngs, S), sinks, progress, chunk_steps, corrupt_at
+        )
+        return RunResult(
+            n_records, T, truth, failure, failure_step, time.perf_counter() - t_start, {"backend": "jax", **extras}
+        )
+    if backend != "numpy":
+        raise ValueError(f"unknown backend {backend!r}: use numpy or jax")
+
+    params = closed_loop.LoopParams.from_scenario(scenario)
+    pos_every, joint_every = params.every(scenario)
+    blocks = [slice(b, min(b + block_trials, T)) for b in range(0, T, block_trials)]
+    carries = [closed_loop.init_carry(params, blk.stop - blk.start) for blk in blocks]
+    no_corrupt = np.zeros(T, dtype=bool)
     for c0 in range(0, n_records, chunk_steps):
         S = min(chunk_steps, n_records - c0)
         noise = _draw_noise(noise_rngs, S)
-        buf: dict[str, list[np.ndarray]] = {}
-
-        def rec(name: str, value: np.ndarray, buf: dict[str, list[np.ndarray]] = buf) -> None:
-            buf.setdefault(name, []).append(value)
-
-        for j in range(S):
-            k = c0 + j
-            t = k * dt
-            z_true = arm.forward_kinematics(x_true[:, 0:2], L_true)
-            z_ref, dz_ref, ddz_ref = reference.reference(np.asarray(t), path)
-
-            if filt:
-                alive = failure == Failure.OK
-                x_old, P_old = x_hat, P
-                nan2 = np.full((T, 2), np.nan)
-                y_pos, y_joint = nan2, nan2
-                if pos_every and k % pos_every == 0:
-                    y_pos = z_true + pos.std_m * noise[j, :, 2:4]
-                    x_hat, P, ok = ukf.unscented_update(
-                        x_hat, P, h_pos, y_pos, R_pos, weights, sig=sig_pred if reuse else None
-                    )
-                    fail(~ok, Failure.COVARIANCE_NOT_PD, k)
-                if joint_every and k % joint_every == 0:
-                    y_joint = x_true[:, 0:2] + joint.std_rad * noise[j, :, 0:2]
-                    x_hat, P = ukf.linear_update(x_hat, P, H_joint, y_joint, R_joint)
-                err = x_hat - np.concatenate([x_true, params], axis=1)
-                diverged = ~np.all(np.abs(err) <= bound, axis=1)  # also catches NaN
-                fail(diverged & alive, Failure.DIVERGED, k)
-                alive = failure == Failure.OK
-                x_hat = np.where(alive[:, None], x_hat, x_old)
-                P = np.where(alive[:, None, None], P, P_old)
-                est_q, est_w, est_abd, est_L = x_hat[:, 0:2], x_hat[:, 2:4], x_hat[:, 4:7], x_hat[:, 7:9]
-            else:
-                est_q, est_w, est_abd, est_L = x_true[:, 0:2], x_true[:, 2:4], abd_true, L_true
-
-            z_hat = arm.forward_kinematics(est_q, est_L)
-            x_e = control.error_state(z_ref, dz_ref, z_hat, est_q, est_w, est_L, e_int)
-            u, singular = control.control_law(K, x_e, ddz_ref, est_q, est_w, est_abd, est_L, sin_min)
-            fail(singular, Failure.JACOBIAN_SINGULAR, k)
-            alive = failure == Failure.OK
-            u = np.where(alive[:, None], u, 0.0)
-
-            rec("q", x_true[:, 0:2])
-            rec("w", x_true[:, 2:4])
-            rec("z", z_true)
-            rec("z_ref", z_ref)
-            rec("dz_ref", dz_ref)
-            rec("ddz_ref", ddz_ref)
-            rec("u", u)
-            rec("e_int", e_int)
-            if filt:
-                rec("x_hat", x_hat)
-                rec("P_diag", np.diagonal(P, axis1=1, axis2=2))
-                if scenario.simulation.log_full_covariance:
-                    rec("P", P)
-                rec("nees", np.where(alive, ukf.nees(err, P), np.nan))
-                rec("z_hat", z_hat)
-                rec("y_joint", y_joint)
-                rec("y_pos", y_pos)
-
-            e_int = control.integrate_error(e_int, z_ref, z_hat, dt)
-            if k == N:
-                break
-            x_true = arm.rk4_step(x_true, u, abd_true, dt, sim.substeps)
-            if filt:
-                for trial, step in force.items():
-                    if step == k:
-                        P = P.copy()
-                        P[trial] = -np.eye(9)
-                x_pred, P_pred, sig_pred, ok = ukf.predict(x_hat, P, lambda s, u=u: process(s, u), Q, weights)
-                fail(~ok, Failure.COVARIANCE_NOT_PD, k)
-                alive = failure == Failure.OK
-                x_hat = np.where(alive[:, None], x_pred, x_hat)
-                P = np.where(alive[:, None, None], P_pred, np.broadcast_to(np.diag(std0**2), P.shape))
-
-        chunk = {name: np.stack(vals) for name, vals in buf.items()}
-        chunk["t"] = np.arange(c0, c0 + S) * dt
+        parts: list[dict[str, np.ndarray]] = []
+        for b, blk in enumerate(blocks):
+            carry, tr = carries[b], truth[blk]
+            buf: dict[str, list[np.ndarray]] = {}
+            for j in range(S):
+                k = c0 + j
+                inp = {
+                    "k": k,
+                    "noise": noise[j, blk],
+                    "fire_pos": pos_every > 0 and k % pos_every == 0,
+                    "fire_joint": joint_every > 0 and k % joint_every == 0,
+                    "last": k == N,
+                    "corrupt": corrupt_at.get(k, no_corrupt)[blk],
+                }
+                carry, rec = closed_loop.step(params, tr, carry, inp)
+                for name, value in rec.items():
+                    buf.setdefault(name, []).append(value)
+            carries[b] = carry
+            parts.append({name: np.stack(vals) for name, vals in buf.items()})
+        chunk = {
+            name: parts[0][name] if name in SHARED else np.concatenate([p[name] for p in parts], axis=1)
+            for name in parts[0]
+        }
+        chunk["t"] = np.arange(c0, c0 + S) * sim.dt_s
         for sink in sinks:
             sink(c0, chunk)
         if progress is not None:
@@ -254,8 +185,9 @@ def run(
     return RunResult(
         n_records=n_records,
         trials=T,
-        true_params=params,
-        failure=failure,
-        failure_step=failure_step,
+        true_params=truth,
+        failure=np.concatenate([c["failure"] for c in carries]),
+        failure_step=np.concatenate([c["failure_step"] for c in carries]),
         wall_time_s=time.perf_counter() - t_start,
+        extras={"backend": "numpy", "compile_s": 0.0, "device": "cpu"},
     )

@@ -30,6 +30,7 @@ Array = Any
 __all__ = [
     "UKFWeights",
     "cholesky",
+    "leading_update",
     "linear_update",
     "nees",
     "predict",
@@ -174,10 +175,41 @@ def unscented_update(
     wc = xp.asarray(w.wc, dtype=x.dtype)
     dx = sig - x[..., None, :]
     C = xp.matmul(xp.matrix_transpose(dx * wc[:, None]), dy)  # (..., n, m)
-    K = xp.matrix_transpose(xp.linalg.solve(S, xp.matrix_transpose(C)))
+    K = _right_divide(C, S)
     x_new = x + xp.matmul(K, (y - y_hat)[..., None])[..., 0]
     P_new = symmetrise(P - xp.matmul(xp.matmul(K, S), xp.matrix_transpose(K)))
     return x_new, P_new, ok
+
+
+def _right_divide(C: Array, S: Array) -> Array:
+    """``C S^-1`` for a symmetric ``S`` (..., m, m); the 2x2 case written out (both sensors are 2-D)."""
+    xp = namespace(C, S)
+    if S.shape[-1] != 2:
+        return xp.matrix_transpose(xp.linalg.solve(S, xp.matrix_transpose(C)))
+    a, b, d = S[..., 0, 0], S[..., 0, 1], S[..., 1, 1]
+    det = a * d - b * b
+    c0, c1 = C[..., 0], C[..., 1]
+    return (
+        xp.stack([(d[..., None] * c0 - b[..., None] * c1), (a[..., None] * c1 - b[..., None] * c0)], axis=-1)
+        / (det[..., None, None])
+    )
+
+
+def leading_update(x: Array, P: Array, y: Array, R: Array) -> Array:
+    """Kalman update for ``y = x[..., :m] + v`` (``H = [I 0]``), Joseph form written for that H.
+
+    Equals :func:`linear_update` with ``H = [I_m 0]`` at a fraction of the cost:
+    ``P - K P_m. - (K P_m.)^T + K S K^T`` with ``P_m.`` the first m rows of P.
+    """
+    xp = namespace(x, P, y)
+    m = y.shape[-1]
+    Pxm = P[..., :, :m]
+    S = P[..., :m, :m] + R
+    K = _right_divide(Pxm, S)
+    x_new = x + xp.matmul(K, (y - x[..., :m])[..., None])[..., 0]
+    A = xp.matmul(K, xp.matrix_transpose(Pxm))
+    P_new = P - A - xp.matrix_transpose(A) + xp.matmul(xp.matmul(K, S), xp.matrix_transpose(K))
+    return x_new, symmetrise(P_new)
 
 
 def linear_update(x: Array, P: Array, H: Array, y: Array, R: Array) -> tuple[Array, Array]:

@@ -1,0 +1,168 @@
+"""JAX driver for the same closed-loop step: ``jit``, ``lax.scan`` over time, trials sharded over devices.
+
+The maths is :func:`robustrack.closed_loop.step`, unchanged. This driver:
+
+* vmaps the step over trials with the trial axis stored **last**, so XLA
+  vectorises the elementwise maths across trials (the step itself stays
+  batch-first and sees one trial);
+* scans it over a chunk of steps inside one ``jit``;
+* splits the trials over every device: on a CPU, over one XLA host device per
+  core (``--xla_force_host_platform_device_count``, set before JAX starts);
+  on a GPU, over the GPUs, with no code change;
+* uses float64 and the persistent compilation cache (a repeated run does not
+  recompile; ``ROBUSTRACK_JAX_CACHE`` overrides its folder).
+
+Noise is drawn on the host by the same per-trial generators as the numpy
+driver, so both backends see identical measurements.
+"""
+
+from __future__ import annotations
+
+import os
+import sys
+import time
+from collections.abc import Callable, Sequence
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from robustrack import closed_loop
+from robustrack.config import Scenario
+
+__all__ = ["device_description", "run_jax", "setup"]
+
+SHARED = ("z_ref", "dz_ref", "ddz_ref")
+BLOCK_PER_DEVICE = 256
+
+
+def setup() -> Any:
+    """Import and configure JAX (x64, host devices, compilation cache); return the module."""
+    if "jax" not in sys.modules:
+        flags = os.environ.get("XLA_FLAGS", "")
+        if "xla_force_host_platform_device_count" not in flags:
+            # One host device per core: splitting the trials over them uses both cores (XLA's own
+            # threading does not help this loop).
+            os.environ["XLA_FLAGS"] = f"{flags} --xla_force_host_platform_device_count={os.cpu_count() or 1}".strip()
+    try:
+        import jax
+    except ImportError:
+        raise RuntimeError("the JAX backend needs JAX: pip install 'robustrack[jax]'") from None
+    jax.config.update("jax_enable_x64", True)
+    cache = os.environ.get("ROBUSTRACK_JAX_CACHE", str(Path.home() / ".cache" / "robustrack" / "jax"))
+    jax.config.update("jax_compilation_cache_dir", cache)
+    jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.0)
+    return jax
+
+
+def device_description() -> str:
+    """E.g. 'cpu x 2' or 'gpu x 1 (NVIDIA ...)'."""
+    jax = setup()
+    devs = jax.devices()
+    kind = devs[0].platform
+    name = getattr(devs[0], "device_kind", "")
+    return f"{kind} x {len(devs)}" + (f" ({name})" if kind != "cpu" and name else "")
+
+
+def run_jax(
+    scenario: Scenario,
+    truth: np.ndarray,
+    noise_chunks: Callable[[int], np.ndarray],
+    sinks: Sequence[Any],
+    progress: Callable[[int], None] | None,
+    chunk_steps: int,
+    corrupt_at: dict[int, np.ndarray],
+) -> tuple[np.ndarray, np.ndarray, dict[str, Any]]:
+    """Run every chunk on JAX; return (failure, failure_step, extras with compile time and device)."""
+    jax = setup()
+    import jax.numpy as jnp
+    from jax.sharding import Mesh, NamedSharding
+    from jax.sharding import PartitionSpec as Spec
+
+    sim = scenario.simulation
+    T, N = sim.trials, sim.n_steps
+    n_records = N + 1
+    params = closed_loop.LoopParams.from_scenario(scenario)
+    pos_every, joint_every = params.every(scenario)
+    devs = jax.devices()
+    D = len(devs)
+    # Trials run in blocks of at most BLOCK_PER_DEVICE per device: on this 2-core VM the CPU
+    # runtime stalls (waits forever, no CPU use) once one device holds more than about 300
+    # trials (docs/performance.md); blocks also keep one compiled shape for any trial count.
+    B = min(-(-T // D), BLOCK_PER_DEVICE) * D
+    n_blocks = -(-T // B)
+    Tp = n_blocks * B
+    mesh = Mesh(np.asarray(devs), ("t",))
+
+    def shard(a: np.ndarray) -> Any:
+        return jax.device_put(a, NamedSharding(mesh, Spec(*([None] * (a.ndim - 1)), "t")))
+
+    truth_p = np.concatenate([truth, np.broadcast_to(truth[:1], (Tp - T, 5))]) if Tp > T else truth
+    carry0 = closed_loop.init_carry(params, B)
+    carries = [{k: shard(np.moveaxis(v, 0, -1)) for k, v in carry0.items()} for _ in range(n_blocks)]
+    truths = [shard(np.moveaxis(truth_p[i * B : (i + 1) * B], 0, -1)) for i in range(n_blocks)]
+
+    inp_axes = {"k": None, "noise": -1, "fire_pos": None, "fire_joint": None, "last": None, "corrupt": -1}
+
+    def body(truth_t: Any, c: Any, xs: Any) -> tuple[Any, Any]:
+        active = xs.pop("active")
+        vstep = jax.vmap(
+            lambda tr, cc, ii: closed_loop.step(params, tr, cc, ii), in_axes=(-1, -1, inp_axes), out_axes=-1
+        )
+        new, rec = vstep(truth_t, c, xs)
+        new = jax.tree.map(lambda n, o: jnp.where(active, n, o), new, c)
+        return new, rec
+
+    @jax.jit
+    def run_chunk(c: Any, truth_t: Any, xs: Any) -> tuple[Any, Any]:
+        return jax.lax.scan(lambda cc, x: body(truth_t, cc, dict(x)), c, xs)
+
+    S = min(chunk_steps, n_records)
+    compiled = None
+    compile_s = 0.0
+    for c0 in range(0, n_records, S):
+        S_real = min(S, n_records - c0)
+        k = np.arange(c0, c0 + S)
+        noise = np.zeros((S, Tp, 4))
+        noise[:S_real, :T] = noise_chunks(S_real)
+        corrupt = np.zeros((S, Tp), dtype=bool)
+        for j in range(S_real):
+            if c0 + j in corrupt_at:
+                corrupt[j, :T] = corrupt_at[c0 + j]
+        shared_xs = {
+            "k": jnp.asarray(k),
+            "fire_pos": jnp.asarray((pos_every > 0) & (k % max(pos_every, 1) == 0)),
+            "fire_joint": jnp.asarray((joint_every > 0) & (k % max(joint_every, 1) == 0)),
+            "last": jnp.asarray(k >= N),
+            "active": jnp.asarray(k <= N),
+        }
+        parts = []
+        for i in range(n_blocks):
+            blk = slice(i * B, (i + 1) * B)
+            xs = {
+                **shared_xs,
+                "noise": shard(np.moveaxis(noise[:, blk], 1, -1)),
+                "corrupt": shard(corrupt[:, blk]),
+            }
+            if compiled is None:
+                t0 = time.perf_counter()
+                compiled = run_chunk.lower(carries[i], truths[i], xs).compile()
+                compile_s = time.perf_counter() - t0
+            carries[i], recs = compiled(carries[i], truths[i], xs)
+            parts.append(recs)
+        chunk = {}
+        for name in parts[0]:
+            if name in SHARED:
+                chunk[name] = np.asarray(parts[0][name])[:S_real, ..., 0]
+            else:
+                arr = np.concatenate([np.asarray(p[name]) for p in parts], axis=-1)[:S_real]
+                chunk[name] = np.moveaxis(arr, -1, 1)[:, :T]
+        chunk["t"] = np.arange(c0, c0 + S_real) * sim.dt_s
+        for sink in sinks:
+            sink(c0, chunk)
+        if progress is not None:
+            progress(c0 + S_real)
+    carry = {k: np.concatenate([np.asarray(c[k]) for c in carries], axis=-1) for k in ("failure", "failure_step")}
+    failure = np.asarray(carry["failure"])[:T]
+    failure_step = np.asarray(carry["failure_step"])[:T]
+    return failure, failure_step, {"compile_s": compile_s, "device": device_description()}

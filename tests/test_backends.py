@@ -1,0 +1,64 @@
+"""The JAX backend and a filterpy per-trial loop agree with the numpy reference on identical measurements."""
+
+from __future__ import annotations
+
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+from conftest import Collect
+
+from robustrack import simulate
+from robustrack.config import Scenario
+
+SCRIPTS = Path(__file__).resolve().parents[1] / "scripts"
+
+
+def _records(sc: Scenario, **kw: object) -> Collect:
+    sink = Collect()
+    simulate.run(sc, [sink], **kw)
+    return sink
+
+
+def test_numpy_trial_blocks_do_not_change_results() -> None:
+    sc = Scenario().with_overrides(simulation={"duration_s": 1.0, "trials": 5})
+    a, b = _records(sc, block_trials=2), _records(sc, block_trials=1024)
+    for name in ("x_hat", "P_diag", "u", "nees"):
+        np.testing.assert_array_equal(a[name], b[name])
+
+
+@pytest.mark.parametrize("config", ["both", "position_only"])
+def test_jax_backend_equals_numpy(config: str) -> None:
+    pytest.importorskip("jax")
+    sc = Scenario().with_overrides(simulation={"duration_s": 3.0, "trials": 3})
+    if config == "position_only":
+        sc = sc.with_overrides(sensors={"joint": {"enabled": False}})
+    ref = _records(sc)
+    jx = _records(sc, backend="jax", force_covariance_failure={})
+    for name in ("x_hat", "P_diag", "u", "q", "z_hat", "y_pos"):
+        np.testing.assert_allclose(jx[name], ref[name], rtol=0, atol=1e-10, err_msg=name)
+    np.testing.assert_allclose(jx["nees"], ref["nees"], rtol=1e-10)
+
+
+def test_jax_backend_reports_a_forced_failure_like_numpy() -> None:
+    pytest.importorskip("jax")
+    sc = Scenario().with_overrides(simulation={"duration_s": 1.0, "trials": 3})
+    a = simulate.run(sc, force_covariance_failure={1: 20})
+    b = simulate.run(sc, backend="jax", force_covariance_failure={1: 20})
+    np.testing.assert_array_equal(a.failure, b.failure)
+    np.testing.assert_array_equal(a.failure_step, b.failure_step)
+    assert list(b.failure) == [0, simulate.Failure.COVARIANCE_NOT_PD, 0]
+
+
+def test_filterpy_loop_equals_robustrack_on_identical_measurements() -> None:
+    pytest.importorskip("filterpy")
+    sys.path.insert(0, str(SCRIPTS))
+    from filterpy_reference import run_filterpy
+
+    sc = Scenario().with_overrides(simulation={"duration_s": 2.0, "trials": 2, "seed": 4})
+    ours = _records(sc)
+    for trial in range(2):
+        ref = run_filterpy(sc, trial)
+        np.testing.assert_allclose(ours["x_hat"][:, trial], ref["x_hat"], rtol=0, atol=1e-10)
+        np.testing.assert_allclose(ours["u"][:, trial], ref["u"], rtol=0, atol=1e-10)
