@@ -187,16 +187,20 @@ class RunLog:
         return "x_hat" in self.series
 
 
-def read_log(path: str | Path) -> RunLog:
-    """Read a complete log into arrays, or raise :class:`LogError` naming the file and the reason."""
-    path = Path(path)
+def _open_h5(path: Path) -> h5py.File:
+    """Open an HDF5 file for reading, or raise :class:`LogError` (missing file, not HDF5)."""
     if not path.is_file():
         raise LogError(f"{path}: no such file")
     try:
-        f = h5py.File(path, "r")
+        return h5py.File(path, "r")
     except OSError:
         raise LogError(f"{path}: not an HDF5 file") from None
-    with f:
+
+
+def read_log(path: str | Path) -> RunLog:
+    """Read a complete log into arrays, or raise :class:`LogError` naming the file and the reason."""
+    path = Path(path)
+    with _open_h5(path) as f:
         if "robustrack_schema" not in f.attrs:
             raise LogError(f"{path}: not a robustrack log (no 'robustrack_schema' attribute)")
         schema = int(f.attrs["robustrack_schema"])
@@ -260,13 +264,7 @@ def write_pole_cloud(path: Path, poles: np.ndarray, report: dict[str, Any]) -> N
 def read_pole_cloud(path: Path) -> tuple[np.ndarray, dict[str, Any]]:
     """The pole cloud (N, 6) complex and the gain report, or :class:`LogError`."""
     path = Path(path)
-    if not path.is_file():
-        raise LogError(f"{path}: no such file")
-    try:
-        f = h5py.File(path, "r")
-    except OSError:
-        raise LogError(f"{path}: not an HDF5 file") from None
-    with f:
+    with _open_h5(path) as f:
         if int(f.attrs.get("robustrack_poles", -1)) != POLES_FORMAT:
             raise LogError(f"{path}: not a robustrack pole-cloud file (format {POLES_FORMAT})")
         return f["poles_real"][()] + 1j * f["poles_imag"][()], json.loads(f.attrs["report_json"])

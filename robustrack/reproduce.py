@@ -46,6 +46,15 @@ def _param_table(report: dict[str, Any], std0: np.ndarray) -> tuple[np.ndarray, 
     return np.median(err, axis=0) / std0, std0 / np.median(std, axis=0)
 
 
+def _inside_3sigma(label: str, r: dict[str, Any]) -> Row:
+    frac = _med(r, "within_3sigma_fraction")
+    return (label, "yes", f"median {100 * frac:.1f} % of steps", _verdict(frac >= 0.95))
+
+
+def _ratios(names: tuple[str, ...], values: np.ndarray) -> str:
+    return "median abs(err)/prior std " + ", ".join(f"{n} {e:.3f}" for n, e in zip(names, values, strict=True))
+
+
 def claims(runs: dict[str, dict[str, Any]], paper_gain: dict[str, Any], std0: np.ndarray) -> list[Row]:
     """Rows (claim, the paper's figure, measured, verdict) for NOTES.md section 7."""
     rows: list[Row] = []
@@ -141,21 +150,11 @@ def claims(runs: dict[str, dict[str, Any]], paper_gain: dict[str, Any], std0: np
             (
                 "both sensors: all 5 parameters converge",
                 "std near 0",
-                "median abs(err)/prior std "
-                + ", ".join(f"{n} {e:.3f}" for n, e in zip(PARAM_NAMES, err, strict=True))
-                + "; std shrunk "
-                + ", ".join(f"{s:.0f}x" for s in shrink),
+                _ratios(PARAM_NAMES, err) + "; std shrunk " + ", ".join(f"{s:.0f}x" for s in shrink),
                 _verdict(bool(np.all(err < 0.1) and np.all(shrink >= 10))),
             )
         )
-        rows.append(
-            (
-                "both sensors: errors inside 3 sigma",
-                "yes",
-                f"median {100 * _med(r, 'within_3sigma_fraction'):.1f} % of steps",
-                _verdict(_med(r, "within_3sigma_fraction") >= 0.95),
-            )
-        )
+        rows.append(_inside_3sigma("both sensors: errors inside 3 sigma", r))
     if "position_only" in runs:
         r = runs["position_only"]
         err, _ = _param_table(r, std0)
@@ -174,18 +173,11 @@ def claims(runs: dict[str, dict[str, Any]], paper_gain: dict[str, Any], std0: np
             (
                 "position only: parameter errors larger but bounded",
                 "larger, bounded",
-                "median abs(err)/prior std " + ", ".join(f"{n} {e:.3f}" for n, e in zip(PARAM_NAMES, err, strict=True)),
+                _ratios(PARAM_NAMES, err),
                 _verdict(bool(np.all(err < 1.0)) and (both_err is None or larger)),
             )
         )
-        rows.append(
-            (
-                "position only: inside 3 sigma",
-                "yes",
-                f"median {100 * _med(r, 'within_3sigma_fraction'):.1f} % of steps",
-                _verdict(_med(r, "within_3sigma_fraction") >= 0.95),
-            )
-        )
+        rows.append(_inside_3sigma("position only: inside 3 sigma", r))
     if "joint_only" in runs:
         r = runs["joint_only"]
         err, shrink = _param_table(r, std0)
@@ -193,8 +185,7 @@ def claims(runs: dict[str, dict[str, Any]], paper_gain: dict[str, Any], std0: np
             (
                 "joint only: a, b, d converge",
                 "yes",
-                "median abs(err)/prior std "
-                + ", ".join(f"{n} {e:.3f}" for n, e in zip(PARAM_NAMES[:3], err[:3], strict=True)),
+                _ratios(PARAM_NAMES[:3], err[:3]),
                 _verdict(bool(np.all(err[:3] < 0.1))),
             )
         )

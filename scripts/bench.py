@@ -73,11 +73,16 @@ def reference(trials: int, duration: float, backends: list[str]) -> dict:
     t0 = time.perf_counter()
     refs = [run_filterpy(sc, k) for k in range(trials)]
     wall = time.perf_counter() - t0
-    out = {"trials": trials, "duration_s": duration, "wall_s": wall,
-           "us_per_trial_step": 1e6 * wall / (trials * sc.simulation.n_steps), "max_abs_diff": {}}
+    out = {
+        "trials": trials,
+        "duration_s": duration,
+        "wall_s": wall,
+        "us_per_trial_step": 1e6 * wall / (trials * sc.simulation.n_steps),
+        "max_abs_diff": {},
+    }
     for backend in backends:
         chunks: list[np.ndarray] = []
-        simulate.run(sc, [lambda start, c: chunks.append(c["x_hat"])], backend=backend)
+        simulate.run(sc, [lambda start, c, chunks=chunks: chunks.append(c["x_hat"])], backend=backend)
         ours = np.concatenate(chunks)
         out["max_abs_diff"][backend] = float(max(np.abs(ours[:, k] - refs[k]["x_hat"]).max() for k in range(trials)))
     return out
@@ -107,8 +112,16 @@ def main() -> None:
     rows = []
     for backend in backends:
         for n in (int(x) for x in args.trials.split(",")):
-            cmd = [sys.executable, __file__, "--one", backend, str(n), str(args.duration), "--log-every",
-                   str(args.log_every)]
+            cmd = [
+                sys.executable,
+                __file__,
+                "--one",
+                backend,
+                str(n),
+                str(args.duration),
+                "--log-every",
+                str(args.log_every),
+            ]
             res = subprocess.run(cmd, capture_output=True, text=True, check=False, env=os.environ.copy())
             if res.returncode != 0:
                 print(res.stderr, file=sys.stderr)
@@ -125,8 +138,12 @@ def main() -> None:
             print("filterpy not installed (pip install 'robustrack[bench]'): no reference loop", file=sys.stderr)
         else:
             ref = reference(args.ref_trials, args.ref_duration or args.duration, backends)
-    machine = {"machine": platform.machine(), "cpus": os.cpu_count(), "python": platform.python_version(),
-               "numpy": np.__version__}
+    machine = {
+        "machine": platform.machine(),
+        "cpus": os.cpu_count(),
+        "python": platform.python_version(),
+        "numpy": np.__version__,
+    }
     result = {"machine": machine, "runs": rows, "filterpy_reference": ref}
     if ref is not None:
         for r in rows:
@@ -134,20 +151,30 @@ def main() -> None:
     if args.json:
         print(json.dumps(result, indent=2))
         return
-    print(f"machine: {machine['machine']}, {machine['cpus']} CPUs, Python {machine['python']}, numpy {machine['numpy']}")
-    print(f"both sensors, dt 0.01 s, {args.duration:g} s simulated" +
-          (f", HDF5 log every {args.log_every} steps" if args.log_every else ", no log"))
-    head = (f"{'backend':8s} {'trials':>6s} {'wall [s]':>9s} {'compile [s]':>11s} {'us/trial-step':>13s} "
-            f"{'peak RSS [MB]':>13s} {'log [MB]':>9s} {'x filterpy':>10s}")
+    print(
+        f"machine: {machine['machine']}, {machine['cpus']} CPUs, Python {machine['python']}, numpy {machine['numpy']}"
+    )
+    print(
+        f"both sensors, dt 0.01 s, {args.duration:g} s simulated"
+        + (f", HDF5 log every {args.log_every} steps" if args.log_every else ", no log")
+    )
+    head = (
+        f"{'backend':8s} {'trials':>6s} {'wall [s]':>9s} {'compile [s]':>11s} {'us/trial-step':>13s} "
+        f"{'peak RSS [MB]':>13s} {'log [MB]':>9s} {'x filterpy':>10s}"
+    )
     print(head)
     print("-" * len(head))
     for r in rows:
         sp = f"{r['speedup_vs_filterpy']:10.0f}" if "speedup_vs_filterpy" in r else f"{'-':>10s}"
-        print(f"{r['backend']:8s} {r['trials']:6d} {r['wall_s']:9.2f} {r['compile_s']:11.2f} "
-              f"{r['us_per_trial_step']:13.2f} {r['peak_rss_mb']:13.0f} {r['log_mb']:9.1f} {sp}")
+        print(
+            f"{r['backend']:8s} {r['trials']:6d} {r['wall_s']:9.2f} {r['compile_s']:11.2f} "
+            f"{r['us_per_trial_step']:13.2f} {r['peak_rss_mb']:13.0f} {r['log_mb']:9.1f} {sp}"
+        )
     if ref is not None:
-        print(f"filterpy  {ref['trials']:6d} {ref['wall_s']:9.2f} {'-':>11s} {ref['us_per_trial_step']:13.2f}"
-              f"   (per-trial loop, {ref['duration_s']:g} s)")
+        print(
+            f"filterpy  {ref['trials']:6d} {ref['wall_s']:9.2f} {'-':>11s} {ref['us_per_trial_step']:13.2f}"
+            f"   (per-trial loop, {ref['duration_s']:g} s)"
+        )
         for b, d in ref["max_abs_diff"].items():
             print(f"largest |estimate difference| {b} vs filterpy on identical measurements: {d:.2e}")
 
