@@ -121,9 +121,8 @@ class ParamPrior(_Model):
 
     def mean(self, truth: float) -> float:
         """The initial estimate, resolved against the true value."""
-        if self.estimate is not None:
-            return self.estimate
-        assert self.offset_pct is not None  # guaranteed by _one_of
+        if self.offset_pct is None:  # _one_of guarantees that then estimate is set
+            return float(self.estimate)  # type: ignore[arg-type]
         return truth * (1.0 + self.offset_pct / 100.0)
 
 

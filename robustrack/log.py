@@ -97,16 +97,21 @@ class LogWriter:
         t.attrs["units"] = "s"
         return self
 
+    def _open(self) -> h5py.File:
+        if self.file is None:
+            raise RuntimeError("LogWriter is used outside its 'with' block")
+        return self.file
+
     def _dataset(self, name: str, value: np.ndarray) -> h5py.Dataset:
-        assert self.file is not None
         path, trail, desc, per_trial = SERIES[name]
-        if path in self.file:
-            return self.file[path]
+        f = self._open()
+        if path in f:
+            return f[path]
         lead = (self.n_logged, self.trials) if per_trial else (self.n_logged,)
         shape = (*lead, *trail)
         rows = max(1, min(self.n_logged, (1 << 18) // max(1, int(np.prod(shape[1:])))))
         chunks = (min(rows, 1024), *shape[1:])
-        ds = self.file.create_dataset(
+        ds = f.create_dataset(
             path,
             shape,
             dtype=self.dtype,
@@ -121,14 +126,14 @@ class LogWriter:
         return ds
 
     def __call__(self, start: int, chunk: dict[str, np.ndarray]) -> None:
-        assert self.file is not None, "use LogWriter as a context manager"
+        f = self._open()
         idx = np.arange(start, start + chunk["t"].shape[0])
         keep = idx % self.log_every == 0
         if not keep.any():
             return
         lo = int(idx[keep][0]) // self.log_every
         hi = lo + int(keep.sum())
-        self.file["time"][lo:hi] = chunk["t"][keep]
+        f["time"][lo:hi] = chunk["t"][keep]
         for name, value in chunk.items():
             if name == "t":
                 continue
@@ -144,8 +149,7 @@ class LogWriter:
         metrics: dict[str, Any],
     ) -> None:
         """Store the per-trial results and metrics, mark complete, rename to the final name."""
-        assert self.file is not None
-        f = self.file
+        f = self._open()
         tg = f.create_group("trials")
         tg.create_dataset("true_params", data=true_params).attrs["description"] = "true [a, b, d, L1, L2]"
         tg.create_dataset("failure", data=failure).attrs["description"] = (

@@ -101,7 +101,8 @@ class MetricsAccumulator:
         self.q1_last = chunk["q"][-1, :, 0].copy()
         if not self.filter_mode:
             return
-        assert self.true_params is not None, "set_truth() before the first chunk"
+        if self.true_params is None:
+            raise RuntimeError("MetricsAccumulator.set_truth() must be called before the first chunk")
         est = np.linalg.norm(chunk["z_hat"] - chunk["z"], axis=-1)
         self.est_max = np.maximum(self.est_max, est.max(axis=0))
         self.est_final_sum += est[final].sum(axis=0)

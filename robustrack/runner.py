@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import contextlib
 import platform
 from collections.abc import Callable
 from pathlib import Path
@@ -54,10 +55,10 @@ def execute(
         )
 
     sinks: list[simulate.Sink] = [acc]
-    if writer is not None:
-        sinks.append(writer)
-        writer.__enter__()
-    try:
+    with contextlib.ExitStack() as stack:
+        if writer is not None:
+            # Leaving the block without finish() (Ctrl-C, an error) removes the partial file.
+            sinks.append(stack.enter_context(writer))
         # The accumulator needs the trials' true parameters before the first chunk.
         acc.set_truth(simulate.sample_truth(scenario))
         result = simulate.run(scenario, sinks, progress=progress, **run_options)
@@ -92,6 +93,3 @@ def execute(
                 metrics=report,
             )
         return report
-    finally:
-        if writer is not None:
-            writer.__exit__(None, None, None)

@@ -1,10 +1,12 @@
 """The closed-loop time loop over all trials at once, with seeded per-trial noise streams.
 
-One Python loop over time steps; every array inside carries the trial axis
-first: truth (T, 4), estimate (T, 9), covariance (T, 9, 9), sigma points
-(T, 19, 9). Results leave the loop in chunks of records, handed to *sinks*
-(the HDF5 writer, the metrics accumulator), so memory does not grow with the
-run's length and this module writes no files.
+The maths of a step is :func:`robustrack.closed_loop.step`; this module
+drives it: on numpy, one Python loop over time steps with every array
+carrying the trial axis first (truth (T, 4), estimate (T, 9), covariance
+(T, 9, 9), sigma points (T, 19, 9)); on JAX, ``robustrack.backend_jax``.
+Results leave the loop in chunks of records, handed to *sinks* (the HDF5
+writer, the metrics accumulator), so memory does not grow with the run's
+length and this module writes no files.
 
 Step k (time t_k = k dt), for k = 0..N (N = duration / dt, so N + 1 records):
 
@@ -12,8 +14,9 @@ Step k (time t_k = k dt), for k = 0..N (N = duration / dt, so N + 1 records):
 2. the filter updates its estimate with them (at k = 0 from the prior);
 3. the controller computes the torque u_k from the estimate (or, in mode
    'perfect', from the truth) and the reference at t_k;
-4. for k < N, the truth advances over dt with u_k held (RK4, ``substeps``),
-   and the filter predicts through one RK4 step with the same u_k.
+4. the truth advances over dt with u_k held (RK4, ``substeps``), and the
+   filter predicts through one RK4 step with the same u_k (after the last
+   record this only feeds a carry that is discarded).
 
 Trial k's noise comes from ``SeedSequence(seed + k)``, so trial k of a batch
 equals a one-trial run with seed ``seed + k``.
@@ -39,9 +42,9 @@ class Failure(IntEnum):
     """Why a trial stopped counting (0: it did not)."""
 
     OK = 0
-    COVARIANCE_NOT_PD = 1
-    DIVERGED = 2
-    JACOBIAN_SINGULAR = 3
+    COVARIANCE_NOT_PD = closed_loop.COVARIANCE_NOT_PD
+    DIVERGED = closed_loop.DIVERGED
+    JACOBIAN_SINGULAR = closed_loop.JACOBIAN_SINGULAR
 
     @property
     def label(self) -> str:
