@@ -447,7 +447,9 @@ def design(
     """
     options = options or SynthesisOptions()
     t0 = time.perf_counter()
-    samples = sample_uncertainty(scenario, n, seed)
+    # A full K behaves differently at every q1 (I~(q1) = R I~(0) R^T): design it over random q1.
+    full_design = given_K is None and options.structure == "full"
+    samples = sample_uncertainty(scenario, n, seed, random_q1=full_design)
     cover = fit_cover(samples.I_tilde, cover_method)
     vertices = hull_vertices(samples.I_tilde)
     if given_K is None:
@@ -472,6 +474,7 @@ def design(
         "samples": {
             "n": n,
             "seed": seed,
+            "random_q1": full_design,
             "elbow_range_rad": list(samples.elbow_range),
             "I_tilde_eig_range": [
                 float(np.linalg.eigvals(samples.I_tilde).real.min()),

@@ -154,3 +154,10 @@ def test_gain_file_round_trip_into_run(tmp_path: Path) -> None:
     (tmp_path / "sc2.yaml").write_text("controller: {gain_file: bad.yaml}\n")
     res = runner.invoke(app, ["run", str(tmp_path / "sc2.yaml")])
     assert res.exit_code == 2 and "2x6 matrix" in res.output
+
+
+def test_full_gain_is_designed_over_random_shoulder_angles() -> None:
+    """A full 2x6 K is not the same at every q1: designed at q1 = 0 only it would lose its decay rate."""
+    report, _ = gain.design(Scenario(), n=3000, seed=2, options=gain.SynthesisOptions(structure="full"))
+    assert not report["block_isotropic"] and report["samples"]["random_q1"]
+    assert report["poles_random_q1"]["max_real"] < -0.25 + 1e-3
