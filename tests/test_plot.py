@@ -41,6 +41,13 @@ def test_every_figure_kind_is_written(logs: dict[str, Path], tmp_path: Path) -> 
     assert all((tmp_path / n).stat().st_size > 10_000 for n in names)
 
 
+@pytest.mark.parametrize("fmt", ["pdf", "svg"])
+def test_vector_formats(logs: dict[str, Path], tmp_path: Path, fmt: str) -> None:
+    res = runner.invoke(app, ["plot", str(logs["perfect"]), "--format", fmt, "--out", str(tmp_path)])
+    assert res.exit_code == 0, res.output
+    assert (tmp_path / f"perfect_tracking.{fmt}").stat().st_size > 5_000
+
+
 def test_plotted_lines_equal_the_logged_data(logs: dict[str, Path]) -> None:
     log = read_log(logs["both"])
     s = log.series

@@ -111,3 +111,29 @@ def test_perfect_mode_reproduces_fig3_over_a_turn() -> None:
     assert abs(m["elbow_min_rad"] - 1.28) < 0.02 and abs(m["elbow_max_rad"] - 2.74) < 0.02
     assert m["link1_turns"] > 1.0
     assert m["tracking_error_final_m"] < 0.01 * m["tracking_error_max_m"]
+
+
+def test_sampled_truth_differs_per_trial_and_is_reproducible(short_filter: Scenario) -> None:
+    sc = short_filter.with_overrides(simulation={"trials": 4, "truth": "sampled", "seed": 3})
+    p = simulate.sample_truth(sc)
+    assert p.shape == (4, 5) and len({tuple(r) for r in p}) == 4
+    z = (p - sc.prior_mean()[4:]) / sc.prior_std()[4:]
+    assert np.all(np.abs(z) <= 3.0)
+    np.testing.assert_array_equal(p, simulate.sample_truth(sc))
+    # Trial k of the batch has the truth of a one-trial run with seed + k.
+    single = simulate.sample_truth(sc.with_overrides(simulation={"trials": 1, "seed": 5}))
+    np.testing.assert_array_equal(p[2], single[0])
+    report = execute(sc, None)
+    assert all(m["status"] == "ok" for m in report["per_trial"])
+
+
+def test_every_trial_failing_exits_non_zero(tmp_path: Path) -> None:
+    from typer.testing import CliRunner
+
+    from robustrack.cli import app
+
+    path = tmp_path / "tight.yaml"
+    path.write_text("filter: {divergence_sigma: 0.01}\nsimulation: {duration_s: 1, trials: 2}\n")
+    res = CliRunner().invoke(app, ["run", str(path), "--no-log"])
+    assert res.exit_code == 1
+    assert "diverged at step 0" in res.output and "every trial failed" in res.output
