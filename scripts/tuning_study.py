@@ -6,6 +6,7 @@ the fraction of steps whose trial-averaged NEES lies in its 95 % band), the
 fraction of steps inside 3 sigma and the final errors of a and L1.
 
     python scripts/tuning_study.py --trials 20 --duration 100
+    python scripts/tuning_study.py --trials 20 --duration 400 --only 4   # the long-run check
 """
 
 from __future__ import annotations
@@ -17,13 +18,19 @@ import numpy as np
 from robustrack.config import Scenario
 from robustrack.runner import execute
 
+
+def _walk(var: float) -> dict:
+    return {"param_noise_var": dict.fromkeys(("a", "b", "d", "L1", "L2"), var)}
+
+
 VARIANTS: list[tuple[str, dict]] = [
-    ("param var 0", {"param_noise_var": {k: 0.0 for k in ("a", "b", "d", "L1", "L2")}}),
-    ("param var 1e-12", {"param_noise_var": {k: 1e-12 for k in ("a", "b", "d", "L1", "L2")}}),
-    ("param var 1e-10 (default)", {}),
-    ("param var 1e-8", {"param_noise_var": {k: 1e-8 for k in ("a", "b", "d", "L1", "L2")}}),
-    ("+ rate noise std 1e-3 rad/s", {"rate_noise_std_rad_s": 1e-3}),
-    ("propagated sigma points", {"update_sigma_points": "propagated"}),
+    ("param var 0", _walk(0.0)),
+    ("param var 1e-12 (default)", _walk(1e-12)),
+    ("param var 1e-11", _walk(1e-11)),
+    ("param var 1e-10", _walk(1e-10)),
+    ("param var 1e-8", _walk(1e-8)),
+    ("1e-10 + rate noise std 1e-3 rad/s", {**_walk(1e-10), "rate_noise_std_rad_s": 1e-3}),
+    ("1e-10, propagated sigma points", {**_walk(1e-10), "update_sigma_points": "propagated"}),
 ]
 
 
@@ -32,6 +39,7 @@ def main() -> None:
     ap.add_argument("--trials", type=int, default=20)
     ap.add_argument("--duration", type=float, default=100.0)
     ap.add_argument("--config", default=None, help="scenario YAML (default: the paper's)")
+    ap.add_argument("--only", type=int, default=len(VARIANTS), help="run the first N settings only")
     args = ap.parse_args()
     from robustrack.config import load_scenario
 
@@ -40,7 +48,7 @@ def main() -> None:
         f"{'setting':30s} {'NEES mean':>9s} {'in band':>8s} {'in 3sig':>8s} "
         f"{'|a err| med':>11s} {'a std':>9s} {'|L1 err| med':>12s} {'L1 std':>9s}"
     )
-    for name, filt in VARIANTS:
+    for name, filt in VARIANTS[: args.only]:
         sc = base.with_overrides(filter=filt, simulation={"trials": args.trials, "duration_s": args.duration})
         rep = execute(sc, None)
         pt = rep["per_trial"]
