@@ -44,6 +44,7 @@ __all__ = [
     "Simulation",
     "load_gain_file",
     "load_scenario",
+    "validate_scenario",
 ]
 
 #: Version of the gain-file format written by ``robustrack synth-gain``.
