@@ -32,7 +32,6 @@ from robustrack.config import Scenario
 
 __all__ = ["device_description", "run_jax", "setup"]
 
-SHARED = ("z_ref", "dz_ref", "ddz_ref")
 BLOCK_PER_DEVICE = 256
 
 
@@ -152,7 +151,7 @@ def run_jax(
             parts.append(recs)
         chunk = {}
         for name in parts[0]:
-            if name in SHARED:
+            if name in closed_loop.SHARED_RECORDS:
                 chunk[name] = np.asarray(parts[0][name])[:S_real, ..., 0]
             else:
                 arr = np.concatenate([np.asarray(p[name]) for p in parts], axis=-1)[:S_real]

@@ -28,10 +28,20 @@ from robustrack import arm, control, reference, ukf
 from robustrack._xp import namespace
 from robustrack.config import Scenario
 
-__all__ = ["COVARIANCE_NOT_PD", "DIVERGED", "JACOBIAN_SINGULAR", "LoopParams", "init_carry", "step"]
+__all__ = [
+    "COVARIANCE_NOT_PD",
+    "DIVERGED",
+    "JACOBIAN_SINGULAR",
+    "SHARED_RECORDS",
+    "LoopParams",
+    "init_carry",
+    "step",
+]
 
 Array = Any
 COVARIANCE_NOT_PD, DIVERGED, JACOBIAN_SINGULAR = 1, 2, 3
+#: Records of a step that have no trial axis (the reference is the same for every trial).
+SHARED_RECORDS = ("z_ref", "dz_ref", "ddz_ref")
 
 
 @dataclass(frozen=True)

@@ -107,9 +107,6 @@ def _draw_noise(rngs: list[np.random.Generator], steps: int) -> np.ndarray:
     return np.stack([rng.standard_normal((steps, 4)) for rng in rngs], axis=1)
 
 
-SHARED = ("z_ref", "dz_ref", "ddz_ref")  # records without a trial axis
-
-
 def run(
     scenario: Scenario,
     sinks: Sequence[Sink] = (),
@@ -176,7 +173,9 @@ def run(
             carries[b] = carry
             parts.append({name: np.stack(vals) for name, vals in buf.items()})
         chunk = {
-            name: parts[0][name] if name in SHARED else np.concatenate([p[name] for p in parts], axis=1)
+            name: parts[0][name]
+            if name in closed_loop.SHARED_RECORDS
+            else np.concatenate([p[name] for p in parts], axis=1)
             for name in parts[0]
         }
         chunk["t"] = np.arange(c0, c0 + S) * sim.dt_s
