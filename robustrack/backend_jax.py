@@ -88,7 +88,8 @@ def run_jax(
     # Trials run in blocks of at most BLOCK_PER_DEVICE per device: on this 2-core VM the CPU
     # runtime stalls (waits forever, no CPU use) once one device holds more than about 300
     # trials (docs/performance.md); blocks also keep one compiled shape for any trial count.
-    B = min(-(-T // D), BLOCK_PER_DEVICE) * D
+    per_device = BLOCK_PER_DEVICE if devs[0].platform == "cpu" else 1 << 20  # a GPU takes them all at once
+    B = min(-(-T // D), per_device) * D
     n_blocks = -(-T // B)
     Tp = n_blocks * B
     mesh = Mesh(np.asarray(devs), ("t",))
