@@ -54,6 +54,19 @@ def setup() -> Any:
     return jax
 
 
+def _warm_up(jax: Any) -> None:
+    """Start every device's runtime with a trivial computation.
+
+    The first execution in a process otherwise carries about 0.9 s of XLA
+    runtime start-up (measured: docs/performance.md), which is a one-off cost
+    like compilation, not a cost of the simulated steps.
+    """
+    import jax.numpy as jnp
+
+    for dev in jax.devices():
+        jax.jit(lambda x: jnp.sin(x) @ x.T)(jax.device_put(np.ones((4, 4)), dev)).block_until_ready()
+
+
 def device_description() -> str:
     """E.g. 'cpu x 2' or 'gpu x 1 (NVIDIA ...)'."""
     jax = setup()
@@ -73,11 +86,14 @@ def run_jax(
     corrupt_at: dict[int, np.ndarray],
 ) -> tuple[np.ndarray, np.ndarray, dict[str, Any]]:
     """Run every chunk on JAX; return (failure, failure_step, extras with compile time and device)."""
-    jax = setup()
+    t_start = time.perf_counter()
+    jax = setup()  # the first call imports JAX: a one-off start-up cost
     import jax.numpy as jnp
     from jax.sharding import Mesh, NamedSharding
     from jax.sharding import PartitionSpec as Spec
 
+    _warm_up(jax)
+    startup_s = time.perf_counter() - t_start
     sim = scenario.simulation
     T, N = sim.trials, sim.n_steps
     n_records = N + 1
@@ -165,4 +181,5 @@ def run_jax(
     carry = {k: np.concatenate([np.asarray(c[k]) for c in carries], axis=-1) for k in ("failure", "failure_step")}
     failure = np.asarray(carry["failure"])[:T]
     failure_step = np.asarray(carry["failure_step"])[:T]
-    return failure, failure_step, {"compile_s": compile_s, "device": device_description()}
+    # compile_s: JAX's one-off costs, kept out of the per-step figure: runtime start-up and compilation.
+    return failure, failure_step, {"compile_s": startup_s + compile_s, "device": device_description()}

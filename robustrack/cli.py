@@ -143,7 +143,7 @@ def run(
         line = (
             f"backend {r['backend']} on {r['device']}: wall time {r['wall_time_s']:.2f} s, "
             f"{r['us_per_trial_step']:.2f} us per trial-step"
-            + (f" (compile {r['compile_s']:.1f} s)" if r["compile_s"] else "")
+            + (f" (JAX start-up and compile {r['compile_s']:.1f} s)" if r["compile_s"] else "")
         )
         if "nees_mean" in r:
             line += (
