@@ -82,17 +82,10 @@ def forward_dynamics(q: Array, w: Array, u: Array, abd: Array) -> Array:
     positive for any physical arm (a - d = I1 + m1 r1^2 + m2 L1^2 > b^2 / d).
     """
     xp = namespace(q, w, u, abd)
-    a, b, d = abd[..., 0], abd[..., 1], abd[..., 2]
-    c2 = xp.cos(q[..., 1])
-    s2 = xp.sin(q[..., 1])
-    w1, w2 = w[..., 0], w[..., 1]
-    bs2 = b * s2
-    r1 = u[..., 0] + bs2 * (2.0 * w1 * w2 + w2 * w2)
-    r2 = u[..., 1] - bs2 * w1 * w1
-    m11 = a + 2.0 * b * c2
-    m12 = d + b * c2
-    det = m11 * d - m12 * m12
-    return xp.stack([(d * r1 - m12 * r2) / det, (m11 * r2 - m12 * r1) / det], axis=-1)
+    dw1, dw2 = _accelerations(
+        xp, q[..., 1], w[..., 0], w[..., 1], u[..., 0], u[..., 1], abd[..., 0], abd[..., 1], abd[..., 2]
+    )
+    return xp.stack([dw1, dw2], axis=-1)
 
 
 def plant_derivative(x: Array, u: Array, abd: Array) -> Array:
@@ -101,9 +94,10 @@ def plant_derivative(x: Array, u: Array, abd: Array) -> Array:
     return _derivative(xp, x, u[..., 0], u[..., 1], abd[..., 0], abd[..., 1], abd[..., 2])
 
 
-def _derivative(xp: Any, x: Array, u1: Array, u2: Array, a: Array, b: Array, d: Array) -> Array:
-    # forward_dynamics written for the RK4 stages: one stack per call, parameters pre-split.
-    q2, w1, w2 = x[..., 1], x[..., 2], x[..., 3]
+def _accelerations(
+    xp: Any, q2: Array, w1: Array, w2: Array, u1: Array, u2: Array, a: Array, b: Array, d: Array
+) -> tuple[Array, Array]:
+    # M^-1 (u - C w) on split components: the one place the equation of motion is written.
     c2 = xp.cos(q2)
     bs2 = b * xp.sin(q2)
     bc2 = b * c2
@@ -112,7 +106,14 @@ def _derivative(xp: Any, x: Array, u1: Array, u2: Array, a: Array, b: Array, d: 
     m11 = a + 2.0 * bc2
     m12 = d + bc2
     inv_det = 1.0 / (m11 * d - m12 * m12)
-    return xp.stack([w1, w2, (d * r1 - m12 * r2) * inv_det, (m11 * r2 - m12 * r1) * inv_det], axis=-1)
+    return (d * r1 - m12 * r2) * inv_det, (m11 * r2 - m12 * r1) * inv_det
+
+
+def _derivative(xp: Any, x: Array, u1: Array, u2: Array, a: Array, b: Array, d: Array) -> Array:
+    # The RK4 stage: parameters and torque arrive pre-split, one stack per call.
+    w1, w2 = x[..., 2], x[..., 3]
+    dw1, dw2 = _accelerations(xp, x[..., 1], w1, w2, u1, u2, a, b, d)
+    return xp.stack([w1, w2, dw1, dw2], axis=-1)
 
 
 def rk4_step(x: Array, u: Array, abd: Array, dt: float, substeps: int = 1) -> Array:
