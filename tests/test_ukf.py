@@ -133,3 +133,17 @@ def test_nees_consistent_on_small_nonlinear_model() -> None:
     inside = np.mean((np.asarray(avg) > lo) & (np.asarray(avg) < hi))
     assert inside >= 0.85, (inside, lo, hi, avg)
     assert np.mean(avg) == pytest.approx(2.0, rel=0.05)
+
+
+def test_leading_update_equals_linear_update_with_selection_h() -> None:
+    """The loop's joint update, written for H = [I 0], equals the generic Joseph-form update."""
+    rng = np.random.default_rng(5)
+    G = rng.normal(size=(4, 9, 9))
+    P = G @ np.swapaxes(G, -1, -2) + np.eye(9)
+    x, y = rng.normal(size=(4, 9)), rng.normal(size=(4, 2))
+    R = 0.01 * np.eye(2)
+    H = np.concatenate([np.eye(2), np.zeros((2, 7))], axis=1)
+    xa, Pa = ukf.leading_update(x, P, y, R)
+    xb, Pb = ukf.linear_update(x, P, H, y, R)
+    np.testing.assert_allclose(xa, xb, rtol=0, atol=1e-12)
+    np.testing.assert_allclose(Pa, Pb, rtol=0, atol=1e-12)
