@@ -16,7 +16,7 @@ from scipy import stats
 
 from robustrack.config import PARAM_NAMES
 
-__all__ = ["WORST", "MetricsAccumulator", "nees_band", "summarise"]
+__all__ = ["WORST", "MetricsAccumulator", "nees_band", "summarise", "true_states"]
 
 #: Direction of "worst" for each scalar metric in the summary table.
 WORST: dict[str, str] = {
@@ -42,6 +42,11 @@ def nees_band(n_states: int, trials: int, level: float = 0.95) -> tuple[float, f
     dof = n_states * trials
     lo, hi = stats.chi2.ppf([(1 - level) / 2, (1 + level) / 2], dof)
     return float(lo / trials), float(hi / trials)
+
+
+def true_states(q: np.ndarray, w: np.ndarray, true_params: np.ndarray) -> np.ndarray:
+    """The 9 true augmented states (R, T, 9) from logged q, w (R, T, 2) and the trials' parameters (T, 5)."""
+    return np.concatenate([q, w, np.broadcast_to(true_params, (*q.shape[:-1], 5))], axis=-1)
 
 
 class MetricsAccumulator:
@@ -106,9 +111,7 @@ class MetricsAccumulator:
         est = np.linalg.norm(chunk["z_hat"] - chunk["z"], axis=-1)
         self.est_max = np.maximum(self.est_max, est.max(axis=0))
         self.est_final_sum += est[final].sum(axis=0)
-        truth = np.concatenate(
-            [chunk["q"], chunk["w"], np.broadcast_to(self.true_params, (S, *self.true_params.shape))], axis=-1
-        )
+        truth = true_states(chunk["q"], chunk["w"], self.true_params)
         err = chunk["x_hat"] - truth
         sd = np.sqrt(chunk["P_diag"])
         self.inside_count += np.all(np.abs(err) <= 3.0 * sd, axis=-1).sum(axis=0)

@@ -22,7 +22,7 @@ from matplotlib.figure import Figure
 
 from robustrack.config import PARAM_NAMES
 from robustrack.log import LogError, RunLog, read_log, read_pole_cloud
-from robustrack.metrics import nees_band
+from robustrack.metrics import nees_band, true_states
 
 __all__ = [
     "fig_comparison",
@@ -60,9 +60,7 @@ def _grid(rows: int, cols: int, height: float) -> tuple[Figure, np.ndarray]:
 
 
 def _truth9(log: RunLog) -> np.ndarray:
-    s = log.series
-    R, T = s["q"].shape[:2]
-    return np.concatenate([s["q"], s["w"], np.broadcast_to(log.true_params, (R, T, 5))], axis=-1)
+    return true_states(log.series["q"], log.series["w"], log.true_params)
 
 
 def fig_tracking(log: RunLog, trial: int = 0) -> Figure:
