@@ -60,8 +60,9 @@ def execute(
             # Leaving the block without finish() (Ctrl-C, an error) removes the partial file.
             sinks.append(stack.enter_context(writer))
         # The accumulator needs the trials' true parameters before the first chunk.
-        acc.set_truth(simulate.sample_truth(scenario))
-        result = simulate.run(scenario, sinks, progress=progress, **run_options)
+        truth = simulate.sample_truth(scenario)
+        acc.set_truth(truth)
+        result = simulate.run(scenario, sinks, progress=progress, truth=truth, **run_options)
         status = result.status(sim.dt_s)
         per_trial = acc.per_trial(status)
         steps = sim.n_steps * sim.trials

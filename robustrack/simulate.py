@@ -115,6 +115,7 @@ def run(
     force_covariance_failure: dict[int, int] | None = None,
     block_trials: int = 1024,
     backend: str = "numpy",
+    truth: np.ndarray | None = None,
 ) -> RunResult:
     """Simulate ``scenario``; stream chunks of records to ``sinks``; return the run's result.
 
@@ -123,11 +124,13 @@ def run(
     blocks of ``block_trials`` (docs/performance.md). ``progress(records_done)``
     is called after every chunk. ``force_covariance_failure`` {trial: step}
     corrupts that trial's covariance at that step (fault injection for tests).
+    ``truth`` (T, 5) is :func:`sample_truth` of the scenario when the caller
+    already drew it.
     """
     sim = scenario.simulation
     T, N = sim.trials, sim.n_steps
     noise_rngs, _ = trial_rngs(sim.seed, T)
-    truth = sample_truth(scenario)  # (T, 5)
+    truth = sample_truth(scenario) if truth is None else truth  # (T, 5)
     corrupt_at: dict[int, np.ndarray] = {}
     for trial, at in (force_covariance_failure or {}).items():
         corrupt_at.setdefault(at, np.zeros(T, dtype=bool))[trial] = True
