@@ -21,6 +21,7 @@ from __future__ import annotations
 from typing import Any
 
 from robustrack._xp import namespace
+from robustrack.primitives import matmul, sincos
 
 Array = Any
 
@@ -56,7 +57,7 @@ def abd_from_physical(
 def mass_matrix(q: Array, abd: Array) -> Array:
     """Mass matrix ``M(q)`` (..., 2, 2) [kg m^2]: [[a + 2b c2, d + b c2], [d + b c2, d]]."""
     xp = namespace(q, abd)
-    c2 = xp.cos(q[..., 1])
+    _, c2 = sincos(q[..., 1])
     a, b, d = abd[..., 0], abd[..., 1], abd[..., 2]
     m11 = a + 2.0 * b * c2
     m12 = d + b * c2
@@ -70,7 +71,7 @@ def coriolis(q: Array, w: Array, abd: Array) -> Array:
     ``C(q, w) w = b s2 [-(2 w1 w2 + w2^2), w1^2]`` (NOTES.md corrects eq. 25).
     """
     xp = namespace(q, w, abd)
-    bs2 = abd[..., 1] * xp.sin(q[..., 1])
+    bs2 = abd[..., 1] * sincos(q[..., 1])[0]
     w1, w2 = w[..., 0], w[..., 1]
     return xp.stack([-bs2 * (2.0 * w1 * w2 + w2 * w2), bs2 * w1 * w1], axis=-1)
 
@@ -98,8 +99,8 @@ def _accelerations(
     xp: Any, q2: Array, w1: Array, w2: Array, u1: Array, u2: Array, a: Array, b: Array, d: Array
 ) -> tuple[Array, Array]:
     # M^-1 (u - C w) on split components: the one place the equation of motion is written.
-    c2 = xp.cos(q2)
-    bs2 = b * xp.sin(q2)
+    s2, c2 = sincos(q2)
+    bs2 = b * s2
     bc2 = b * c2
     r1 = u1 + bs2 * w2 * (2.0 * w1 + w2)
     r2 = u2 - bs2 * w1 * w1
@@ -139,7 +140,7 @@ def kinetic_energy(x: Array, abd: Array) -> Array:
     """Kinetic energy ``T = w^T M(q) w / 2`` (...,) [J] (eq. 17)."""
     xp = namespace(x, abd)
     w = x[..., 2:4]
-    mw = xp.matmul(mass_matrix(x[..., 0:2], abd), w[..., None])[..., 0]
+    mw = matmul(mass_matrix(x[..., 0:2], abd), w[..., None])[..., 0]
     return 0.5 * xp.sum(w * mw, axis=-1)
 
 
@@ -149,7 +150,9 @@ def forward_kinematics(q: Array, lengths: Array) -> Array:
     q1 = q[..., 0]
     q12 = q1 + q[..., 1]
     L1, L2 = lengths[..., 0], lengths[..., 1]
-    return xp.stack([L1 * xp.cos(q1) + L2 * xp.cos(q12), L1 * xp.sin(q1) + L2 * xp.sin(q12)], axis=-1)
+    s1, c1 = sincos(q1)
+    s12, c12 = sincos(q12)
+    return xp.stack([L1 * c1 + L2 * c12, L1 * s1 + L2 * s12], axis=-1)
 
 
 def jacobian(q: Array, lengths: Array) -> Array:
@@ -158,7 +161,8 @@ def jacobian(q: Array, lengths: Array) -> Array:
     q1 = q[..., 0]
     q12 = q1 + q[..., 1]
     L1, L2 = lengths[..., 0], lengths[..., 1]
-    s1, c1, s12, c12 = xp.sin(q1), xp.cos(q1), xp.sin(q12), xp.cos(q12)
+    s1, c1 = sincos(q1)
+    s12, c12 = sincos(q12)
     row0 = xp.stack([-L1 * s1 - L2 * s12, -L2 * s12], axis=-1)
     row1 = xp.stack([L1 * c1 + L2 * c12, L2 * c12], axis=-1)
     return xp.stack([row0, row1], axis=-2)
@@ -183,10 +187,12 @@ def jdot_w(q: Array, w: Array, lengths: Array) -> Array:
     w1sq = w[..., 0] * w[..., 0]
     w12 = w[..., 0] + w[..., 1]
     w12sq = w12 * w12
+    s1, c1 = sincos(q1)
+    s12, c12 = sincos(q12)
     return xp.stack(
         [
-            -(L1 * xp.cos(q1) * w1sq + L2 * xp.cos(q12) * w12sq),
-            -(L1 * xp.sin(q1) * w1sq + L2 * xp.sin(q12) * w12sq),
+            -(L1 * c1 * w1sq + L2 * c12 * w12sq),
+            -(L1 * s1 * w1sq + L2 * s12 * w12sq),
         ],
         axis=-1,
     )

@@ -42,7 +42,12 @@ def setup() -> Any:
         if "xla_force_host_platform_device_count" not in flags:
             # One host device per core: splitting the trials over them uses both cores (XLA's own
             # threading does not help this loop).
-            os.environ["XLA_FLAGS"] = f"{flags} --xla_force_host_platform_device_count={os.cpu_count() or 1}".strip()
+            flags += f" --xla_force_host_platform_device_count={os.cpu_count() or 1}"
+        if "xla_cpu_experimental_ynn_fusion_type" not in flags:
+            # YNNPACK's reduce fusions run the step's small sums (covariances, matrix products) about
+            # 3x slower than XLA's own loops (docs/performance.md).
+            flags += " --xla_cpu_experimental_ynn_fusion_type=-reduce"
+        os.environ["XLA_FLAGS"] = flags.strip()
     try:
         import jax
     except ImportError:

@@ -205,9 +205,11 @@ def step(
         rec.update(x_hat=x_hat, P_diag=xp.linalg.diagonal(P), z_hat=z_hat)
         if params.full_cov:
             rec["P"] = P
-        rec["nees"] = xp.where(alive, ukf.nees(err, P), xp.nan)
         eye9 = xp.eye(9, dtype=x.dtype)
         P_in = xp.where(inp["corrupt"][..., None, None], -eye9, P)
+        # One factor serves the NEES and the time update's sigma points.
+        chol = ukf.cholesky(P_in)
+        rec["nees"] = xp.where(alive & chol[1], ukf.nees_from_factor(err, chol[0]), xp.nan)
 
         def process(sig: Array) -> Array:
             # Each sigma point moves with its own a, b, d; the parameters are a random walk.
@@ -215,7 +217,7 @@ def step(
             return xp.concat([x4, sig[..., 4:]], axis=-1)
 
         Q = xp.asarray(params.Q, dtype=x.dtype)
-        x_pred, P_pred, sig_pred, ok = ukf.predict(x_hat, P_in, process, Q, params.weights)
+        x_pred, P_pred, sig_pred, ok = ukf.predict(x_hat, P_in, process, Q, params.weights, chol=chol)
         # A failure in the predict after the last record belongs to no logged step.
         failure, failure_step = _fail(xp, failure, failure_step, ~ok & ~inp["last"], COVARIANCE_NOT_PD, k)
         alive = failure == 0

@@ -18,6 +18,7 @@ import numpy as np
 
 from robustrack import arm
 from robustrack._xp import namespace
+from robustrack.primitives import matmul, sincos
 
 Array = Any
 
@@ -57,7 +58,7 @@ def error_state(
     ``e' = z_ref - z^`` [m], ``e'' = dz_ref/dt - J^ w^`` [m/s], ``e = e_int`` [m s].
     """
     xp = namespace(z_ref, z_hat, w_hat, e_int)
-    jw = xp.matmul(arm.jacobian(q_hat, lengths_hat), w_hat[..., None])[..., 0]
+    jw = matmul(arm.jacobian(q_hat, lengths_hat), w_hat[..., None])[..., 0]
     return xp.concat([dz_ref - jw, z_ref - z_hat, e_int], axis=-1)
 
 
@@ -90,9 +91,9 @@ def control_law(
     xp = namespace(x_e, ddz_ref, q_hat, w_hat, abd_hat)
     J = arm.jacobian(q_hat, lengths_hat)
     det = J[..., 0, 0] * J[..., 1, 1] - J[..., 0, 1] * J[..., 1, 0]
-    singular = xp.abs(xp.sin(q_hat[..., 1])) < sin_elbow_min
+    singular = xp.abs(sincos(q_hat[..., 1])[0]) < sin_elbow_min
     safe_det = xp.where(singular, 1.0, det)
-    kx = xp.matmul(K, x_e[..., None])[..., 0]
+    kx = matmul(K, x_e[..., None])[..., 0]
     v = ddz_ref - arm.jdot_w(q_hat, w_hat, lengths_hat) - kx
     # J^-1 v for the 2x2 Jacobian, written out.
     jinv_v = xp.stack(
@@ -103,7 +104,7 @@ def control_law(
         axis=-1,
     )
     M = arm.mass_matrix(q_hat, abd_hat)
-    u = xp.matmul(M, jinv_v[..., None])[..., 0] + arm.coriolis(q_hat, w_hat, abd_hat)
+    u = matmul(M, jinv_v[..., None])[..., 0] + arm.coriolis(q_hat, w_hat, abd_hat)
     u = xp.where(singular[..., None], 0.0 * u, u)
     return u, singular
 

@@ -24,6 +24,7 @@ from typing import Any
 import numpy as np
 
 from robustrack._xp import namespace
+from robustrack.primitives import cholesky_lower, matmul, solve_lower
 
 Array = Any
 
@@ -33,6 +34,7 @@ __all__ = [
     "leading_update",
     "linear_update",
     "nees",
+    "nees_from_factor",
     "predict",
     "sigma_points",
     "symmetrise",
@@ -85,7 +87,7 @@ def cholesky(P: Array) -> tuple[Array, Array]:
     """
     xp = namespace(P)
     try:
-        L = xp.linalg.cholesky(P)
+        L = cholesky_lower(P)
     except np.linalg.LinAlgError:
         return _cholesky_rowwise(np.asarray(P))
     ok = xp.all(xp.isfinite(L), axis=(-2, -1))
@@ -127,21 +129,27 @@ def unscented_moments(Y: Array, w: UKFWeights) -> tuple[Array, Array, Array]:
     wc = xp.asarray(w.wc, dtype=Y.dtype)
     mean = xp.sum(wm[:, None] * Y, axis=-2)
     dev = Y - mean[..., None, :]
-    cov = xp.matmul(xp.matrix_transpose(dev * wc[:, None]), dev)
+    cov = matmul(xp.matrix_transpose(dev * wc[:, None]), dev)
     return mean, symmetrise(cov), dev
 
 
 def predict(
-    x: Array, P: Array, f: Callable[[Array], Array], Q: Array, w: UKFWeights
+    x: Array,
+    P: Array,
+    f: Callable[[Array], Array],
+    Q: Array,
+    w: UKFWeights,
+    chol: tuple[Array, Array] | None = None,
 ) -> tuple[Array, Array, Array, Array]:
     """Unscented time update through the process function ``f``.
 
     ``f`` maps sigma points (..., 2n+1, n) to propagated ones of the same shape.
     ``Q`` (n, n) or (..., n, n) is the additive process-noise covariance.
+    ``chol`` is :func:`cholesky` of ``P`` when the caller already has it.
     Returns ``(x_pred, P_pred, propagated sigma points, ok)``; ``ok`` (...,) is
     False where ``P`` had no Cholesky factor.
     """
-    L, ok = cholesky(P)
+    L, ok = cholesky(P) if chol is None else chol
     sig = f(sigma_points(x, L, w.gamma))
     mean, cov, _ = unscented_moments(sig, w)
     return mean, cov + Q, sig, ok
@@ -174,10 +182,10 @@ def unscented_update(
     S = S + R
     wc = xp.asarray(w.wc, dtype=x.dtype)
     dx = sig - x[..., None, :]
-    C = xp.matmul(xp.matrix_transpose(dx * wc[:, None]), dy)  # (..., n, m)
+    C = matmul(xp.matrix_transpose(dx * wc[:, None]), dy)  # (..., n, m)
     K = _right_divide(C, S)
-    x_new = x + xp.matmul(K, (y - y_hat)[..., None])[..., 0]
-    P_new = symmetrise(P - xp.matmul(xp.matmul(K, S), xp.matrix_transpose(K)))
+    x_new = x + matmul(K, (y - y_hat)[..., None])[..., 0]
+    P_new = symmetrise(P - matmul(matmul(K, S), xp.matrix_transpose(K)))
     return x_new, P_new, ok
 
 
@@ -206,9 +214,9 @@ def leading_update(x: Array, P: Array, y: Array, R: Array) -> Array:
     Pxm = P[..., :, :m]
     S = P[..., :m, :m] + R
     K = _right_divide(Pxm, S)
-    x_new = x + xp.matmul(K, (y - x[..., :m])[..., None])[..., 0]
-    A = xp.matmul(K, xp.matrix_transpose(Pxm))
-    P_new = P - A - xp.matrix_transpose(A) + xp.matmul(xp.matmul(K, S), xp.matrix_transpose(K))
+    x_new = x + matmul(K, (y - x[..., :m])[..., None])[..., 0]
+    A = matmul(K, xp.matrix_transpose(Pxm))
+    P_new = P - A - xp.matrix_transpose(A) + matmul(matmul(K, S), xp.matrix_transpose(K))
     return x_new, symmetrise(P_new)
 
 
@@ -234,3 +242,10 @@ def nees(err: Array, P: Array) -> Array:
     xp = namespace(err, P)
     sol = xp.linalg.solve(P, err[..., None])[..., 0]
     return xp.sum(err * sol, axis=-1)
+
+
+def nees_from_factor(err: Array, L: Array) -> Array:
+    """:func:`nees` from a Cholesky factor ``L`` of ``P`` (``L L^T = P``): ``|L^-1 err|^2`` (...,)."""
+    xp = namespace(err, L)
+    z = solve_lower(L, err)
+    return xp.sum(z * z, axis=-1)
