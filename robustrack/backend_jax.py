@@ -1,11 +1,14 @@
 """JAX driver for the same closed-loop step: ``jit``, ``lax.scan`` over time, trials sharded over devices.
 
-The maths is :func:`robustrack.closed_loop.step`, unchanged. This driver:
+The maths is :func:`robustrack.closed_loop.step`, unchanged: it is
+batch-first, so it runs on a whole block of trials as it does on numpy (no
+``vmap``; measured faster than vmapping a single-trial step with the trials
+stored last, because JAX's batching rules move the trial axis to the front
+anyway). This driver:
 
-* vmaps the step over trials with the trial axis stored **last**, so XLA
-  vectorises the elementwise maths across trials (the step itself stays
-  batch-first and sees one trial);
-* scans it over a chunk of steps inside one ``jit``;
+* scans it over a chunk of steps inside one ``jit``, and launches the next
+  chunk before handing the current one's records to the sinks, so the
+  devices keep computing while the host accumulates metrics and writes the log;
 * splits the trials over every device: on a CPU, over one XLA host device per
   core (``--xla_force_host_platform_device_count``, set before JAX starts);
   on a GPU, over the GPUs, with no code change;
@@ -106,42 +109,41 @@ def run_jax(
     pos_every, joint_every = params.every(scenario)
     devs = jax.devices()
     D = len(devs)
-    # Trials run in blocks of at most BLOCK_PER_DEVICE per device: on this 2-core VM the CPU
-    # runtime stalls (waits forever, no CPU use) once one device holds more than about 300
-    # trials (docs/performance.md); blocks also keep one compiled shape for any trial count.
+    # Trials run in blocks of at most BLOCK_PER_DEVICE per device: per trial-step the fastest block
+    # size measured on this 2-core VM (docs/performance.md); blocks also keep one compiled shape
+    # for any trial count.
     per_device = BLOCK_PER_DEVICE if devs[0].platform == "cpu" else 1 << 20  # a GPU takes them all at once
     B = min(-(-T // D), per_device) * D
     n_blocks = -(-T // B)
     Tp = n_blocks * B
     mesh = Mesh(np.asarray(devs), ("t",))
 
-    def shard(a: np.ndarray) -> Any:
-        return jax.device_put(a, NamedSharding(mesh, Spec(*([None] * (a.ndim - 1)), "t")))
+    def shard(a: np.ndarray, axis: int) -> Any:
+        """Put ``a`` on the devices, split along its trial axis."""
+        return jax.device_put(a, NamedSharding(mesh, Spec(*([None] * axis), "t")))
 
     truth_p = np.concatenate([truth, np.broadcast_to(truth[:1], (Tp - T, 5))]) if Tp > T else truth
     carry0 = closed_loop.init_carry(params, B)
-    carries = [{k: shard(np.moveaxis(v, 0, -1)) for k, v in carry0.items()} for _ in range(n_blocks)]
-    truths = [shard(np.moveaxis(truth_p[i * B : (i + 1) * B], 0, -1)) for i in range(n_blocks)]
+    carries = [{k: shard(v, 0) for k, v in carry0.items()} for _ in range(n_blocks)]
+    truths = [shard(truth_p[i * B : (i + 1) * B], 0) for i in range(n_blocks)]
 
-    inp_axes = {"k": None, "noise": -1, "fire_pos": None, "fire_joint": None, "last": None, "corrupt": -1}
-
-    def body(truth_t: Any, c: Any, xs: Any) -> tuple[Any, Any]:
+    def body(truth_b: Any, c: Any, xs: Any) -> tuple[Any, Any]:
         active = xs.pop("active")
-        vstep = jax.vmap(
-            lambda tr, cc, ii: closed_loop.step(params, tr, cc, ii), in_axes=(-1, -1, inp_axes), out_axes=-1
-        )
-        new, rec = vstep(truth_t, c, xs)
+        new, rec = closed_loop.step(params, truth_b, c, xs)
         new = jax.tree.map(lambda n, o: jnp.where(active, n, o), new, c)
         return new, rec
 
     @jax.jit
-    def run_chunk(c: Any, truth_t: Any, xs: Any) -> tuple[Any, Any]:
-        return jax.lax.scan(lambda cc, x: body(truth_t, cc, dict(x)), c, xs)
+    def run_chunk(c: Any, truth_b: Any, xs: Any) -> tuple[Any, Any]:
+        return jax.lax.scan(lambda cc, x: body(truth_b, cc, dict(x)), c, xs)
 
     S = min(chunk_steps, n_records)
     compiled = None
     compile_s = 0.0
-    for c0 in range(0, n_records, S):
+
+    def launch(c0: int) -> tuple[int, list[Any]]:
+        """Start every block's scan over the chunk from record c0; JAX returns before they finish."""
+        nonlocal compiled, compile_s
         S_real = min(S, n_records - c0)
         k = np.arange(c0, c0 + S)
         noise = np.zeros((S, Tp, 4))
@@ -160,30 +162,34 @@ def run_jax(
         parts = []
         for i in range(n_blocks):
             blk = slice(i * B, (i + 1) * B)
-            xs = {
-                **shared_xs,
-                "noise": shard(np.moveaxis(noise[:, blk], 1, -1)),
-                "corrupt": shard(corrupt[:, blk]),
-            }
+            xs = {**shared_xs, "noise": shard(noise[:, blk], 1), "corrupt": shard(corrupt[:, blk], 1)}
             if compiled is None:
                 t0 = time.perf_counter()
                 compiled = run_chunk.lower(carries[i], truths[i], xs).compile()
                 compile_s = time.perf_counter() - t0
             carries[i], recs = compiled(carries[i], truths[i], xs)
             parts.append(recs)
+        return S_real, parts
+
+    # Pipelined: the next chunk runs on the devices while the host hands this one to the sinks.
+    starts = list(range(0, n_records, S))
+    pending = launch(starts[0])
+    for n, c0 in enumerate(starts):
+        S_real, parts = pending
+        if n + 1 < len(starts):
+            pending = launch(starts[n + 1])
         chunk = {}
         for name in parts[0]:
             if name in closed_loop.SHARED_RECORDS:
-                chunk[name] = np.asarray(parts[0][name])[:S_real, ..., 0]
+                chunk[name] = np.asarray(parts[0][name])[:S_real]
             else:
-                arr = np.concatenate([np.asarray(p[name]) for p in parts], axis=-1)[:S_real]
-                chunk[name] = np.moveaxis(arr, -1, 1)[:, :T]
+                chunk[name] = np.concatenate([np.asarray(p[name]) for p in parts], axis=1)[:S_real, :T]
         chunk["t"] = np.arange(c0, c0 + S_real) * sim.dt_s
         for sink in sinks:
             sink(c0, chunk)
         if progress is not None:
             progress(c0 + S_real)
-    carry = {k: np.concatenate([np.asarray(c[k]) for c in carries], axis=-1) for k in ("failure", "failure_step")}
+    carry = {k: np.concatenate([np.asarray(c[k]) for c in carries]) for k in ("failure", "failure_step")}
     failure = np.asarray(carry["failure"])[:T]
     failure_step = np.asarray(carry["failure_step"])[:T]
     # compile_s: JAX's one-off costs, kept out of the per-step figure: runtime start-up and compilation.

@@ -38,6 +38,8 @@ __all__ = [
     "sincos",
     "sincos_poly",
     "solve_lower",
+    "weighted_cov",
+    "weighted_cov_unrolled",
 ]
 
 _TWO_OVER_PI = 0.63661977236758134308
@@ -108,6 +110,24 @@ def matmul_unrolled(a: Array, b: Array) -> Array:
     """``a @ b`` as a broadcast product summed over the inner axis (XLA fuses it into one loop)."""
     xp = namespace(a, b)
     return xp.sum(a[..., :, :, None] * b[..., None, :, :], axis=-2)
+
+
+def weighted_cov(dev: Array, w: Array) -> Array:
+    """``sum_i w_i dev_i dev_i^T`` (..., m, m), exactly symmetric; deviations ``dev`` (..., N, m), weights (N,)."""
+    xp = namespace(dev)
+    if xp is np:
+        cov = np.matmul(np.swapaxes(dev * w[:, None], -1, -2), dev)
+        return 0.5 * (cov + np.swapaxes(cov, -1, -2))
+    return weighted_cov_unrolled(dev, w)
+
+
+def weighted_cov_unrolled(dev: Array, w: Array) -> Array:
+    """:func:`weighted_cov` entry by entry over the lower triangle, each a sum over the N points."""
+    xp = namespace(dev)
+    m = dev.shape[-1]
+    dw = dev * w[:, None]
+    low = {(a, b): xp.sum(dw[..., :, a] * dev[..., :, b], axis=-1) for a in range(m) for b in range(a + 1)}
+    return xp.stack([xp.stack([low[max(a, b), min(a, b)] for b in range(m)], axis=-1) for a in range(m)], axis=-2)
 
 
 def cholesky_lower(P: Array) -> Array:

@@ -24,7 +24,7 @@ from typing import Any
 import numpy as np
 
 from robustrack._xp import namespace
-from robustrack.primitives import cholesky_lower, matmul, solve_lower
+from robustrack.primitives import cholesky_lower, matmul, solve_lower, weighted_cov
 
 Array = Any
 
@@ -129,8 +129,7 @@ def unscented_moments(Y: Array, w: UKFWeights) -> tuple[Array, Array, Array]:
     wc = xp.asarray(w.wc, dtype=Y.dtype)
     mean = xp.sum(wm[:, None] * Y, axis=-2)
     dev = Y - mean[..., None, :]
-    cov = matmul(xp.matrix_transpose(dev * wc[:, None]), dev)
-    return mean, symmetrise(cov), dev
+    return mean, weighted_cov(dev, wc), dev
 
 
 def predict(

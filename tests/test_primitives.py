@@ -92,3 +92,13 @@ def test_solve_lower_small_sizes(n: int) -> None:
     L = np.tril(rng.uniform(0.5, 2.0, (3, n, n)))
     b = rng.normal(size=(3, n))
     np.testing.assert_allclose(L @ primitives.solve_lower(L, b)[..., None], b[..., None], rtol=1e-12, atol=1e-12)
+
+
+def test_weighted_cov_unrolled_equals_matmul_and_is_symmetric() -> None:
+    rng = np.random.default_rng(5)
+    dev = rng.normal(size=(7, 19, 9))
+    w = rng.uniform(0.1, 2.0, 19)
+    ref = np.swapaxes(dev * w[:, None], -1, -2) @ dev
+    for cov in (primitives.weighted_cov_unrolled(dev, w), primitives.weighted_cov(dev, w)):
+        np.testing.assert_allclose(cov, ref, rtol=1e-13, atol=1e-13)
+        np.testing.assert_array_equal(cov, np.swapaxes(cov, -1, -2))
