@@ -24,8 +24,10 @@ equals a one-trial run with seed ``seed + k``.
 
 from __future__ import annotations
 
+import os
 import time
 from collections.abc import Callable, Sequence
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
 from enum import IntEnum
 from typing import Any, Protocol
@@ -113,7 +115,7 @@ def run(
     progress: Callable[[int], None] | None = None,
     chunk_steps: int = 250,
     force_covariance_failure: dict[int, int] | None = None,
-    block_trials: int = 1024,
+    block_trials: int | None = None,
     backend: str = "numpy",
     truth: np.ndarray | None = None,
 ) -> RunResult:
@@ -121,7 +123,8 @@ def run(
 
     ``backend`` 'numpy' (the reference) or 'jax' (robustrack.backend_jax): the
     same step function, the same noise. On numpy, trials are processed in
-    blocks of ``block_trials`` (docs/performance.md). ``progress(records_done)``
+    blocks of ``block_trials`` (default: one block per core, at most 1024
+    trials), the blocks of a chunk in parallel threads (docs/performance.md). ``progress(records_done)``
     is called after every chunk. ``force_covariance_failure`` {trial: step}
     corrupts that trial's covariance at that step (fault injection for tests).
     ``truth`` (T, 5) is :func:`sample_truth` of the scenario when the caller
@@ -150,42 +153,51 @@ def run(
 
     params = closed_loop.LoopParams.from_scenario(scenario)
     pos_every, joint_every = params.every(scenario)
+    if block_trials is None:
+        # One block per core (numpy releases the GIL inside its array operations), at most 1024.
+        workers = min(os.cpu_count() or 1, T)
+        block_trials = min(-(-T // workers), 1024)
     blocks = [slice(b, min(b + block_trials, T)) for b in range(0, T, block_trials)]
     carries = [closed_loop.init_carry(params, blk.stop - blk.start) for blk in blocks]
     no_corrupt = np.zeros(T, dtype=bool)
-    for c0 in range(0, n_records, chunk_steps):
-        S = min(chunk_steps, n_records - c0)
-        noise = _draw_noise(noise_rngs, S)
-        parts: list[dict[str, np.ndarray]] = []
-        for b, blk in enumerate(blocks):
-            carry, tr = carries[b], truth[blk]
-            buf: dict[str, list[np.ndarray]] = {}
-            for j in range(S):
-                k = c0 + j
-                inp = {
-                    "k": k,
-                    "noise": noise[j, blk],
-                    "fire_pos": pos_every > 0 and k % pos_every == 0,
-                    "fire_joint": joint_every > 0 and k % joint_every == 0,
-                    "last": k == N,
-                    "corrupt": corrupt_at.get(k, no_corrupt)[blk],
-                }
-                carry, rec = closed_loop.step(params, tr, carry, inp)
-                for name, value in rec.items():
-                    buf.setdefault(name, []).append(value)
-            carries[b] = carry
-            parts.append({name: np.stack(vals) for name, vals in buf.items()})
-        chunk = {
-            name: parts[0][name]
-            if name in closed_loop.SHARED_RECORDS
-            else np.concatenate([p[name] for p in parts], axis=1)
-            for name in parts[0]
-        }
-        chunk["t"] = np.arange(c0, c0 + S) * sim.dt_s
-        for sink in sinks:
-            sink(c0, chunk)
-        if progress is not None:
-            progress(c0 + S)
+
+    def advance(b: int, c0: int, S: int, noise: np.ndarray) -> dict[str, np.ndarray]:
+        """Run block b over records c0 .. c0 + S - 1; return its records stacked over steps."""
+        blk = blocks[b]
+        carry, tr = carries[b], truth[blk]
+        buf: dict[str, list[np.ndarray]] = {}
+        for j in range(S):
+            k = c0 + j
+            inp = {
+                "k": k,
+                "noise": noise[j, blk],
+                "fire_pos": pos_every > 0 and k % pos_every == 0,
+                "fire_joint": joint_every > 0 and k % joint_every == 0,
+                "last": k == N,
+                "corrupt": corrupt_at.get(k, no_corrupt)[blk],
+            }
+            carry, rec = closed_loop.step(params, tr, carry, inp)
+            for name, value in rec.items():
+                buf.setdefault(name, []).append(value)
+        carries[b] = carry
+        return {name: np.stack(vals) for name, vals in buf.items()}
+
+    with ThreadPoolExecutor(max_workers=len(blocks)) as pool:
+        for c0 in range(0, n_records, chunk_steps):
+            S = min(chunk_steps, n_records - c0)
+            noise = _draw_noise(noise_rngs, S)
+            parts = list(pool.map(lambda b, c0=c0, S=S, noise=noise: advance(b, c0, S, noise), range(len(blocks))))
+            chunk = {
+                name: parts[0][name]
+                if name in closed_loop.SHARED_RECORDS
+                else np.concatenate([p[name] for p in parts], axis=1)
+                for name in parts[0]
+            }
+            chunk["t"] = np.arange(c0, c0 + S) * sim.dt_s
+            for sink in sinks:
+                sink(c0, chunk)
+            if progress is not None:
+                progress(c0 + S)
 
     return RunResult(
         n_records=n_records,
