@@ -13,6 +13,8 @@ from typing import Any
 import array_api_compat
 import numpy as np
 
+from robustrack.trials_last import TrialsLast
+
 __all__ = ["namespace"]
 
 
@@ -21,8 +23,13 @@ def namespace(*arrays: Any) -> Any:
 
     numpy (>= 2) arrays get numpy itself, whose main namespace follows the
     array API standard for every function used here; this skips the wrapper's
-    per-call overhead in the hot loop.
+    per-call overhead in the hot loop. A :class:`~robustrack.trials_last.TrialsLast`
+    among the arguments selects its namespace.
     """
+    for a in arrays:
+        if type(a) is TrialsLast:
+            # Trials stored last (the JAX driver's layout); plain arrays among the arguments broadcast.
+            return a.__array_namespace__()
     if type(arrays[0]) is np.ndarray or isinstance(arrays[0], np.generic):
         return np
     return array_api_compat.array_namespace(*(a for a in arrays if not isinstance(a, (float, int))))

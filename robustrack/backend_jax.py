@@ -32,6 +32,7 @@ import numpy as np
 
 from robustrack import closed_loop
 from robustrack.config import Scenario
+from robustrack.trials_last import TrialsLast, unwrap
 
 __all__ = ["device_description", "run_jax", "setup"]
 
@@ -118,19 +119,23 @@ def run_jax(
     Tp = n_blocks * B
     mesh = Mesh(np.asarray(devs), ("t",))
 
-    def shard(a: np.ndarray, axis: int) -> Any:
-        """Put ``a`` on the devices, split along its trial axis."""
-        return jax.device_put(a, NamedSharding(mesh, Spec(*([None] * axis), "t")))
+    def shard(a: np.ndarray) -> Any:
+        """Put ``a`` (..., trials) on the devices, split along its last (trial) axis."""
+        return jax.device_put(a, NamedSharding(mesh, Spec(*([None] * (a.ndim - 1)), "t")))
 
     truth_p = np.concatenate([truth, np.broadcast_to(truth[:1], (Tp - T, 5))]) if Tp > T else truth
     carry0 = closed_loop.init_carry(params, B)
-    carries = [{k: shard(v, 0) for k, v in carry0.items()} for _ in range(n_blocks)]
-    truths = [shard(truth_p[i * B : (i + 1) * B], 0) for i in range(n_blocks)]
+    # Everything per trial is stored trials-last (robustrack.trials_last): carries (..., B).
+    carries = [{k: shard(np.moveaxis(v, 0, -1)) for k, v in carry0.items()} for _ in range(n_blocks)]
+    truths = [shard(np.moveaxis(truth_p[i * B : (i + 1) * B], 0, -1)) for i in range(n_blocks)]
+    per_trial_inputs = ("noise", "corrupt")
 
     def body(truth_b: Any, c: Any, xs: Any) -> tuple[Any, Any]:
         active = xs.pop("active")
-        new, rec = closed_loop.step(params, truth_b, c, xs)
-        new = jax.tree.map(lambda n, o: jnp.where(active, n, o), new, c)
+        inp = {k: TrialsLast(v) if k in per_trial_inputs else v for k, v in xs.items()}
+        new, rec = closed_loop.step(params, TrialsLast(truth_b), {k: TrialsLast(v) for k, v in c.items()}, inp)
+        new = {k: jnp.where(active, unwrap(v, B, jnp), c[k]) for k, v in new.items()}
+        rec = {k: v if k in closed_loop.SHARED_RECORDS else unwrap(v, B, jnp) for k, v in rec.items()}
         return new, rec
 
     @jax.jit
@@ -146,8 +151,8 @@ def run_jax(
         nonlocal compiled, compile_s
         S_real = min(S, n_records - c0)
         k = np.arange(c0, c0 + S)
-        noise = np.zeros((S, Tp, 4))
-        noise[:S_real, :T] = noise_chunks(S_real)
+        noise = np.zeros((S, 4, Tp))
+        noise[:S_real, :, :T] = np.moveaxis(noise_chunks(S_real), 1, -1)
         corrupt = np.zeros((S, Tp), dtype=bool)
         for j in range(S_real):
             if c0 + j in corrupt_at:
@@ -162,7 +167,7 @@ def run_jax(
         parts = []
         for i in range(n_blocks):
             blk = slice(i * B, (i + 1) * B)
-            xs = {**shared_xs, "noise": shard(noise[:, blk], 1), "corrupt": shard(corrupt[:, blk], 1)}
+            xs = {**shared_xs, "noise": shard(noise[..., blk]), "corrupt": shard(corrupt[:, blk])}
             if compiled is None:
                 t0 = time.perf_counter()
                 compiled = run_chunk.lower(carries[i], truths[i], xs).compile()
@@ -183,13 +188,14 @@ def run_jax(
             if name in closed_loop.SHARED_RECORDS:
                 chunk[name] = np.asarray(parts[0][name])[:S_real]
             else:
-                chunk[name] = np.concatenate([np.asarray(p[name]) for p in parts], axis=1)[:S_real, :T]
+                arr = np.concatenate([np.asarray(p[name]) for p in parts], axis=-1)[:S_real, ..., :T]
+                chunk[name] = np.moveaxis(arr, -1, 1)
         chunk["t"] = np.arange(c0, c0 + S_real) * sim.dt_s
         for sink in sinks:
             sink(c0, chunk)
         if progress is not None:
             progress(c0 + S_real)
-    carry = {k: np.concatenate([np.asarray(c[k]) for c in carries]) for k in ("failure", "failure_step")}
+    carry = {k: np.concatenate([np.asarray(c[k]) for c in carries], axis=-1) for k in ("failure", "failure_step")}
     failure = np.asarray(carry["failure"])[:T]
     failure_step = np.asarray(carry["failure_step"])[:T]
     # compile_s: JAX's one-off costs, kept out of the per-step figure: runtime start-up and compilation.

@@ -65,6 +65,7 @@ def test_cholesky_unrolled_equals_lapack() -> None:
     np.testing.assert_allclose(primitives.cholesky_unrolled(P), np.linalg.cholesky(P), rtol=1e-10, atol=1e-14)
 
 
+@pytest.mark.filterwarnings("ignore:invalid value encountered in sqrt")  # the point of the test
 def test_cholesky_unrolled_flags_indefinite_rows_with_nan() -> None:
     rng = np.random.default_rng(3)
     P = _spd(rng, (4,), 9)
