@@ -36,7 +36,7 @@ from robustrack.trials_last import TrialsLast, unwrap
 
 __all__ = ["device_description", "run_jax", "setup"]
 
-BLOCK_PER_DEVICE = 256
+BLOCK_PER_DEVICE = 512
 
 
 def setup() -> Any:
@@ -142,7 +142,9 @@ def run_jax(
     def run_chunk(c: Any, truth_b: Any, xs: Any) -> tuple[Any, Any]:
         return jax.lax.scan(lambda cc, x: body(truth_b, cc, dict(x)), c, xs)
 
-    S = min(chunk_steps, n_records)
+    # Every chunk runs the one compiled length S, so the last one is padded with inactive steps:
+    # spread the records evenly over the chunks to keep that padding under one step per chunk.
+    S = -(-n_records // -(-n_records // chunk_steps))
     compiled = None
     compile_s = 0.0
 
@@ -164,10 +166,17 @@ def run_jax(
             "last": jnp.asarray(k >= N),
             "active": jnp.asarray(k <= N),
         }
+        # All transfers first: a transfer queued behind a running block would wait for it.
+        block_xs = [
+            {
+                **shared_xs,
+                "noise": shard(noise[..., i * B : (i + 1) * B]),
+                "corrupt": shard(corrupt[:, i * B : (i + 1) * B]),
+            }
+            for i in range(n_blocks)
+        ]
         parts = []
-        for i in range(n_blocks):
-            blk = slice(i * B, (i + 1) * B)
-            xs = {**shared_xs, "noise": shard(noise[..., blk]), "corrupt": shard(corrupt[:, blk])}
+        for i, xs in enumerate(block_xs):
             if compiled is None:
                 t0 = time.perf_counter()
                 compiled = run_chunk.lower(carries[i], truths[i], xs).compile()
