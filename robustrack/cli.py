@@ -71,6 +71,10 @@ def run(
     backend: Annotated[str, typer.Option(help="numpy (the reference) or jax (pip install 'robustrack[jax]')")] = (
         "numpy"
     ),
+    workers: Annotated[
+        int | None,
+        typer.Option(min=1, help="numpy: worker processes [default: one per core for large runs, else 1]"),
+    ] = None,
 ) -> None:
     """Simulate a scenario's closed loop and write an HDF5 log.
 
@@ -130,7 +134,12 @@ def run(
     try:
         with progress:
             report = execute(
-                sc, log_path, progress=on_progress, scenario_source=str(scenario or "<default>"), backend=backend
+                sc,
+                log_path,
+                progress=on_progress,
+                scenario_source=str(scenario or "<default>"),
+                backend=backend,
+                **({"workers": workers} if workers is not None and backend == "numpy" else {}),
             )
     except KeyboardInterrupt:
         err_console.print("interrupted: no log written (its partial file was removed)")

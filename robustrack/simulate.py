@@ -24,12 +24,18 @@ equals a one-trial run with seed ``seed + k``.
 
 from __future__ import annotations
 
+import contextlib
+import itertools
 import os
+import pickle
+import subprocess
+import sys
 import time
+import traceback
 from collections.abc import Callable, Sequence
-from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
 from enum import IntEnum
+from pathlib import Path
 from typing import Any, Protocol
 
 import numpy as np
@@ -115,16 +121,18 @@ def run(
     progress: Callable[[int], None] | None = None,
     chunk_steps: int = 250,
     force_covariance_failure: dict[int, int] | None = None,
-    block_trials: int | None = None,
+    block_trials: int = 512,
     backend: str = "numpy",
+    workers: int | None = None,
     truth: np.ndarray | None = None,
 ) -> RunResult:
     """Simulate ``scenario``; stream chunks of records to ``sinks``; return the run's result.
 
     ``backend`` 'numpy' (the reference) or 'jax' (robustrack.backend_jax): the
     same step function, the same noise. On numpy, trials are processed in
-    blocks of ``block_trials`` (default: one block per core, at most 1024
-    trials), the blocks of a chunk in parallel threads (docs/performance.md). ``progress(records_done)``
+    blocks of ``block_trials``, split over ``workers`` processes (default:
+    one per core for runs large enough to repay their start-up, else 1: this
+    process; docs/performance.md); the results do not depend on either. ``progress(records_done)``
     is called after every chunk. ``force_covariance_failure`` {trial: step}
     corrupts that trial's covariance at that step (fault injection for tests).
     ``truth`` (T, 5) is :func:`sample_truth` of the scenario when the caller
@@ -152,59 +160,234 @@ def run(
         raise ValueError(f"unknown backend {backend!r}: use numpy or jax")
 
     params = closed_loop.LoopParams.from_scenario(scenario)
-    pos_every, joint_every = params.every(scenario)
-    if block_trials is None:
-        # One block per core (numpy releases the GIL inside its array operations), at most 1024.
-        workers = min(os.cpu_count() or 1, T)
-        block_trials = min(-(-T // workers), 1024)
-    blocks = [slice(b, min(b + block_trials, T)) for b in range(0, T, block_trials)]
-    carries = [closed_loop.init_carry(params, blk.stop - blk.start) for blk in blocks]
-    no_corrupt = np.zeros(T, dtype=bool)
-
-    def advance(b: int, c0: int, S: int, noise: np.ndarray) -> dict[str, np.ndarray]:
-        """Run block b over records c0 .. c0 + S - 1; return its records stacked over steps."""
-        blk = blocks[b]
-        carry, tr = carries[b], truth[blk]
-        buf: dict[str, list[np.ndarray]] = {}
-        for j in range(S):
-            k = c0 + j
-            inp = {
-                "k": k,
-                "noise": noise[j, blk],
-                "fire_pos": pos_every > 0 and k % pos_every == 0,
-                "fire_joint": joint_every > 0 and k % joint_every == 0,
-                "last": k == N,
-                "corrupt": corrupt_at.get(k, no_corrupt)[blk],
-            }
-            carry, rec = closed_loop.step(params, tr, carry, inp)
-            for name, value in rec.items():
-                buf.setdefault(name, []).append(value)
-        carries[b] = carry
-        return {name: np.stack(vals) for name, vals in buf.items()}
-
-    with ThreadPoolExecutor(max_workers=len(blocks)) as pool:
-        for c0 in range(0, n_records, chunk_steps):
-            S = min(chunk_steps, n_records - c0)
-            noise = _draw_noise(noise_rngs, S)
-            parts = list(pool.map(lambda b, c0=c0, S=S, noise=noise: advance(b, c0, S, noise), range(len(blocks))))
-            chunk = {
-                name: parts[0][name]
-                if name in closed_loop.SHARED_RECORDS
-                else np.concatenate([p[name] for p in parts], axis=1)
-                for name in parts[0]
-            }
-            chunk["t"] = np.arange(c0, c0 + S) * sim.dt_s
+    if workers is None:
+        workers = _auto_workers(T, n_records)
+    # Contiguous slices of trials, one per worker (one in all when in-process).
+    bounds = np.linspace(0, T, workers + 1).round().astype(int)
+    slices = [slice(int(a), int(b)) for a, b in itertools.pairwise(bounds)]
+    make = _LocalTrials if workers == 1 else _WorkerTrials
+    groups = [
+        make(params, params.every(scenario), N, truth[sl], {k: v[sl] for k, v in corrupt_at.items()}, block_trials)
+        for sl in slices
+    ]
+    try:
+        # Pipelined: workers run chunk n + 1 while this process hands chunk n to the sinks.
+        starts = list(range(0, n_records, chunk_steps))
+        noise = _draw_noise(noise_rngs, min(chunk_steps, n_records))
+        for g, sl in zip(groups, slices, strict=True):
+            g.submit(0, noise[:, sl])
+        for n, c0 in enumerate(starts):
+            parts = [g.result() for g in groups]
+            if n + 1 < len(starts):
+                nxt = starts[n + 1]
+                noise = _draw_noise(noise_rngs, min(chunk_steps, n_records - nxt))
+                for g, sl in zip(groups, slices, strict=True):
+                    g.submit(nxt, noise[:, sl])
+            chunk = _join(parts)
+            chunk["t"] = np.arange(c0, c0 + len(chunk["t_index"])) * sim.dt_s
+            del chunk["t_index"]
             for sink in sinks:
                 sink(c0, chunk)
             if progress is not None:
-                progress(c0 + S)
+                progress(c0 + len(chunk["t"]))
+        ends = [g.finish() for g in groups]
+    finally:
+        for g in groups:
+            g.close()
 
     return RunResult(
         n_records=n_records,
         trials=T,
         true_params=truth,
-        failure=np.concatenate([c["failure"] for c in carries]),
-        failure_step=np.concatenate([c["failure_step"] for c in carries]),
+        failure=np.concatenate([e[0] for e in ends]),
+        failure_step=np.concatenate([e[1] for e in ends]),
         wall_time_s=time.perf_counter() - t_start,
-        extras={"backend": "numpy", "compile_s": 0.0, "device": "cpu"},
+        extras={"backend": "numpy", "compile_s": 0.0, "device": f"cpu x {workers} process{'es' * (workers > 1)}"},
     )
+
+
+#: Parallel numpy runs: at least this many trials per worker and trial-steps in all
+#: (a worker process costs about 0.5 s to start; below this, one process is faster).
+MIN_TRIALS_PER_WORKER = 64
+MIN_PARALLEL_TRIAL_STEPS = 200_000
+
+
+def _auto_workers(trials: int, n_records: int) -> int:
+    if trials * n_records < MIN_PARALLEL_TRIAL_STEPS:
+        return 1
+    return max(1, min(os.cpu_count() or 1, trials // MIN_TRIALS_PER_WORKER))
+
+
+def _advance(
+    params: closed_loop.LoopParams,
+    every: tuple[int, int],
+    N: int,
+    truth: np.ndarray,
+    carry: dict[str, np.ndarray],
+    corrupt_at: dict[int, np.ndarray],
+    c0: int,
+    noise: np.ndarray,
+) -> tuple[dict[str, np.ndarray], dict[str, np.ndarray]]:
+    """Run one block of trials over records c0 .. c0 + S - 1 (noise (S, T, 4)); return (carry, records)."""
+    pos_every, joint_every = every
+    no_corrupt = np.zeros(truth.shape[0], dtype=bool)
+    buf: dict[str, list[np.ndarray]] = {}
+    for j in range(noise.shape[0]):
+        k = c0 + j
+        inp = {
+            "k": k,
+            "noise": noise[j],
+            "fire_pos": pos_every > 0 and k % pos_every == 0,
+            "fire_joint": joint_every > 0 and k % joint_every == 0,
+            "last": k == N,
+            "corrupt": corrupt_at.get(k, no_corrupt),
+        }
+        carry, rec = closed_loop.step(params, truth, carry, inp)
+        for name, value in rec.items():
+            buf.setdefault(name, []).append(value)
+    records = {name: np.stack(vals) for name, vals in buf.items()}
+    records["t_index"] = np.arange(c0, c0 + noise.shape[0])
+    return carry, records
+
+
+def _join(parts: list[dict[str, np.ndarray]]) -> dict[str, np.ndarray]:
+    """Records of consecutive trial blocks as one chunk (the shared ones taken once)."""
+    if len(parts) == 1:
+        return parts[0]
+    return {
+        name: parts[0][name]
+        if name in closed_loop.SHARED_RECORDS or name == "t_index"
+        else np.concatenate([p[name] for p in parts], axis=1)
+        for name in parts[0]
+    }
+
+
+class _LocalTrials:
+    """A slice of trials run in this process, in blocks of ``block_trials``."""
+
+    def __init__(
+        self,
+        params: closed_loop.LoopParams,
+        every: tuple[int, int],
+        N: int,
+        truth: np.ndarray,
+        corrupt_at: dict[int, np.ndarray],
+        block_trials: int,
+    ) -> None:
+        T = truth.shape[0]
+        self.args = (params, every, N)
+        self.blocks = [slice(b, min(b + block_trials, T)) for b in range(0, T, block_trials)]
+        self.truth = truth
+        self.corrupt_at = corrupt_at
+        self.carries = [closed_loop.init_carry(params, b.stop - b.start) for b in self.blocks]
+        self.pending: tuple[int, np.ndarray] | None = None
+
+    def submit(self, c0: int, noise: np.ndarray) -> None:
+        self.pending = (c0, noise)
+
+    def result(self) -> dict[str, np.ndarray]:
+        assert self.pending is not None
+        c0, noise = self.pending
+        parts = []
+        for i, blk in enumerate(self.blocks):
+            corrupt = {k: v[blk] for k, v in self.corrupt_at.items()}
+            self.carries[i], rec = _advance(*self.args, self.truth[blk], self.carries[i], corrupt, c0, noise[:, blk])
+            parts.append(rec)
+        return _join(parts)
+
+    def finish(self) -> tuple[np.ndarray, np.ndarray]:
+        return (
+            np.concatenate([c["failure"] for c in self.carries]),
+            np.concatenate([c["failure_step"] for c in self.carries]),
+        )
+
+    def close(self) -> None:
+        pass
+
+
+def worker_main() -> None:
+    """A worker process (``python -m robustrack._worker``): a :class:`_LocalTrials` driven over stdin/stdout.
+
+    Messages are pickles: first the constructor's arguments, then
+    ``("run", c0, noise)`` (reply: the records) or ``("finish",)`` (reply:
+    failure codes and steps, then exit). A failure is replied as
+    ``("error", traceback)``.
+    """
+    out = os.fdopen(os.dup(1), "wb")
+    os.dup2(2, 1)  # stray prints must not corrupt the message stream
+    inp = sys.stdin.buffer
+    try:
+        trials = _LocalTrials(*pickle.load(inp))
+        while True:
+            msg = pickle.load(inp)
+            if msg[0] == "run":
+                trials.submit(msg[1], msg[2])
+                reply: Any = trials.result()
+            else:
+                reply = trials.finish()
+            pickle.dump(("ok", reply), out, protocol=pickle.HIGHEST_PROTOCOL)
+            out.flush()
+            if msg[0] == "finish":
+                return
+    except EOFError:  # the parent went away
+        return
+    except BaseException:  # reported to the parent, which raises it
+        pickle.dump(("error", traceback.format_exc()), out)
+        out.flush()
+
+
+class _WorkerTrials:
+    """A slice of trials run in a worker process (numpy holds the GIL between its array operations).
+
+    A fresh interpreter (``python -m robustrack._worker``), not ``fork``
+    (unsafe once JAX or BLAS threads run) nor ``multiprocessing`` spawn (which
+    re-runs the caller's unguarded ``__main__``).
+    """
+
+    def __init__(self, *init: Any) -> None:
+        # The worker imports this very copy of robustrack, installed or not.
+        src = str(Path(__file__).resolve().parent.parent)
+        env = {**os.environ, "PYTHONPATH": os.pathsep.join(filter(None, [src, os.environ.get("PYTHONPATH")]))}
+        self.proc = subprocess.Popen(
+            [sys.executable, "-m", "robustrack._worker"], stdin=subprocess.PIPE, stdout=subprocess.PIPE, env=env
+        )
+        assert self.proc.stdin is not None and self.proc.stdout is not None
+        self.to, self.back = self.proc.stdin, self.proc.stdout
+        self._send(init)
+
+    def _send(self, msg: Any) -> None:
+        try:
+            pickle.dump(msg, self.to, protocol=pickle.HIGHEST_PROTOCOL)
+            self.to.flush()
+        except BrokenPipeError:
+            self._reply()  # raises with the worker's own report
+            raise
+
+    def _reply(self) -> Any:
+        try:
+            kind, payload = pickle.load(self.back)
+        except EOFError:
+            raise RuntimeError(f"a simulation worker process died (exit code {self.proc.poll()})") from None
+        if kind == "error":
+            raise RuntimeError(f"a simulation worker process failed:\n{payload}")
+        return payload
+
+    def submit(self, c0: int, noise: np.ndarray) -> None:
+        self._send(("run", c0, np.ascontiguousarray(noise)))
+
+    def result(self) -> dict[str, np.ndarray]:
+        return self._reply()
+
+    def finish(self) -> tuple[np.ndarray, np.ndarray]:
+        self._send(("finish",))
+        return self._reply()
+
+    def close(self) -> None:
+        for f in (self.to, self.back):
+            with contextlib.suppress(OSError):
+                f.close()
+        try:
+            self.proc.wait(timeout=5)
+        except subprocess.TimeoutExpired:
+            self.proc.kill()
+            self.proc.wait()

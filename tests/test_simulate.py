@@ -37,6 +37,22 @@ def test_chunking_does_not_change_results(short_filter: Scenario) -> None:
     np.testing.assert_array_equal(a["x_hat"], b["x_hat"])
 
 
+def test_worker_processes_give_bit_identical_records_and_failures(short_filter: Scenario) -> None:
+    # Three workers over 7 trials (uneven slices), a forced failure in the second worker's slice.
+    sc = short_filter.with_overrides(simulation={"trials": 7})
+    one = Collect()
+    r1 = simulate.run(sc, [one], workers=1, block_trials=3, force_covariance_failure={3: 40})
+    many = Collect()
+    r3 = simulate.run(sc, [many], workers=3, force_covariance_failure={3: 40})
+    names = one.chunks[0].keys()
+    assert names == many.chunks[0].keys()
+    for name in names:
+        np.testing.assert_array_equal(one[name], many[name], err_msg=name)
+    np.testing.assert_array_equal(r1.failure, r3.failure)
+    np.testing.assert_array_equal(r1.failure_step, r3.failure_step)
+    assert r3.failure[3] == simulate.Failure.COVARIANCE_NOT_PD and r3.failure_step[3] == 40
+
+
 def test_same_seed_gives_bit_identical_logs(short_filter: Scenario, tmp_path: Path) -> None:
     sc = short_filter.with_overrides(simulation={"trials": 2})
     execute(sc, tmp_path / "a.h5")
