@@ -142,9 +142,11 @@ def run_jax(
     def run_chunk(c: Any, truth_b: Any, xs: Any) -> tuple[Any, Any]:
         return jax.lax.scan(lambda cc, x: body(truth_b, cc, dict(x)), c, xs)
 
+    # Few trials: longer chunks, since each chunk costs the host a fixed few ms (records, sinks).
+    steps = max(chunk_steps, min(10 * chunk_steps, (chunk_steps * 1024) // Tp))
     # Every chunk runs the one compiled length S, so the last one is padded with inactive steps:
     # spread the records evenly over the chunks to keep that padding under one step per chunk.
-    S = -(-n_records // -(-n_records // chunk_steps))
+    S = -(-n_records // -(-n_records // steps))
     compiled = None
     compile_s = 0.0
 
