@@ -114,7 +114,9 @@ def run_jax(
     # size measured on this 2-core VM (docs/performance.md); blocks also keep one compiled shape
     # for any trial count.
     per_device = BLOCK_PER_DEVICE if devs[0].platform == "cpu" else 1 << 20  # a GPU takes them all at once
-    B = min(-(-T // D), per_device) * D
+    # Trials per device rounded up to a power of two: a new trial count seldom means a new shape,
+    # so the persistent cache serves it instead of a fresh compilation (several seconds).
+    B = min(1 << (-(-T // D) - 1).bit_length(), per_device) * D
     n_blocks = -(-T // B)
     Tp = n_blocks * B
     mesh = Mesh(np.asarray(devs), ("t",))
