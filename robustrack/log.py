@@ -82,6 +82,8 @@ class LogWriter:
         self.dt = dt
         self.attrs = attrs
         self.file: h5py.File | None = None
+        # Logged rows not yet written, per series: [first row, arrays].
+        self._pending: dict[str, list[Any]] = {}
 
     def __enter__(self) -> LogWriter:
         self.path.parent.mkdir(parents=True, exist_ok=True)
@@ -137,7 +139,24 @@ class LogWriter:
         for name, value in chunk.items():
             if name == "t":
                 continue
-            self._dataset(name, value)[lo:hi] = value[keep].astype(self.dtype, copy=False)
+            ds = self._dataset(name, value)
+            pending = self._pending.setdefault(name, [lo, []])
+            pending[1].append(value[keep].astype(self.dtype, copy=False))
+            self._flush(ds, pending, final=False)
+
+    def _flush(self, ds: h5py.Dataset, pending: list[Any], final: bool) -> None:
+        # Whole HDF5 chunks only (the last one at the end): a partial write of a compressed
+        # chunk would make HDF5 decompress and recompress it at every later write.
+        lo, parts = pending
+        n = sum(len(a) for a in parts)
+        rows = ds.chunks[0]
+        upto = n if final else n - (lo + n) % rows
+        if upto <= 0:
+            return
+        data = np.concatenate(parts) if len(parts) > 1 else parts[0]
+        ds[lo : lo + upto] = data[:upto]
+        pending[0] = lo + upto
+        pending[1] = [data[upto:]] if upto < n else []
 
     def finish(
         self,
@@ -150,6 +169,8 @@ class LogWriter:
     ) -> None:
         """Store the per-trial results and metrics, mark complete, rename to the final name."""
         f = self._open()
+        for name, pending in self._pending.items():
+            self._flush(f[SERIES[name][0]], pending, final=True)
         tg = f.create_group("trials")
         tg.create_dataset("true_params", data=true_params).attrs["description"] = "true [a, b, d, L1, L2]"
         tg.create_dataset("failure", data=failure).attrs["description"] = (
