@@ -132,23 +132,43 @@ def run_jax(
     truths = [shard(np.moveaxis(truth_p[i * B : (i + 1) * B], 0, -1)) for i in range(n_blocks)]
     per_trial_inputs = ("noise", "corrupt")
 
-    def body(truth_b: Any, c: Any, xs: Any) -> tuple[Any, Any]:
-        active = xs.pop("active")
-        inp = {k: TrialsLast(v) if k in per_trial_inputs else v for k, v in xs.items()}
+    # Few trials: longer chunks, since each chunk costs the host a fixed few ms (records, sinks).
+    S = min(n_records, max(chunk_steps, min(10 * chunk_steps, (chunk_steps * 1024) // Tp)))
+
+    def step_once(truth_b: Any, c: Any, x: Any) -> tuple[Any, Any]:
+        inp = {k: TrialsLast(v) if k in per_trial_inputs else v for k, v in x.items()}
         new, rec = closed_loop.step(params, TrialsLast(truth_b), {k: TrialsLast(v) for k, v in c.items()}, inp)
-        new = {k: jnp.where(active, unwrap(v, B, jnp), c[k]) for k, v in new.items()}
+        new = {k: unwrap(v, B, jnp) for k, v in new.items()}
         rec = {k: v if k in closed_loop.SHARED_RECORDS else unwrap(v, B, jnp) for k, v in rec.items()}
         return new, rec
 
     @jax.jit
-    def run_chunk(c: Any, truth_b: Any, xs: Any) -> tuple[Any, Any]:
-        return jax.lax.scan(lambda cc, x: body(truth_b, cc, dict(x)), c, xs)
+    def run_chunk(c: Any, truth_b: Any, xs: Any, n: Any) -> tuple[Any, Any]:
+        """Run the first ``n`` of the chunk's S steps; records fill buffers of length S.
 
-    # Few trials: longer chunks, since each chunk costs the host a fixed few ms (records, sinks).
-    steps = max(chunk_steps, min(10 * chunk_steps, (chunk_steps * 1024) // Tp))
-    # Every chunk runs the one compiled length S, so the last one is padded with inactive steps:
-    # spread the records evenly over the chunks to keep that padding under one step per chunk.
-    S = -(-n_records // -(-n_records // steps))
+        ``n`` is traced, so one compiled program serves every chunk (the
+        shorter last one included) and any run length: a new duration needs
+        no new compilation, and no step is computed only to be thrown away.
+        """
+        x0 = jax.tree.map(lambda a: a[0], xs)
+        shapes = jax.eval_shape(step_once, truth_b, c, x0)[1]
+
+        def buffer(name: str, v: Any) -> Any:
+            buf = jnp.zeros((S, *v.shape), v.dtype)
+            if name in closed_loop.SHARED_RECORDS:
+                return buf
+            return jax.lax.with_sharding_constraint(buf, NamedSharding(mesh, Spec(*([None] * v.ndim), "t")))
+
+        def loop(state: tuple[Any, Any, Any]) -> tuple[Any, Any, Any]:
+            i, cc, bufs = state
+            x = jax.tree.map(lambda a: jax.lax.dynamic_index_in_dim(a, i, keepdims=False), xs)
+            new, rec = step_once(truth_b, cc, x)
+            return i + 1, new, {k: jax.lax.dynamic_update_index_in_dim(bufs[k], rec[k], i, 0) for k in bufs}
+
+        state = (jnp.asarray(0), c, {k: buffer(k, v) for k, v in shapes.items()})
+        _, c, bufs = jax.lax.while_loop(lambda st: st[0] < n, loop, state)
+        return c, bufs
+
     compiled = None
     compile_s = 0.0
 
@@ -168,7 +188,6 @@ def run_jax(
             "fire_pos": jnp.asarray((pos_every > 0) & (k % max(pos_every, 1) == 0)),
             "fire_joint": jnp.asarray((joint_every > 0) & (k % max(joint_every, 1) == 0)),
             "last": jnp.asarray(k >= N),
-            "active": jnp.asarray(k <= N),
         }
         # All transfers first: a transfer queued behind a running block would wait for it.
         block_xs = [
@@ -179,13 +198,14 @@ def run_jax(
             }
             for i in range(n_blocks)
         ]
+        n_steps = jnp.asarray(S_real)
         parts = []
         for i, xs in enumerate(block_xs):
             if compiled is None:
                 t0 = time.perf_counter()
-                compiled = run_chunk.lower(carries[i], truths[i], xs).compile()
+                compiled = run_chunk.lower(carries[i], truths[i], xs, n_steps).compile()
                 compile_s = time.perf_counter() - t0
-            carries[i], recs = compiled(carries[i], truths[i], xs)
+            carries[i], recs = compiled(carries[i], truths[i], xs, n_steps)
             parts.append(recs)
         return S_real, parts
 

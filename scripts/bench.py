@@ -8,8 +8,11 @@ memory is its own): wall time, JAX compile time, microseconds per trial-step
 (excluding compilation) and peak resident memory. Then the per-trial
 reference loop built on filterpy (scripts/filterpy_reference.py; `pip install
 'robustrack[bench]'`) for a few trials, its microseconds per trial-step, the
-speed-up of each backend over it, and the largest difference of the
-estimates on identical measurements.
+speed-up of each backend over it, the largest difference of the
+estimates on identical measurements, and issue 6's targets as ratios over
+that loop (this shared machine's speed varies by 2x between hours; ratios
+measured in one run do not). numpy runs use their worker processes (one per
+core); their peak memory includes them.
 """
 
 from __future__ import annotations
@@ -55,11 +58,57 @@ def one(backend: str, trials: int, duration: float, log_every: int) -> dict:
         "wall_s": wall,
         "compile_s": r["compile_s"],
         "us_per_trial_step": r["us_per_trial_step"],
-        "peak_rss_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024,
+        # This process plus its numpy worker processes (each as large as the largest; they run together).
+        "peak_rss_mb": (
+            resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
+            + _workers(r["device"]) * resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss
+        )
+        / 1024,
         "log_mb": log_mb,
         "device": r["device"],
         "trials_failed": r["trials_failed"],
     }
+
+
+def _workers(device: str) -> int:
+    """Worker processes named in a run's device string ('cpu x 2 processes (x86_64)' -> 2; else 0)."""
+    words = device.split()
+    return int(words[2]) if len(words) > 3 and words[3].startswith("process") and int(words[2]) > 1 else 0
+
+
+#: Issue 6's targets (us per trial-step at 1000 trials) and its filterpy loop on the machine it was
+#: measured on (1180 us): as ratios over filterpy they carry over to a machine of another speed.
+ISSUE_FILTERPY_US = 1180.0
+TARGET_US = {"jax": 2.0, "numpy": 6.0}
+
+
+def targets(rows: list[dict], ref: dict) -> list[str]:
+    """Lines comparing the measured speed-ups over filterpy with the issue's targets as ratios."""
+    scale = ref["us_per_trial_step"] / ISSUE_FILTERPY_US
+    lines = [
+        f"filterpy here {ref['us_per_trial_step']:.0f} us vs {ISSUE_FILTERPY_US:.0f} us in the issue: "
+        f"this machine is {scale:.2f}x slower than the issue's, so the targets scale by {scale:.2f}"
+    ]
+    for backend, us in TARGET_US.items():
+        big = [r for r in rows if r["backend"] == backend]
+        if not big:
+            continue
+        r = max(big, key=lambda r: r["trials"])
+        need = ISSUE_FILTERPY_US / us
+        got = ref["us_per_trial_step"] / r["us_per_trial_step"]
+        lines.append(
+            f"{backend} at {r['trials']} trials: {got:.0f}x filterpy, target {need:.0f}x ({us:g} us at 1180 us); "
+            f"{r['us_per_trial_step']:.2f} us here vs target {us * scale:.2f} us scaled: "
+            + ("met" if got >= need else "not met")
+        )
+    for r in rows:
+        if r["trials"] == 1:
+            sim_100 = r["us_per_trial_step"] * 1e-6 * 10_000
+            lines.append(
+                f"{r['backend']}, 1 trial: {sim_100:.2f} s of simulation per 100 s simulated "
+                f"(target < 1 s, {1.0 * scale:.2f} s scaled): " + ("met" if sim_100 < scale else "not met")
+            )
+    return lines
 
 
 def reference(trials: int, duration: float, backends: list[str]) -> dict:
@@ -148,6 +197,7 @@ def main() -> None:
     if ref is not None:
         for r in rows:
             r["speedup_vs_filterpy"] = ref["us_per_trial_step"] / r["us_per_trial_step"]
+        result["targets"] = targets(rows, ref)
     if args.json:
         print(json.dumps(result, indent=2))
         return
@@ -177,6 +227,9 @@ def main() -> None:
         )
         for b, d in ref["max_abs_diff"].items():
             print(f"largest |estimate difference| {b} vs filterpy on identical measurements: {d:.2e}")
+        print("targets (issue 6), as ratios over the filterpy loop measured in this run:")
+        for line in result["targets"]:
+            print(f"  {line}")
 
 
 if __name__ == "__main__":
