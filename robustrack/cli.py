@@ -127,8 +127,8 @@ def run(
             task,
             completed=done,
             simt=f"t = {(done - 1) * sc.simulation.dt_s:.1f} / {sc.simulation.duration_s:g} s",
-            rate=f"{done * sc.simulation.trials / elapsed:,.0f} trial-steps/s "
-            f"({done * sc.simulation.dt_s * sc.simulation.trials / elapsed:,.1f} trial-seconds/s)",
+            rate=f"{sc.simulation.trials * done / n_records / elapsed:,.2f} trials/s, "
+            f"{done * sc.simulation.trials / elapsed:,.0f} trial-steps/s",
         )
 
     try:

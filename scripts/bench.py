@@ -90,10 +90,11 @@ def targets(rows: list[dict], ref: dict) -> list[str]:
         f"this machine is {scale:.2f}x slower than the issue's, so the targets scale by {scale:.2f}"
     ]
     for backend, us in TARGET_US.items():
-        big = [r for r in rows if r["backend"] == backend]
+        big = [r for r in rows if r["backend"] == backend and r["trials"] >= 1000]
         if not big:
+            lines.append(f"{backend}: no run of 1000 trials, the size the target is set for")
             continue
-        r = max(big, key=lambda r: r["trials"])
+        r = min(big, key=lambda r: r["trials"])
         need = ISSUE_FILTERPY_US / us
         got = ref["us_per_trial_step"] / r["us_per_trial_step"]
         lines.append(
@@ -106,7 +107,8 @@ def targets(rows: list[dict], ref: dict) -> list[str]:
             sim_100 = r["us_per_trial_step"] * 1e-6 * 10_000
             lines.append(
                 f"{r['backend']}, 1 trial: {sim_100:.2f} s of simulation per 100 s simulated "
-                f"(target < 1 s, {1.0 * scale:.2f} s scaled): " + ("met" if sim_100 < scale else "not met")
+                f"(from a {r['duration_s']:g} s run; target < 1 s, {1.0 * scale:.2f} s scaled): "
+                + ("met" if sim_100 < scale else "not met")
             )
     return lines
 
