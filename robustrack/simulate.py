@@ -329,11 +329,12 @@ def worker_main() -> None:
             out.flush()
             if msg[0] == "finish":
                 return
-    except EOFError:  # the parent went away
+    except (EOFError, BrokenPipeError, KeyboardInterrupt):  # the parent went away or was interrupted
         return
     except BaseException:  # reported to the parent, which raises it
-        pickle.dump(("error", traceback.format_exc()), out)
-        out.flush()
+        with contextlib.suppress(OSError):
+            pickle.dump(("error", traceback.format_exc()), out)
+            out.flush()
 
 
 class _WorkerTrials:
