@@ -153,3 +153,14 @@ def test_every_trial_failing_exits_non_zero(tmp_path: Path) -> None:
     res = CliRunner().invoke(app, ["run", str(path), "--no-log"])
     assert res.exit_code == 1
     assert "diverged at step 0" in res.output and "every trial failed" in res.output
+
+
+def test_a_failing_worker_process_is_reported_with_its_traceback() -> None:
+    # A worker given nonsense (no loop parameters) fails at once; the parent raises with its report.
+    worker = simulate._WorkerTrials(None, (0, 0), 10, np.zeros((2, 5)), {}, 2)
+    try:
+        with pytest.raises(RuntimeError, match=r"worker process failed:[\s\S]*AttributeError"):
+            worker.submit(0, np.zeros((3, 2, 4)))
+            worker.result()
+    finally:
+        worker.close()
