@@ -1,14 +1,16 @@
-"""JAX driver for the same closed-loop step: ``jit``, ``lax.scan`` over time, trials sharded over devices.
+"""JAX driver for the same closed-loop step: ``jit``, a compiled loop over time, trials sharded over devices.
 
-The maths is :func:`robustrack.closed_loop.step`, unchanged: it is
-batch-first, so it runs on a whole block of trials as it does on numpy (no
-``vmap``; measured faster than vmapping a single-trial step with the trials
-stored last, because JAX's batching rules move the trial axis to the front
-anyway). This driver:
+The maths is :func:`robustrack.closed_loop.step`, unchanged. This driver:
 
-* scans it over a chunk of steps inside one ``jit``, and launches the next
-  chunk before handing the current one's records to the sinks, so the
-  devices keep computing while the host accumulates metrics and writes the log;
+* hands it the trials stored last (``robustrack.trials_last.TrialsLast``),
+  so every XLA loop runs contiguously across trials; ``vmap`` does not give
+  that layout (its batching rules move the trial axis to the front), and
+  the compiled backends take the elementwise ``robustrack.primitives``;
+* runs it in a ``lax.while_loop`` over a chunk of steps inside one ``jit``
+  (the step count is traced: one compiled program for every chunk and every
+  run length), and launches the next chunk before handing the current one's
+  records to the sinks, so the devices keep computing while the host
+  accumulates metrics and writes the log;
 * splits the trials over every device: on a CPU, over one XLA host device per
   core (``--xla_force_host_platform_device_count``, set before JAX starts);
   on a GPU, over the GPUs, with no code change;
@@ -133,7 +135,8 @@ def run_jax(
     per_trial_inputs = ("noise", "corrupt")
 
     # Few trials: longer chunks, since each chunk costs the host a fixed few ms (records, sinks).
-    S = min(n_records, max(chunk_steps, min(10 * chunk_steps, (chunk_steps * 1024) // Tp)))
+    # S does not depend on the run's length (the loop runs only the real steps): no recompilation.
+    S = max(chunk_steps, min(10 * chunk_steps, (chunk_steps * 1024) // Tp))
 
     def step_once(truth_b: Any, c: Any, x: Any) -> tuple[Any, Any]:
         inp = {k: TrialsLast(v) if k in per_trial_inputs else v for k, v in x.items()}
@@ -173,7 +176,7 @@ def run_jax(
     compile_s = 0.0
 
     def launch(c0: int) -> tuple[int, list[Any]]:
-        """Start every block's scan over the chunk from record c0; JAX returns before they finish."""
+        """Start every block's loop over the chunk from record c0; JAX returns before they finish."""
         nonlocal compiled, compile_s
         S_real = min(S, n_records - c0)
         k = np.arange(c0, c0 + S)
