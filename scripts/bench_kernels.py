@@ -1,0 +1,139 @@
+"""Micro-benchmarks of the JAX backend's pieces, compiled the way the driver compiles them.
+
+    python scripts/bench_kernels.py            # needs pip install 'robustrack[jax]'
+    python scripts/bench_kernels.py --trials 512 --steps 250
+
+Each piece runs inside a compiled loop of ``--steps`` iterations over
+``--trials`` trials stored last and split over the host devices (one per
+core), as in ``robustrack.backend_jax``; the best of five runs is printed. It
+prints what docs/performance.md quotes: float64 sin/cos against
+``primitives.sincos_poly``, LAPACK against the unrolled Cholesky, a matrix
+product against the unrolled weighted covariance, and the whole closed-loop
+step (both sensors, records kept) without the host side.
+"""
+
+from __future__ import annotations
+
+import argparse
+import time
+from collections.abc import Callable
+from typing import Any
+
+import numpy as np
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--trials", type=int, default=512)
+    ap.add_argument("--steps", type=int, default=250)
+    args = ap.parse_args()
+    B, S = args.trials, args.steps
+
+    from robustrack.backend_jax import setup
+
+    jax = setup()  # the driver's XLA flags and host devices
+    import jax.numpy as jnp
+    from jax.sharding import Mesh, NamedSharding
+    from jax.sharding import PartitionSpec as Spec
+
+    from robustrack import closed_loop, primitives, simulate, ukf
+    from robustrack.config import Scenario
+    from robustrack.trials_last import TrialsLast, unwrap
+
+    devs = jax.devices()
+    mesh = Mesh(np.asarray(devs), ("t",))
+
+    def shard(a: np.ndarray) -> Any:
+        return jax.device_put(a, NamedSharding(mesh, Spec(*([None] * (a.ndim - 1)), "t")))
+
+    def best_of(f: Callable[[Any], Any], x: Any) -> float:
+        g = jax.jit(f).lower(x).compile()
+        jax.block_until_ready(g(x))
+        times = []
+        for _ in range(5):
+            t0 = time.perf_counter()
+            jax.block_until_ready(g(x))
+            times.append(time.perf_counter() - t0)
+        return min(times)
+
+    def looped(f: Callable[[Any], Any]) -> Callable[[Any], Any]:
+        return lambda c: jax.lax.fori_loop(0, S, lambda i, cc: f(cc), c)
+
+    rows: list[tuple[str, float, str]] = []
+    rng = np.random.default_rng(0)
+
+    # Elementwise trigonometry on 76 x B values (the sigma points' q2 over the four RK4 stages).
+    x = shard(rng.uniform(-3.0, 3.0, (76, B)))
+    n_el = 76 * B * S / len(devs)  # per device, i.e. per core
+    for name, f in [
+        ("jnp.sin", lambda c: jnp.sin(c)),
+        ("jnp.sin + jnp.cos", lambda c: jnp.sin(c) + 1e-3 * jnp.cos(c)),
+        ("primitives.sincos_poly", lambda c: sum(primitives.sincos_poly(c)) * 0.5),
+    ]:
+        rows.append((name, best_of(looped(f), x) / n_el * 1e9, "ns per element per core"))
+
+    # 9x9 factor, covariance of 19 sigma points, per trial.
+    G = rng.normal(size=(9, 9)) * 0.1
+    P = shard(np.repeat((G @ G.T + np.eye(9))[..., None], B, axis=-1))
+    w = ukf.ukf_weights(9, 1.0, 2.0, 0.0)
+    Y = shard(rng.normal(size=(19, 9, B)))
+    wc = jnp.asarray(w.wc)
+    per_trial = 1e6 / (S * B)
+    rows += [
+        (
+            "Cholesky, jnp.linalg (LAPACK per matrix)",
+            best_of(looped(lambda p: p + 1e-3 * jnp.moveaxis(jnp.linalg.cholesky(jnp.moveaxis(p, -1, 0)), 0, -1)), P)
+            * per_trial,
+            "us per trial",
+        ),
+        (
+            "Cholesky, primitives.cholesky_unrolled",
+            best_of(looped(lambda p: p + 1e-3 * primitives.cholesky_unrolled(TrialsLast(p)).data), P) * per_trial,
+            "us per trial",
+        ),
+        (
+            "covariance of 19 points, jnp.matmul",
+            best_of(looped(lambda y: y + 1e-3 * jnp.einsum("itb,iub->tub", y * wc[:, None, None], y)[:1]), Y)
+            * per_trial,
+            "us per trial",
+        ),
+        (
+            "covariance of 19 points, primitives.weighted_cov_unrolled",
+            best_of(looped(lambda y: y + 1e-3 * primitives.weighted_cov_unrolled(TrialsLast(y), wc).data[:1]), Y)
+            * per_trial,
+            "us per trial",
+        ),
+    ]
+
+    # The whole step, compiled as the driver does, records kept, no host side.
+    sc = Scenario().with_overrides(simulation={"trials": B})
+    params = closed_loop.LoopParams.from_scenario(sc)
+    carry = {k: shard(np.moveaxis(v, 0, -1)) for k, v in closed_loop.init_carry(params, B).items()}
+    truth = shard(np.moveaxis(simulate.sample_truth(sc), 0, -1))
+    xs = {
+        "k": jnp.arange(S),
+        "fire_pos": jnp.ones(S, bool),
+        "fire_joint": jnp.ones(S, bool),
+        "last": jnp.zeros(S, bool),
+        "noise": shard(rng.standard_normal((S, 4, B))),
+        "corrupt": shard(np.zeros((S, B), bool)),
+    }
+
+    def chunk(c: Any) -> Any:
+        def body(cc: Any, x: Any) -> tuple[Any, Any]:
+            inp = {k: TrialsLast(v) if k in ("noise", "corrupt") else v for k, v in x.items()}
+            new, rec = closed_loop.step(params, TrialsLast(truth), {k: TrialsLast(v) for k, v in cc.items()}, inp)
+            keep = {k: v if k in closed_loop.SHARED_RECORDS else unwrap(v, B, jnp) for k, v in rec.items()}
+            return {k: unwrap(v, B, jnp) for k, v in new.items()}, keep
+
+        return jax.lax.scan(body, c, xs)
+
+    rows.append(("closed-loop step (both sensors, records kept)", best_of(chunk, carry) * per_trial, "us per trial"))
+
+    print(f"JAX {jax.__version__}, {len(devs)} {devs[0].platform} devices, {B} trials stored last, {S} steps")
+    for name, value, unit in rows:
+        print(f"  {name:58s} {value:8.3f} {unit}")
+
+
+if __name__ == "__main__":
+    main()
