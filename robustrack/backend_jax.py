@@ -23,6 +23,7 @@ driver, so both backends see identical measurements.
 
 from __future__ import annotations
 
+import dataclasses
 import os
 import sys
 import time
@@ -32,7 +33,7 @@ from typing import Any
 
 import numpy as np
 
-from robustrack import closed_loop
+from robustrack import closed_loop, reference, ukf
 from robustrack.config import Scenario
 from robustrack.trials_last import TrialsLast, unwrap
 
@@ -62,7 +63,31 @@ def setup() -> Any:
     cache = os.environ.get("ROBUSTRACK_JAX_CACHE", str(Path.home() / ".cache" / "robustrack" / "jax"))
     jax.config.update("jax_compilation_cache_dir", cache)
     jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.0)
+    _register_parameters(jax)
     return jax
+
+
+#: LoopParams fields that shape the program (branches, loop counts); every other field is a number or
+#: an array passed in at run time, so scenarios that differ only in numbers share one compilation.
+STATIC_FIELDS = {
+    closed_loop.LoopParams: ("substeps", "filter", "joint_on", "pos_on", "reuse_sigma", "full_cov"),
+    reference.PathParams: (),
+    ukf.UKFWeights: ("n",),
+}
+_registered = False
+
+
+def _register_parameters(jax: Any) -> None:
+    """Make the parameter dataclasses JAX pytrees (once per process): numbers traced, the rest static."""
+    global _registered
+    if _registered:
+        return
+    for cls, static in STATIC_FIELDS.items():
+        names = [f.name for f in dataclasses.fields(cls)]
+        jax.tree_util.register_dataclass(
+            cls, data_fields=[n for n in names if n not in static], meta_fields=list(static)
+        )
+    _registered = True
 
 
 def _warm_up(jax: Any) -> None:
@@ -138,15 +163,15 @@ def run_jax(
     # S does not depend on the run's length (the loop runs only the real steps): no recompilation.
     S = max(chunk_steps, min(10 * chunk_steps, (chunk_steps * 1024) // Tp))
 
-    def step_once(truth_b: Any, c: Any, x: Any) -> tuple[Any, Any]:
+    def step_once(p: closed_loop.LoopParams, truth_b: Any, c: Any, x: Any) -> tuple[Any, Any]:
         inp = {k: TrialsLast(v) if k in per_trial_inputs else v for k, v in x.items()}
-        new, rec = closed_loop.step(params, TrialsLast(truth_b), {k: TrialsLast(v) for k, v in c.items()}, inp)
+        new, rec = closed_loop.step(p, TrialsLast(truth_b), {k: TrialsLast(v) for k, v in c.items()}, inp)
         new = {k: unwrap(v, B, jnp) for k, v in new.items()}
         rec = {k: v if k in closed_loop.SHARED_RECORDS else unwrap(v, B, jnp) for k, v in rec.items()}
         return new, rec
 
     @jax.jit
-    def run_chunk(c: Any, truth_b: Any, xs: Any, n: Any) -> tuple[Any, Any]:
+    def run_chunk(p: closed_loop.LoopParams, c: Any, truth_b: Any, xs: Any, n: Any) -> tuple[Any, Any]:
         """Run the first ``n`` of the chunk's S steps; records fill buffers of length S.
 
         ``n`` is traced, so one compiled program serves every chunk (the
@@ -154,7 +179,7 @@ def run_jax(
         no new compilation, and no step is computed only to be thrown away.
         """
         x0 = jax.tree.map(lambda a: a[0], xs)
-        shapes = jax.eval_shape(step_once, truth_b, c, x0)[1]
+        shapes = jax.eval_shape(step_once, p, truth_b, c, x0)[1]
 
         def buffer(name: str, v: Any) -> Any:
             buf = jnp.zeros((S, *v.shape), v.dtype)
@@ -165,7 +190,7 @@ def run_jax(
         def loop(state: tuple[Any, Any, Any]) -> tuple[Any, Any, Any]:
             i, cc, bufs = state
             x = jax.tree.map(lambda a: jax.lax.dynamic_index_in_dim(a, i, keepdims=False), xs)
-            new, rec = step_once(truth_b, cc, x)
+            new, rec = step_once(p, truth_b, cc, x)
             return i + 1, new, {k: jax.lax.dynamic_update_index_in_dim(bufs[k], rec[k], i, 0) for k in bufs}
 
         state = (jnp.asarray(0), c, {k: buffer(k, v) for k, v in shapes.items()})
@@ -206,9 +231,9 @@ def run_jax(
         for i, xs in enumerate(block_xs):
             if compiled is None:
                 t0 = time.perf_counter()
-                compiled = run_chunk.lower(carries[i], truths[i], xs, n_steps).compile()
+                compiled = run_chunk.lower(params, carries[i], truths[i], xs, n_steps).compile()
                 compile_s = time.perf_counter() - t0
-            carries[i], recs = compiled(carries[i], truths[i], xs, n_steps)
+            carries[i], recs = compiled(params, carries[i], truths[i], xs, n_steps)
             parts.append(recs)
         return S_real, parts
 
