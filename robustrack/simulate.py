@@ -160,17 +160,16 @@ def run(
         raise ValueError(f"unknown backend {backend!r}: use numpy or jax")
 
     params = closed_loop.LoopParams.from_scenario(scenario)
-    if workers is None:
-        workers = _auto_workers(T, n_records)
+    workers = _auto_workers(T, n_records) if workers is None else max(1, min(workers, T))
     # Contiguous slices of trials, one per worker (one in all when in-process).
     bounds = np.linspace(0, T, workers + 1).round().astype(int)
     slices = [slice(int(a), int(b)) for a, b in itertools.pairwise(bounds)]
     make = _LocalTrials if workers == 1 else _WorkerTrials
-    groups = [
-        make(params, params.every(scenario), N, truth[sl], {k: v[sl] for k, v in corrupt_at.items()}, block_trials)
-        for sl in slices
-    ]
+    groups: list[_LocalTrials | _WorkerTrials] = []
     try:
+        for sl in slices:
+            corrupt = {k: v[sl] for k, v in corrupt_at.items()}
+            groups.append(make(params, params.every(scenario), N, truth[sl], corrupt, block_trials))
         # Pipelined: workers run chunk n + 1 while this process hands chunk n to the sinks.
         starts = list(range(0, n_records, chunk_steps))
         noise = _draw_noise(noise_rngs, min(chunk_steps, n_records))
