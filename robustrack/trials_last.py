@@ -162,35 +162,6 @@ class Namespace:
     def __getattr__(self, name: str) -> Any:
         raise AttributeError(f"TrialsLast's namespace does not implement {name!r}")
 
-    def _elementwise(self, name: str) -> Callable[[Any], Any]:
-        f = getattr(self._xp, name)
-
-        def apply(x: Any) -> Any:
-            return TrialsLast(f(x.data)) if isinstance(x, TrialsLast) else f(x)
-
-        return apply
-
-    def sin(self, x: Any) -> Any:
-        return self._elementwise("sin")(x)
-
-    def cos(self, x: Any) -> Any:
-        return self._elementwise("cos")(x)
-
-    def sqrt(self, x: Any) -> Any:
-        return self._elementwise("sqrt")(x)
-
-    def abs(self, x: Any) -> Any:
-        return self._elementwise("abs")(x)
-
-    def isfinite(self, x: Any) -> Any:
-        return self._elementwise("isfinite")(x)
-
-    def round(self, x: Any) -> Any:
-        return self._elementwise("round")(x)
-
-    def floor(self, x: Any) -> Any:
-        return self._elementwise("floor")(x)
-
     # Creation: plain arrays.
     def asarray(self, x: Any, dtype: Any = None) -> Any:
         if isinstance(x, TrialsLast):
@@ -262,6 +233,19 @@ class Namespace:
 
     def any(self, x: Any, axis: int | tuple[int, ...] | None = None) -> Any:
         return self._reduce("any", x, axis)
+
+
+def _elementwise(name: str) -> Callable[[Namespace, Any], Any]:
+    def method(self: Namespace, x: Any) -> Any:
+        f = getattr(self._xp, name)
+        return TrialsLast(f(x.data)) if isinstance(x, TrialsLast) else f(x)
+
+    method.__name__ = name
+    return method
+
+
+for _name in ("sin", "cos", "sqrt", "abs", "isfinite", "round", "floor"):
+    setattr(Namespace, _name, _elementwise(_name))
 
 
 def wrap(batch_first: Array, xp: Any) -> TrialsLast:
