@@ -165,11 +165,12 @@ def run(
     bounds = np.linspace(0, T, workers + 1).round().astype(int)
     slices = [slice(int(a), int(b)) for a, b in itertools.pairwise(bounds)]
     make = _LocalTrials if workers == 1 else _WorkerTrials
+    every = params.every(scenario)
     groups: list[_LocalTrials | _WorkerTrials] = []
     try:
         for sl in slices:
             corrupt = {k: v[sl] for k, v in corrupt_at.items()}
-            groups.append(make(params, params.every(scenario), N, truth[sl], corrupt, block_trials))
+            groups.append(make(params, every, N, truth[sl], corrupt, block_trials))
         # Pipelined: workers run chunk n + 1 while this process hands chunk n to the sinks.
         starts = list(range(0, n_records, chunk_steps))
         noise = _draw_noise(noise_rngs, min(chunk_steps, n_records))
@@ -182,13 +183,13 @@ def run(
                 noise = _draw_noise(noise_rngs, min(chunk_steps, n_records - nxt))
                 for g, sl in zip(groups, slices, strict=True):
                     g.submit(nxt, noise[:, sl])
+            S = min(chunk_steps, n_records - c0)
             chunk = _join(parts)
-            chunk["t"] = np.arange(c0, c0 + len(chunk["t_index"])) * sim.dt_s
-            del chunk["t_index"]
+            chunk["t"] = np.arange(c0, c0 + S) * sim.dt_s
             for sink in sinks:
                 sink(c0, chunk)
             if progress is not None:
-                progress(c0 + len(chunk["t"]))
+                progress(c0 + S)
         ends = [g.finish() for g in groups]
     finally:
         for g in groups:
@@ -244,9 +245,7 @@ def _advance(
         carry, rec = closed_loop.step(params, truth, carry, inp)
         for name, value in rec.items():
             buf.setdefault(name, []).append(value)
-    records = {name: np.stack(vals) for name, vals in buf.items()}
-    records["t_index"] = np.arange(c0, c0 + noise.shape[0])
-    return carry, records
+    return carry, {name: np.stack(vals) for name, vals in buf.items()}
 
 
 def _join(parts: list[dict[str, np.ndarray]]) -> dict[str, np.ndarray]:
@@ -254,9 +253,7 @@ def _join(parts: list[dict[str, np.ndarray]]) -> dict[str, np.ndarray]:
     if len(parts) == 1:
         return parts[0]
     return {
-        name: parts[0][name]
-        if name in closed_loop.SHARED_RECORDS or name == "t_index"
-        else np.concatenate([p[name] for p in parts], axis=1)
+        name: parts[0][name] if name in closed_loop.SHARED_RECORDS else np.concatenate([p[name] for p in parts], axis=1)
         for name in parts[0]
     }
 
