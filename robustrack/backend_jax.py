@@ -134,7 +134,7 @@ def run_jax(
     T, N = sim.trials, sim.n_steps
     n_records = N + 1
     params = closed_loop.LoopParams.from_scenario(scenario)
-    pos_every, joint_every = params.every(scenario)
+    every = params.every(scenario)
     devs = jax.devices()
     D = len(devs)
     # Trials run in blocks of at most BLOCK_PER_DEVICE per device: per trial-step the fastest block
@@ -213,9 +213,7 @@ def run_jax(
                 corrupt[j, :T] = corrupt_at[c0 + j]
         shared_xs = {
             "k": jnp.asarray(k),
-            "fire_pos": jnp.asarray((pos_every > 0) & (k % max(pos_every, 1) == 0)),
-            "fire_joint": jnp.asarray((joint_every > 0) & (k % max(joint_every, 1) == 0)),
-            "last": jnp.asarray(k >= N),
+            **{name: jnp.asarray(v) for name, v in closed_loop.schedule(k, every, N).items()},
         }
         # All transfers first: a transfer queued behind a running block would wait for it.
         block_xs = [

@@ -35,6 +35,7 @@ __all__ = [
     "SHARED_RECORDS",
     "LoopParams",
     "init_carry",
+    "schedule",
     "step",
 ]
 
@@ -116,6 +117,19 @@ def init_carry(params: LoopParams, trials: int, xp: Any = np) -> dict[str, Array
         "e_int": xp.asarray(np.zeros((T, 2))),
         "failure": xp.asarray(np.zeros(T, dtype=np.int8)),
         "failure_step": xp.asarray(np.full(T, -1, dtype=np.int64)),
+    }
+
+
+def schedule(k: Any, every: tuple[int, int], N: int) -> dict[str, Any]:
+    """Which sensors fire at step(s) ``k`` (an int or an integer array) and whether it is the last record.
+
+    ``every`` is :meth:`LoopParams.every` (0: that sensor is off); the one rule both drivers use.
+    """
+    pos_every, joint_every = every
+    return {
+        "fire_pos": (pos_every > 0) & (k % max(pos_every, 1) == 0),
+        "fire_joint": (joint_every > 0) & (k % max(joint_every, 1) == 0),
+        "last": k >= N,
     }
 
 

@@ -229,7 +229,6 @@ def _advance(
     noise: np.ndarray,
 ) -> tuple[dict[str, np.ndarray], dict[str, np.ndarray]]:
     """Run one block of trials over records c0 .. c0 + S - 1 (noise (S, T, 4)); return (carry, records)."""
-    pos_every, joint_every = every
     no_corrupt = np.zeros(truth.shape[0], dtype=bool)
     buf: dict[str, list[np.ndarray]] = {}
     for j in range(noise.shape[0]):
@@ -237,9 +236,7 @@ def _advance(
         inp = {
             "k": k,
             "noise": noise[j],
-            "fire_pos": pos_every > 0 and k % pos_every == 0,
-            "fire_joint": joint_every > 0 and k % joint_every == 0,
-            "last": k == N,
+            **closed_loop.schedule(k, every, N),
             "corrupt": corrupt_at.get(k, no_corrupt),
         }
         carry, rec = closed_loop.step(params, truth, carry, inp)
