@@ -21,7 +21,7 @@ from __future__ import annotations
 from typing import Any
 
 from robustrack._xp import namespace
-from robustrack.primitives import matmul, sincos
+from robustrack.primitives import matmul, sincos, stack
 
 Array = Any
 
@@ -56,13 +56,12 @@ def abd_from_physical(
 
 def mass_matrix(q: Array, abd: Array) -> Array:
     """Mass matrix ``M(q)`` (..., 2, 2) [kg m^2]: [[a + 2b c2, d + b c2], [d + b c2, d]]."""
-    xp = namespace(q, abd)
     _, c2 = sincos(q[..., 1])
     a, b, d = abd[..., 0], abd[..., 1], abd[..., 2]
     m11 = a + 2.0 * b * c2
     m12 = d + b * c2
     m22 = d + 0.0 * c2
-    return xp.stack([xp.stack([m11, m12], axis=-1), xp.stack([m12, m22], axis=-1)], axis=-2)
+    return stack([stack([m11, m12], axis=-1), stack([m12, m22], axis=-1)], axis=-2)
 
 
 def coriolis(q: Array, w: Array, abd: Array) -> Array:
@@ -70,10 +69,9 @@ def coriolis(q: Array, w: Array, abd: Array) -> Array:
 
     ``C(q, w) w = b s2 [-(2 w1 w2 + w2^2), w1^2]`` (NOTES.md corrects eq. 25).
     """
-    xp = namespace(q, w, abd)
     bs2 = abd[..., 1] * sincos(q[..., 1])[0]
     w1, w2 = w[..., 0], w[..., 1]
-    return xp.stack([-bs2 * (2.0 * w1 * w2 + w2 * w2), bs2 * w1 * w1], axis=-1)
+    return stack([-bs2 * (2.0 * w1 * w2 + w2 * w2), bs2 * w1 * w1], axis=-1)
 
 
 def forward_dynamics(q: Array, w: Array, u: Array, abd: Array) -> Array:
@@ -82,21 +80,19 @@ def forward_dynamics(q: Array, w: Array, u: Array, abd: Array) -> Array:
     The 2x2 inverse is written out: det M = a d - d^2 - b^2 c2^2, which is
     positive for any physical arm (a - d = I1 + m1 r1^2 + m2 L1^2 > b^2 / d).
     """
-    xp = namespace(q, w, u, abd)
     dw1, dw2 = _accelerations(
-        xp, q[..., 1], w[..., 0], w[..., 1], u[..., 0], u[..., 1], abd[..., 0], abd[..., 1], abd[..., 2]
+        q[..., 1], w[..., 0], w[..., 1], u[..., 0], u[..., 1], abd[..., 0], abd[..., 1], abd[..., 2]
     )
-    return xp.stack([dw1, dw2], axis=-1)
+    return stack([dw1, dw2], axis=-1)
 
 
 def plant_derivative(x: Array, u: Array, abd: Array) -> Array:
     """Time derivative of the plant state ``[w, M^-1 (u - C w)]`` (..., 4)."""
-    xp = namespace(x, u, abd)
-    return _derivative(xp, x, u[..., 0], u[..., 1], abd[..., 0], abd[..., 1], abd[..., 2])
+    return _derivative(x, u[..., 0], u[..., 1], abd[..., 0], abd[..., 1], abd[..., 2])
 
 
 def _accelerations(
-    xp: Any, q2: Array, w1: Array, w2: Array, u1: Array, u2: Array, a: Array, b: Array, d: Array
+    q2: Array, w1: Array, w2: Array, u1: Array, u2: Array, a: Array, b: Array, d: Array
 ) -> tuple[Array, Array]:
     # M^-1 (u - C w) on split components: the one place the equation of motion is written.
     s2, c2 = sincos(q2)
@@ -110,11 +106,11 @@ def _accelerations(
     return (d * r1 - m12 * r2) * inv_det, (m11 * r2 - m12 * r1) * inv_det
 
 
-def _derivative(xp: Any, x: Array, u1: Array, u2: Array, a: Array, b: Array, d: Array) -> Array:
+def _derivative(x: Array, u1: Array, u2: Array, a: Array, b: Array, d: Array) -> Array:
     # The RK4 stage: parameters and torque arrive pre-split, one stack per call.
     w1, w2 = x[..., 2], x[..., 3]
-    dw1, dw2 = _accelerations(xp, x[..., 1], w1, w2, u1, u2, a, b, d)
-    return xp.stack([w1, w2, dw1, dw2], axis=-1)
+    dw1, dw2 = _accelerations(x[..., 1], w1, w2, u1, u2, a, b, d)
+    return stack([w1, w2, dw1, dw2], axis=-1)
 
 
 def rk4_step(x: Array, u: Array, abd: Array, dt: float, substeps: int = 1) -> Array:
@@ -123,15 +119,14 @@ def rk4_step(x: Array, u: Array, abd: Array, dt: float, substeps: int = 1) -> Ar
     ``substeps`` RK4 steps of ``dt / substeps`` each (the truth may use several,
     the filter's process model uses one). Returns the new state (..., 4).
     """
-    xp = namespace(x, u, abd)
     h = dt / substeps
     # The parameters and the torque are constant over the step: split them once.
     args = (u[..., 0], u[..., 1], abd[..., 0], abd[..., 1], abd[..., 2])
     for _ in range(substeps):
-        k1 = _derivative(xp, x, *args)
-        k2 = _derivative(xp, x + (0.5 * h) * k1, *args)
-        k3 = _derivative(xp, x + (0.5 * h) * k2, *args)
-        k4 = _derivative(xp, x + h * k3, *args)
+        k1 = _derivative(x, *args)
+        k2 = _derivative(x + (0.5 * h) * k1, *args)
+        k3 = _derivative(x + (0.5 * h) * k2, *args)
+        k4 = _derivative(x + h * k3, *args)
         x = x + (h / 6.0) * (k1 + 2.0 * (k2 + k3) + k4)
     return x
 
@@ -146,26 +141,24 @@ def kinetic_energy(x: Array, abd: Array) -> Array:
 
 def forward_kinematics(q: Array, lengths: Array) -> Array:
     """End-effector position ``z = [L1 c1 + L2 c12, L1 s1 + L2 s12]`` (..., 2) [m]."""
-    xp = namespace(q, lengths)
     q1 = q[..., 0]
     q12 = q1 + q[..., 1]
     L1, L2 = lengths[..., 0], lengths[..., 1]
     s1, c1 = sincos(q1)
     s12, c12 = sincos(q12)
-    return xp.stack([L1 * c1 + L2 * c12, L1 * s1 + L2 * s12], axis=-1)
+    return stack([L1 * c1 + L2 * c12, L1 * s1 + L2 * s12], axis=-1)
 
 
 def jacobian(q: Array, lengths: Array) -> Array:
     """Jacobian ``J = dz/dq`` (..., 2, 2) [m/rad]."""
-    xp = namespace(q, lengths)
     q1 = q[..., 0]
     q12 = q1 + q[..., 1]
     L1, L2 = lengths[..., 0], lengths[..., 1]
     s1, c1 = sincos(q1)
     s12, c12 = sincos(q12)
-    row0 = xp.stack([-L1 * s1 - L2 * s12, -L2 * s12], axis=-1)
-    row1 = xp.stack([L1 * c1 + L2 * c12, L2 * c12], axis=-1)
-    return xp.stack([row0, row1], axis=-2)
+    row0 = stack([-L1 * s1 - L2 * s12, -L2 * s12], axis=-1)
+    row1 = stack([L1 * c1 + L2 * c12, L2 * c12], axis=-1)
+    return stack([row0, row1], axis=-2)
 
 
 def jacobian_det(q: Array, lengths: Array) -> Array:
@@ -180,7 +173,6 @@ def jdot_w(q: Array, w: Array, lengths: Array) -> Array:
     ``d2z/dt2 = J dw/dt + (dJ/dt) w`` with
     ``(dJ/dt) w = -[L1 c1 w1^2 + L2 c12 (w1+w2)^2, L1 s1 w1^2 + L2 s12 (w1+w2)^2]``.
     """
-    xp = namespace(q, w, lengths)
     q1 = q[..., 0]
     q12 = q1 + q[..., 1]
     L1, L2 = lengths[..., 0], lengths[..., 1]
@@ -189,7 +181,7 @@ def jdot_w(q: Array, w: Array, lengths: Array) -> Array:
     w12sq = w12 * w12
     s1, c1 = sincos(q1)
     s12, c12 = sincos(q12)
-    return xp.stack(
+    return stack(
         [
             -(L1 * c1 * w1sq + L2 * c12 * w12sq),
             -(L1 * s1 * w1sq + L2 * s12 * w12sq),

@@ -18,7 +18,7 @@ import numpy as np
 
 from robustrack import arm
 from robustrack._xp import namespace
-from robustrack.primitives import matmul, sincos
+from robustrack.primitives import matmul, sincos, stack
 
 Array = Any
 
@@ -96,7 +96,7 @@ def control_law(
     kx = matmul(K, x_e[..., None])[..., 0]
     v = ddz_ref - arm.jdot_w(q_hat, w_hat, lengths_hat) - kx
     # J^-1 v for the 2x2 Jacobian, written out.
-    jinv_v = xp.stack(
+    jinv_v = stack(
         [
             (J[..., 1, 1] * v[..., 0] - J[..., 0, 1] * v[..., 1]) / safe_det,
             (J[..., 0, 0] * v[..., 1] - J[..., 1, 0] * v[..., 0]) / safe_det,

@@ -22,6 +22,7 @@ batch axes.
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from typing import Any
 
 import numpy as np
@@ -38,6 +39,7 @@ __all__ = [
     "sincos",
     "sincos_poly",
     "solve_lower",
+    "stack",
     "weighted_cov",
     "weighted_cov_unrolled",
 ]
@@ -63,6 +65,20 @@ _COS = (
     -1.38888888888730564116e-3,
     4.16666666666665929218e-2,
 )
+
+
+def stack(arrays: Sequence[Array], axis: int = -1) -> Array:
+    """``xp.stack(arrays, axis)`` of same-shape arrays, ``axis < 0``.
+
+    On numpy, a concatenation of views with a new axis: the same result
+    without ``np.stack``'s Python-level checks, which cost about 4 us a call,
+    more than the copy itself for one trial's arrays.
+    """
+    xp = namespace(*arrays)
+    if xp is np:
+        new_axis = (Ellipsis, None) + (slice(None),) * (-1 - axis)
+        return np.concatenate([a[new_axis] for a in arrays], axis=axis)
+    return xp.stack(arrays, axis=axis)
 
 
 def sincos(x: Array) -> tuple[Array, Array]:
@@ -127,7 +143,7 @@ def weighted_cov_unrolled(dev: Array, w: Array) -> Array:
     m = dev.shape[-1]
     dw = dev * w[:, None]
     low = {(a, b): xp.sum(dw[..., :, a] * dev[..., :, b], axis=-1) for a in range(m) for b in range(a + 1)}
-    return xp.stack([xp.stack([low[max(a, b), min(a, b)] for b in range(m)], axis=-1) for a in range(m)], axis=-2)
+    return stack([stack([low[max(a, b), min(a, b)] for b in range(m)], axis=-1) for a in range(m)], axis=-2)
 
 
 def cholesky_lower(P: Array) -> Array:
@@ -165,8 +181,8 @@ def cholesky_unrolled(P: Array) -> Array:
                 s = s - L[i][k] * L[j][k]
             L[i][j] = s * inv
     zero = 0.0 * P[..., 0, 0]
-    rows = [xp.stack([L[i][j] if j <= i else zero for j in range(n)], axis=-1) for i in range(n)]
-    return xp.stack(rows, axis=-2)
+    rows = [stack([L[i][j] if j <= i else zero for j in range(n)], axis=-1) for i in range(n)]
+    return stack(rows, axis=-2)
 
 
 def solve_lower(L: Array, b: Array) -> Array:
@@ -175,7 +191,6 @@ def solve_lower(L: Array, b: Array) -> Array:
     Elementwise on every backend: numpy has no batched triangular solve, and
     the n-step substitution on whole batches costs less than a general solve.
     """
-    xp = namespace(L, b)
     n = L.shape[-1]
     z: list[Array] = []
     for i in range(n):
@@ -183,4 +198,4 @@ def solve_lower(L: Array, b: Array) -> Array:
         for k in range(i):
             s = s - L[..., i, k] * z[k]
         z.append(s / L[..., i, i])
-    return xp.stack(z, axis=-1)
+    return stack(z, axis=-1)

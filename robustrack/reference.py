@@ -11,6 +11,7 @@ from dataclasses import dataclass
 from typing import Any
 
 from robustrack._xp import namespace
+from robustrack.primitives import stack
 
 Array = Any
 
@@ -58,8 +59,8 @@ def reference(t: Array, p: PathParams) -> tuple[Array, Array, Array]:
     r = p.r0 + p.r_amp * sp
     dr = p.r_amp * cp * dphi
     ddr = -p.r_amp * sp * dphi * dphi + p.r_amp * cp * ddphi
-    u = xp.stack([cp, sp], axis=-1)
-    v = xp.stack([-sp, cp], axis=-1)
+    u = stack([cp, sp], axis=-1)
+    v = stack([-sp, cp], axis=-1)
     z = r[..., None] * u
     dz = dr[..., None] * u + (r * dphi)[..., None] * v
     ddz = (ddr - r * dphi * dphi)[..., None] * u + (2.0 * dr * dphi + r * ddphi)[..., None] * v

@@ -24,7 +24,7 @@ from typing import Any
 import numpy as np
 
 from robustrack._xp import namespace
-from robustrack.primitives import cholesky_lower, matmul, solve_lower, weighted_cov
+from robustrack.primitives import cholesky_lower, matmul, solve_lower, stack, weighted_cov
 
 Array = Any
 
@@ -197,7 +197,7 @@ def _right_divide(C: Array, S: Array) -> Array:
     det = a * d - b * b
     c0, c1 = C[..., 0], C[..., 1]
     return (
-        xp.stack([(d[..., None] * c0 - b[..., None] * c1), (a[..., None] * c1 - b[..., None] * c0)], axis=-1)
+        stack([(d[..., None] * c0 - b[..., None] * c1), (a[..., None] * c1 - b[..., None] * c0)], axis=-1)
         / (det[..., None, None])
     )
 

@@ -103,3 +103,17 @@ def test_weighted_cov_unrolled_equals_matmul_and_is_symmetric() -> None:
     for cov in (primitives.weighted_cov_unrolled(dev, w), primitives.weighted_cov(dev, w)):
         np.testing.assert_allclose(cov, ref, rtol=1e-13, atol=1e-13)
         np.testing.assert_array_equal(cov, np.swapaxes(cov, -1, -2))
+
+
+@pytest.mark.parametrize(
+    ("shape", "axis"), [((), -1), ((1,), -1), ((1,), -2), ((3, 4), -1), ((3, 4), -2), ((3, 4), -3)]
+)
+def test_stack_equals_np_stack(shape: tuple[int, ...], axis: int) -> None:
+    rng = np.random.default_rng(1)
+    arrays = [rng.standard_normal(shape) for _ in range(3)]
+    expected = np.stack(arrays, axis=axis)
+    got = primitives.stack(arrays, axis=axis)
+    assert got.shape == expected.shape
+    np.testing.assert_array_equal(got, expected)
+    with pytest.raises(ValueError):
+        primitives.stack([arrays[0], rng.standard_normal((*shape, 2))], axis=axis)
