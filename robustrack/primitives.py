@@ -5,8 +5,8 @@ The maths modules call these instead of ``xp.sin``, ``xp.matmul``,
 fastest way to compute it is not (docs/performance.md):
 
 * **numpy** pays microseconds of overhead per call, so it gets its own
-  routines (``np.sin``, ``np.matmul``, batched LAPACK): few calls, each on a
-  whole batch;
+  routines (``np.sin``, ``np.matmul``, batched LAPACK, a ``stack`` without
+  ``np.stack``'s checks): few calls, each on a whole batch;
 * **compiled backends** (JAX/XLA) get elementwise formulations. With the
   trial axis stored last (``robustrack.backend_jax``), each is one
   vectorised loop across trials: a polynomial ``sincos`` instead of XLA's
@@ -68,14 +68,15 @@ _COS = (
 
 
 def stack(arrays: Sequence[Array], axis: int = -1) -> Array:
-    """``xp.stack(arrays, axis)`` of same-shape arrays, ``axis < 0``.
+    """``xp.stack(arrays, axis)`` of same-shape arrays.
 
-    On numpy, a concatenation of views with a new axis: the same result
-    without ``np.stack``'s Python-level checks, which cost about 4 us a call,
-    more than the copy itself for one trial's arrays.
+    On numpy, for the negative axes the maths uses, a concatenation of views
+    with a new axis: the same result without ``np.stack``'s Python-level
+    checks, which cost about 4 us a call, more than the copy itself for one
+    trial's arrays.
     """
     xp = namespace(*arrays)
-    if xp is np:
+    if xp is np and axis < 0:
         new_axis = (Ellipsis, None) + (slice(None),) * (-1 - axis)
         return np.concatenate([a[new_axis] for a in arrays], axis=axis)
     return xp.stack(arrays, axis=axis)

@@ -106,7 +106,8 @@ def test_weighted_cov_unrolled_equals_matmul_and_is_symmetric() -> None:
 
 
 @pytest.mark.parametrize(
-    ("shape", "axis"), [((), -1), ((1,), -1), ((1,), -2), ((3, 4), -1), ((3, 4), -2), ((3, 4), -3)]
+    ("shape", "axis"),
+    [((), -1), ((1,), -1), ((1,), -2), ((3, 4), -1), ((3, 4), -2), ((3, 4), -3), ((3, 4), 0), ((3, 4), 1)],
 )
 def test_stack_equals_np_stack(shape: tuple[int, ...], axis: int) -> None:
     rng = np.random.default_rng(1)
