@@ -1,4 +1,4 @@
-"""The elementwise primitives of compiled backends against numpy's own routines (run here on numpy arrays)."""
+"""The backend-specific primitives against numpy's own routines (compiled backends' versions run on numpy here)."""
 
 from __future__ import annotations
 
