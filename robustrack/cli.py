@@ -707,7 +707,15 @@ def sweep_command(
         emit(resolved.points[point].scenario.to_yaml())
         return
     store = out or Path("results") / f"{file.stem}.zarr"
-    env = {"XLA_FLAGS": "--xla_force_host_platform_device_count=1"} if backend == "jax" else {}
+    env: dict[str, str] = {}
+    if backend == "jax" and scheduler is None and cluster is None:
+        # JAX splits a task's trials over its XLA devices itself: by default one local worker with one device
+        # per core (one JAX start-up and compilation, the batch's layout), or the cores shared by --workers.
+        import os
+
+        cores = os.cpu_count() or 1
+        workers = workers or 1
+        env = {"XLA_FLAGS": f"--xla_force_host_platform_device_count={max(1, cores // workers)}"}
     bar = Progress(
         TextColumn("{task.description}", markup=False),
         BarColumn(),
@@ -777,6 +785,10 @@ def sweep_command(
             f"{prog.points_done} of {prog.points_total} points done ({failed} failed) on {state['where']}; "
             f"results: {store} (xarray.open_zarr or robustrack.sweep.open_store)"
         )
+        if backend == "jax" and prog.tasks:
+            compiled = sum(1 for _, _, c, _ in prog.tasks if c > 1.0)
+            workers_seen = len({w for w, _, _, _ in prog.tasks})
+            show(f"JAX: {compiled} of {len(prog.tasks)} tasks compiled or loaded a program, on {workers_seen} workers")
     if failed:
         err_console.print(f"failed points: {prog.failed_points[:20]}{' ...' * (failed > 20)}", markup=False)
     if interrupt.requested():

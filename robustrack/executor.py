@@ -128,6 +128,17 @@ def submit(executor: Executor, fn: Any, *args: Any) -> Future[Any]:
 
 #: How often Dask reschedules a task whose worker died before it gives up (distributed.scheduler.allowed-failures).
 ALLOWED_FAILURES = 3
+#: Dask settings of robustrack's clusters (local ones pass them to their workers). A task holds the GIL between
+#: numpy's calls, so the worker's sampling profiler (every 10 ms) and system monitor cost it time: off.
+WORKER_CONFIG = {
+    "distributed.scheduler.allowed-failures": ALLOWED_FAILURES,
+    "distributed.worker.profile.enabled": False,
+    "distributed.admin.system-monitor.interval": "2s",
+    # Not Dask's MALLOC_TRIM_THRESHOLD_: any value set turns off glibc's adaptive mmap threshold, so every
+    # array above 128 KiB (the loop makes thousands a step) is mmapped and unmapped again. Measured: a task
+    # ran 2.1 times slower, half its time in the kernel (scripts/bench_sweep.py, docs/sweeps.md).
+    "distributed.nanny.pre-spawn-environ": {"OMP_NUM_THREADS": 1, "MKL_NUM_THREADS": 1, "OPENBLAS_NUM_THREADS": 1},
+}
 
 
 def jobqueue_cluster(kind: str, **kwargs: Any) -> Any:
@@ -183,7 +194,7 @@ def dask_executor(
 
     address = scheduler or dask.config.get("scheduler-address", None)
     owned = None
-    with dask.config.set({"distributed.scheduler.allowed-failures": ALLOWED_FAILURES}):
+    with dask.config.set(WORKER_CONFIG):
         if address:
             client = Client(address, timeout="20s")
             where = f"the Dask scheduler at {address}"

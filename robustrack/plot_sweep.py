@@ -67,6 +67,18 @@ def _log_axis(values: np.ndarray) -> bool:
     return bool(v.size) and v.min() > 0 and v.max() / v.min() >= 10
 
 
+def _x_axis(a: Any, xs: np.ndarray) -> None:
+    """Log scale for a numeric axis spanning a decade or more; ticks at the swept values, plainly labelled."""
+    if not _numeric(xs):
+        return
+    x = np.unique(xs.astype(float))
+    if _log_axis(x):
+        a.set_xscale("log")
+    if x.size <= 12:
+        a.set_xticks(x, [f"{v:g}" for v in x])
+        a.xaxis.set_minor_locator(plt.NullLocator())
+
+
 def _curves(ds: Any, values: np.ndarray, x: str, hue: str | None) -> list[tuple[Any, np.ndarray, list[np.ndarray]]]:
     """Per hue value: the sorted x values and, at each, the trials' values of every point there, pooled.
 
@@ -117,16 +129,14 @@ def fig_lines(ds: Any, metric: str, x: str, hue: str | None = None) -> Figure:
             lows.append(lo)
             highs.append(hi)
         a.set(xlabel=_label(ds, x), ylabel=_label(ds, metric))
-        xs = np.asarray(ds[x].values)
-        if _numeric(xs) and _log_axis(xs.astype(float)):
-            a.set_xscale("log")
+        _x_axis(a, np.asarray(ds[x].values))
         lo_all, hi_all = np.concatenate(lows), np.concatenate(highs)
         with _quiet():
             if np.nanmin(lo_all) > 0 and np.nanmax(hi_all) / np.nanmin(lo_all) > 30:
                 a.set_yscale("log")
         if hue is not None:
             a.legend(loc="best")
-        a.set_title(f"median and 5-95 % band over the trials ({ds.sizes['trial']} per point)")
+        a.set_title(f"median and 5-95 % band, {ds.sizes['trial']} trials per point")
         fig.suptitle(f"{ds.attrs.get('title', 'sweep')}: {metric}")
     return fig
 
@@ -140,9 +150,7 @@ def fig_failures(ds: Any, x: str, hue: str | None = None) -> Figure:
         for k, (g, ux, pooled) in enumerate(_curves(ds, failed, x, hue)):
             a.plot(ux, [v.mean() for v in pooled], label=None if g is None else f"{hue} = {g}", **_style(k))
         a.set(xlabel=_label(ds, x), ylabel="failed trials [-]", ylim=(-0.02, 1.02))
-        xs = np.asarray(ds[x].values)
-        if _numeric(xs) and _log_axis(xs.astype(float)):
-            a.set_xscale("log")
+        _x_axis(a, np.asarray(ds[x].values))
         if hue is not None:
             a.legend(loc="best")
         fig.suptitle(f"{ds.attrs.get('title', 'sweep')}: failed trials")

@@ -209,11 +209,12 @@ class MemberResult:
 
 def metrics_batch(
     members: list[Scenario], backend: str = "numpy", sinks: tuple[simulate.Sink, ...] = ()
-) -> tuple[list[MemberResult], float]:
+) -> tuple[list[MemberResult], float, float]:
     """Run scenarios that share a :func:`robustrack.simulate.batch_key` as one batch, in this process, no log.
 
     Returns each member's per-trial results (trial ``j`` of member ``m`` equals trial ``j`` of running ``m``
-    alone) and the wall time [s]. The task a sweep's worker runs (robustrack.sweep).
+    alone), the wall time and JAX's start-up and compilation time within it [s]. The task a sweep's
+    worker runs (robustrack.sweep).
     """
     first = members[0]
     sim = first.simulation
@@ -239,4 +240,4 @@ def metrics_batch(
             )
         )
         a = b
-    return out, wall
+    return out, wall, float(result.extras.get("compile_s", 0.0))

@@ -186,8 +186,8 @@ class Store:
         status = self._arrays["point_status"][:]
         return {int(i) for i in np.flatnonzero((status == 1) | (status == 2))}
 
-    def write_block(self, point: int, a: int, b: int, res: Any) -> None:
-        """Trials a .. b - 1 of ``point`` (a :class:`robustrack.runner.MemberResult`)."""
+    def write_block(self, point: int, a: int, b: int, res: Any, wall_time_s: float = float("nan")) -> None:
+        """Trials a .. b - 1 of ``point`` (a :class:`robustrack.runner.MemberResult`) and their worker time [s]."""
         for name, values in res.metrics.items():
             if name in self._arrays:
                 self._arrays[name][point, a:b] = values
@@ -197,6 +197,8 @@ class Store:
         self._failed = getattr(self, "_failed", set())
         if np.any(res.failure != 0):
             self._failed.add(point)
+        self._wall = getattr(self, "_wall", {})
+        self._wall[point] = self._wall.get(point, 0.0) + wall_time_s
 
     def finish_point(self, point: int, failed: str | None = None) -> None:
         """Mark ``point`` done (after its numbers), or failed with the reason."""
@@ -205,6 +207,7 @@ class Store:
             self._arrays["point_status"][point] = 3
             return
         self._arrays["point_message"][point] = ""
+        self._arrays["point_wall_time_s"][point] = getattr(self, "_wall", {}).get(point, float("nan"))
         self._arrays["point_status"][point] = 2 if point in getattr(self, "_failed", set()) else 1
 
     def __enter__(self) -> Store:

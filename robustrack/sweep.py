@@ -463,14 +463,17 @@ class Task:
 MIN_SPLIT_TRIALS = 64
 
 
-def make_tasks(resolved: ResolvedSweep, todo: list[int], workers: int = 1) -> list[Task]:
+def make_tasks(resolved: ResolvedSweep, todo: list[int], workers: int = 1, powers_of_two: bool = False) -> list[Task]:
     """Tasks for the points ``todo``: points of one batch key packed together, each task bounded in size.
 
     A group of points with one :func:`robustrack.simulate.batch_key` is cut into tasks of equal size, at most
     ``task_trial_steps`` trial-steps and ``task_trials`` trials; then, while there are fewer than two tasks
     per worker, the largest are cut further (not below :data:`MIN_SPLIT_TRIALS` trials), so that the
-    workers finish together.
+    workers finish together. ``powers_of_two`` (the JAX backend, which pads a batch to a power of two):
+    tasks of a power of two trials, so that none is computed only to be thrown away.
     """
+    if powers_of_two:
+        return _power_of_two_tasks(resolved, todo, workers)
     from robustrack.simulate import batch_key
 
     spec = resolved.spec
@@ -492,6 +495,29 @@ def make_tasks(resolved: ResolvedSweep, todo: list[int], workers: int = 1) -> li
     for key, points in groups.items():
         tasks += _cut(points, spec.trials, math.ceil(len(points) * spec.trials / cuts[key]))
     return tasks
+
+
+def _power_of_two_tasks(resolved: ResolvedSweep, todo: list[int], workers: int) -> list[Task]:
+    from robustrack.simulate import batch_key
+
+    spec = resolved.spec
+    groups: dict[str, list[Point]] = {}
+    for i in todo:
+        groups.setdefault(batch_key(resolved.points[i].scenario), []).append(resolved.points[i])
+    per: dict[str, int] = {}
+    for key, points in groups.items():
+        bound = max(1, min(spec.task_trials, spec.task_trial_steps // max(1, points[0].scenario.simulation.n_steps)))
+        per[key] = 1 << (bound.bit_length() - 1)
+
+    def count() -> int:
+        return sum(math.ceil(len(groups[k]) * spec.trials / per[k]) for k in groups)
+
+    while count() < 2 * workers:
+        key = max(per, key=lambda k: per[k])
+        if per[key] // 2 < MIN_SPLIT_TRIALS:
+            break
+        per[key] //= 2
+    return [t for key, points in groups.items() for t in _cut(points, spec.trials, per[key])]
 
 
 def _cut(points: list[Point], trials: int, per_task: int) -> list[Task]:
@@ -524,6 +550,7 @@ class TaskResult:
     results: list[Any]
     wall_time_s: float
     worker: str = ""
+    compile_s: float = 0.0  # JAX start-up and compilation within wall_time_s
 
 
 class TaskStoppedError(RuntimeError):
@@ -550,7 +577,7 @@ def run_task(
     end_watch = executor.watch_stop_event(stop_event)
     try:
         with _block_logs(task, log_dir) as sinks:
-            results, wall = runner.metrics_batch(list(task.scenarios), backend=backend, sinks=sinks)
+            results, wall, compile_s = runner.metrics_batch(list(task.scenarios), backend=backend, sinks=sinks)
             for sink, (res, sc) in zip(sinks, zip(results, task.scenarios, strict=True), strict=False):
                 sink.finish(res, sc)
     except interrupt.Interrupted:
@@ -561,7 +588,7 @@ def run_task(
         end_watch()
         if stop_event is not None:
             interrupt.clear()
-    return TaskResult(task.blocks, results, wall, worker=f"{os.uname().nodename}:{os.getpid()}")
+    return TaskResult(task.blocks, results, wall, f"{os.uname().nodename}:{os.getpid()}", compile_s)
 
 
 class _BlockLog:
@@ -646,6 +673,8 @@ class SweepProgress:
     trial_steps_done: int = 0
     trials_done: int = 0
     failed_points: list[int] = field(default_factory=list)
+    #: Per finished task: (worker, wall time [s], JAX start-up and compilation [s], trials).
+    tasks: list[tuple[str, float, float, int]] = field(default_factory=list)
 
 
 def open_for_run(
@@ -690,7 +719,7 @@ def run_sweep(
     )
     with st:
         todo = [p.index for p in resolved.points if p.index not in st.done_points()]
-        tasks = make_tasks(resolved, todo, workers)
+        tasks = make_tasks(resolved, todo, workers, powers_of_two=backend == "jax")
         prog = SweepProgress(
             points_total=len(resolved.points),
             points_done=len(resolved.points) - len(todo),
@@ -735,9 +764,12 @@ def _collect(
         for point, _, _ in task.blocks:
             errors[point] = reason
         result = None  # type: ignore[assignment]
+    trials = sum(b - a for _, a, b in task.blocks)
+    if result is not None:
+        prog.tasks.append((result.worker, result.wall_time_s, result.compile_s, trials))
     for k, (point, a, b) in enumerate(task.blocks):
         if result is not None:
-            st.write_block(point, a, b, result.results[k])
+            st.write_block(point, a, b, result.results[k], result.wall_time_s * (b - a) / trials)
         remaining[point] -= b - a
         prog.trial_steps_done += (b - a) * task.scenarios[k].simulation.n_steps
         prog.trials_done += b - a

@@ -105,8 +105,8 @@ BUGS = [
     ),
     Bug(
         "robustrack/simulate.py",
-        "n_ss, t_ss = np.random.SeedSequence(seed + k).spawn(2)",
         "n_ss, t_ss = np.random.SeedSequence(seed).spawn(2)",
+        "n_ss, t_ss = np.random.SeedSequence(seeds[0]).spawn(2)",
         "every trial gets the same noise stream",
     ),
     Bug(
