@@ -655,9 +655,10 @@ class _block_logs:  # noqa: N801 - a context manager used like a function
             a += sim.trials
         return tuple(sinks)
 
-    def __exit__(self, *exc: object) -> None:
+    def __exit__(self, *exc: Any) -> None:
+        # An interrupted or failed task's logs are not complete: each writer removes its .partial.
         for w in self.writers:
-            w.__exit__(None, None, None)
+            w.__exit__(*exc)
 
 
 # --- the run ----------------------------------------------------------------------------------------------

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 import random
+import re
 import subprocess
 import sys
 import time
@@ -445,3 +446,30 @@ def test_sigint_stops_the_cli_sweep_keeps_finished_points_and_the_rerun_complete
     )
     assert res.returncode == 0 and "6 of 6 points done" in res.stdout, res.stderr
     assert done_points() == 6
+
+
+def test_logs_hold_every_points_trials_and_match_the_store(small: sweep.ResolvedSweep, tmp_path: Path) -> None:
+    import h5py
+
+    logs = tmp_path / "logs"
+    logs.mkdir()
+    with ThreadPoolExecutor(2) as ex:
+        sweep.run_sweep(small, tmp_path / "s.zarr", ex, log_dir=logs)
+    ds = sweep.open_store(tmp_path / "s.zarr")
+    covered: dict[int, list[int]] = {}
+    for path in sorted(logs.glob("*.h5")):
+        point, lo, hi = (int(x) for x in re.findall(r"\d+", path.stem))
+        covered.setdefault(point, []).extend(range(lo, hi + 1))
+        with h5py.File(path, "r") as f:
+            assert bool(f.attrs["complete"])
+            assert int(f.attrs["seed"]) == int(ds["seed"].values[point]) + lo  # the block's first trial's seed
+            z, z_ref = f["truth/z"][:], f["reference/z"][:][:, None, :]
+            np.testing.assert_array_equal(f["trials/true_params"][:], ds["true_params"].values[point, lo : hi + 1])
+        # The store's largest tracking error is the largest distance the log records.
+        np.testing.assert_allclose(
+            ds["tracking_error_max_m"].values[point, lo : hi + 1],
+            np.linalg.norm(z - z_ref, axis=-1).max(axis=0),
+            rtol=1e-12,
+        )
+    assert covered == {p: list(range(small.spec.trials)) for p in range(len(small.points))}
+    assert not list(logs.glob("*.partial"))
