@@ -788,7 +788,8 @@ def sweep_command(
         if backend == "jax" and prog.tasks:
             compiled = sum(1 for _, _, c, _ in prog.tasks if c > 1.0)
             workers_seen = len({w for w, _, _, _ in prog.tasks})
-            show(f"JAX: {compiled} of {len(prog.tasks)} tasks compiled or loaded a program, on {workers_seen} workers")
+            on = f"{workers_seen} worker{'s' * (workers_seen > 1)}"
+            show(f"JAX: {compiled} of {len(prog.tasks)} tasks compiled or loaded a program, on {on}")
     if failed:
         err_console.print(f"failed points: {prog.failed_points[:20]}{' ...' * (failed > 20)}", markup=False)
     if interrupt.requested():

@@ -472,6 +472,8 @@ def make_tasks(resolved: ResolvedSweep, todo: list[int], workers: int = 1, power
     workers finish together. ``powers_of_two`` (the JAX backend, which pads a batch to a power of two):
     tasks of a power of two trials, so that none is computed only to be thrown away.
     """
+    if not todo:
+        return []
     if powers_of_two:
         return _power_of_two_tasks(resolved, todo, workers)
     from robustrack.simulate import batch_key

@@ -446,6 +446,15 @@ def test_sigint_stops_the_cli_sweep_keeps_finished_points_and_the_rerun_complete
     )
     assert res.returncode == 0 and "6 of 6 points done" in res.stdout, res.stderr
     assert done_points() == 6
+    # Once more: nothing left to compute, no cluster started, the store unchanged.
+    before = sweep.open_store(store).load()
+    res = subprocess.run(
+        [sys.executable, "-m", "robustrack", "sweep", str(path), "--out", str(store), "--workers", "2"],
+        capture_output=True,
+        text=True,
+    )
+    assert res.returncode == 0 and "all 6 points were already done" in res.stdout, res.stdout + res.stderr
+    assert_same_results(before, sweep.open_store(store))
 
 
 def test_logs_hold_every_points_trials_and_match_the_store(small: sweep.ResolvedSweep, tmp_path: Path) -> None:
