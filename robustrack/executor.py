@@ -132,6 +132,10 @@ ALLOWED_FAILURES = 3
 #: numpy's calls, so the worker's sampling profiler (every 10 ms) and system monitor cost it time: off.
 WORKER_CONFIG = {
     "distributed.scheduler.allowed-failures": ALLOWED_FAILURES,
+    # One task per worker thread, none queued behind it: when a task kills its worker, Dask counts every task
+    # the worker held as suspicious, so with the default 1.1 (two tasks on a one-thread worker) an innocent
+    # task queued behind a killer is recorded as failed too.
+    "distributed.scheduler.worker-saturation": 1.0,
     "distributed.worker.profile.enabled": False,
     "distributed.admin.system-monitor.interval": "2s",
     # Not Dask's MALLOC_TRIM_THRESHOLD_: any value set turns off glibc's adaptive mmap threshold, so every

@@ -340,9 +340,16 @@ def test_a_point_whose_trials_fail_is_recorded_and_the_sweep_goes_on(tmp_path: P
 @pytest.fixture(scope="module")
 def dask_cluster() -> Iterator[Any]:
     distributed = pytest.importorskip("distributed")
-    with distributed.LocalCluster(
-        n_workers=2, threads_per_worker=1, processes=True, host="127.0.0.1", dashboard_address=None
-    ) as cluster:
+    import dask
+
+    from robustrack.executor import WORKER_CONFIG
+
+    with (
+        dask.config.set(WORKER_CONFIG),
+        distributed.LocalCluster(
+            n_workers=2, threads_per_worker=1, processes=True, host="127.0.0.1", dashboard_address=None
+        ) as cluster,
+    ):
         yield cluster
 
 
