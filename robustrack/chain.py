@@ -1,0 +1,410 @@
+"""A planar serial chain of n revolute joints about z, as data: dynamics and kinematics for any n.
+
+Link k (0-based here, 1-based in the docs) runs from joint k to joint k + 1;
+it has mass ``m_k`` [kg], length ``l_k`` [m], centre of mass on the link's
+line at ``r_k`` [m] from joint k, and inertia ``I_k`` [kg m^2] about its
+centre of mass. The arm moves in the horizontal plane: no gravity (as arm.py).
+The derivation and the base parameters are in docs/arm_model.md.
+
+With the absolute link angles ``theta_k = q_0 + ... + q_k`` the kinetic energy
+is ``T = theta_dot^T H theta_dot / 2`` with
+
+    H_kk = J_k = I_k + m_k r_k^2 + l_k^2 sum_{j>k} m_j
+    H_ab = g_ab cos(theta_b - theta_a),  g_ab = l_a mu_b  (a < b),
+    mu_b = m_b r_b + l_b sum_{j>b} m_j,
+
+and ``theta = T q`` (T lower-triangular ones), so ``M = T^T H T``, i.e.
+``M_ij = sum_{a>=i, b>=j} H_ab``: every ``cos(q_{a+1} + ... + q_b)``.
+
+The dynamics depend on the physical parameters only through ``2n - 1`` base
+parameters, ordered ``beta = [a_0, b_1, a_1, b_2, a_2, ..., b_{n-1}, a_{n-1}]``:
+
+* ``a_k = sum_{j>=k} J_j`` (the constant part of ``M_kk``), and
+* ``b_k = l_{k-1} mu_k`` (the coupling of link k with link k - 1),
+
+so for n = 2 ``beta`` is the paper's ``[a, b, d]`` (eq. 18). The other
+couplings are ``g_ab = b_b l_a / l_{b-1}``: for n >= 3 the dynamics also
+depend on the ratios of the link lengths (for n = 2 not at all).
+
+Shapes (batch axes ``...`` broadcast): ``q``, ``w``, ``u`` (..., n) [rad],
+[rad/s], [N m]; ``beta`` (..., 2n - 1) [kg m^2]; ``lengths`` (..., n) [m].
+Task outputs: ``"position"`` (x, y) [m] of the end of the last link, or
+``"pose"`` (x, y, phi) with ``phi = theta_{n-1}`` [rad].
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from dataclasses import dataclass
+from typing import Any, Literal
+
+import numpy as np
+
+from robustrack._xp import namespace
+from robustrack.primitives import sincos, solve_lower, stack
+
+Array = Any
+Task = Literal["position", "pose"]
+
+__all__ = [
+    "PlanarChain",
+    "Task",
+    "base_parameter_names",
+    "base_parameters",
+    "coriolis",
+    "coriolis_matrix",
+    "forward_dynamics",
+    "forward_kinematics",
+    "inverse_dynamics",
+    "jacobian",
+    "jdot_w",
+    "mass_matrix",
+    "regressor",
+]
+
+
+# ----------------------------------------------------------------------------- base parameters
+
+
+def base_parameter_names(n: int) -> tuple[str, ...]:
+    """Names of the ``2n - 1`` base parameters, 1-based: ``("a1", "b2", "a2", ...)``; n = 2: the paper's a, b, d."""
+    names = ["a1"]
+    for k in range(2, n + 1):
+        names += [f"b{k}", f"a{k}"]
+    return tuple(names)
+
+
+def base_parameters(masses: Array, lengths: Array, com: Array, inertias: Array) -> Array:
+    """Base parameters ``beta`` (..., 2n - 1) [kg m^2] from the physical ones, each (..., n) (SI units).
+
+    ``a_k = sum_{j>=k} (I_j + m_j r_j^2 + l_j^2 sum_{i>j} m_i)`` and
+    ``b_k = l_{k-1} (m_k r_k + l_k sum_{i>k} m_i)``; n = 2 gives eq. (18).
+    """
+    n = masses.shape[-1]
+    m = [masses[..., k] for k in range(n)]
+    L, r, inertia = lengths, com, inertias
+    outboard = [0.0 * m[0]] * n  # mass of the links beyond link k
+    for k in range(n - 2, -1, -1):
+        outboard[k] = outboard[k + 1] + m[k + 1]
+    J = [inertia[..., k] + m[k] * r[..., k] ** 2 + L[..., k] ** 2 * outboard[k] for k in range(n)]
+    a = _suffix(J)
+    beta = [a[0]]
+    for k in range(1, n):
+        mu = m[k] * r[..., k] + L[..., k] * outboard[k]
+        beta += [L[..., k - 1] * mu, a[k]]
+    return stack(beta, axis=-1)
+
+
+def _split(beta: Array, n: int) -> tuple[list[Array], list[Array | None]]:
+    # beta = [a_0, b_1, a_1, ...] -> a (n entries), b (n entries, b[0] unused).
+    return [beta[..., 2 * k] for k in range(n)], [None] + [beta[..., 2 * k - 1] for k in range(1, n)]
+
+
+def _couplings(beta: Array, lengths: Array, n: int) -> tuple[list[Array], dict[tuple[int, int], Array]]:
+    """``a_k`` and the couplings ``g_ab = l_a mu_b`` (a < b) from ``beta``: adjacent ones are ``b_b`` itself."""
+    a, b = _split(beta, n)
+    g: dict[tuple[int, int], Array] = {}
+    for j in range(1, n):
+        g[j - 1, j] = b[j]
+        for i in range(j - 1):
+            g[i, j] = b[j] * (lengths[..., i] / lengths[..., j - 1])
+    return a, g
+
+
+# ----------------------------------------------------------------------------- angles and sums
+
+
+def _relative_sincos(q: Array, n: int) -> dict[tuple[int, int], tuple[Array, Array]]:
+    """``sin, cos`` of ``theta_b - theta_a = q_{a+1} + ... + q_b`` for a < b, summed from q (no differences)."""
+    out = {}
+    for a in range(n - 1):
+        phi = q[..., a + 1]
+        out[a, a + 1] = sincos(phi)
+        for b in range(a + 2, n):
+            phi = phi + q[..., b]
+            out[a, b] = sincos(phi)
+    return out
+
+
+def _cumulative(x: Array, n: int) -> list[Array]:
+    """Prefix sums ``x_0 + ... + x_k`` of the last axis, k = 0..n-1 (absolute angles or rates)."""
+    out = [x[..., 0]]
+    for k in range(1, n):
+        out.append(out[-1] + x[..., k])
+    return out
+
+
+def _suffix(v: list[Array]) -> list[Array]:
+    """Suffix sums ``v_k + ... + v_{n-1}`` (the ``T^T`` of ``theta = T q``)."""
+    out = [v[-1]]
+    for x in v[-2::-1]:
+        out.insert(0, x + out[0])
+    return out
+
+
+def _congruence(X: dict[tuple[int, int], Array], n: int, zero: Array) -> list[list[Array]]:
+    """``(T^T X T)_ij = sum_{a>=i, b>=j} X_ab`` as nested lists; ``X`` sparse (missing entries zero)."""
+    rows = [_suffix([X.get((a, b), zero) for b in range(n)]) for a in range(n)]
+    cols = [_suffix([rows[a][j] for a in range(n)]) for j in range(n)]
+    return [[cols[j][i] for j in range(n)] for i in range(n)]
+
+
+def _matrix(entries: list[list[Array]]) -> Array:
+    return stack([stack(row, axis=-1) for row in entries], axis=-2)
+
+
+# ----------------------------------------------------------------------------- dynamics
+
+
+def mass_matrix(q: Array, beta: Array, lengths: Array) -> Array:
+    """Mass matrix ``M(q)`` (..., n, n) [kg m^2], exactly symmetric.
+
+    ``M_ij = a_{max(i,j)} + sum_{a>=i, b>=j, a != b} g_ab cos(q_{min+1} + ... + q_max)``.
+    """
+    n = q.shape[-1]
+    a, g = _couplings(beta, lengths, n)
+    sc = _relative_sincos(q, n)
+    zero = 0.0 * q[..., 0]
+    K: dict[tuple[int, int], Array] = {}
+    for (i, j), gij in g.items():
+        K[i, j] = K[j, i] = gij * sc[i, j][1]
+    S = _congruence(K, n, zero)
+    # Upper triangle computed, lower mirrored: M is symmetric bit for bit.
+    up = {(i, j): a[j] + S[i][j] + zero for i in range(n) for j in range(i, n)}
+    return _matrix([[up[min(i, j), max(i, j)] for j in range(n)] for i in range(n)])
+
+
+def _theta_coriolis(
+    q: Array, w: Array, beta: Array, lengths: Array
+) -> tuple[dict[tuple[int, int], Array], dict[tuple[int, int], tuple[Array, Array]], list[Array]]:
+    """Couplings, relative sin/cos and absolute rates, shared by the Coriolis functions."""
+    n = q.shape[-1]
+    _, g = _couplings(beta, lengths, n)
+    return g, _relative_sincos(q, n), _cumulative(w, n)
+
+
+def coriolis(q: Array, w: Array, beta: Array, lengths: Array) -> Array:
+    """Coriolis/centrifugal torque ``C(q, w) w`` (..., n) [N m].
+
+    In absolute angles ``h_a = sum_{b != a} g_ab sin(theta_a - theta_b) theta_dot_b^2``;
+    the joint torque is ``T^T h``: ``(C w)_i = sum_{a>=i} h_a``.
+    """
+    n = q.shape[-1]
+    g, sc, rate = _theta_coriolis(q, w, beta, lengths)
+    zero = 0.0 * (q[..., 0] * w[..., 0]) + 0.0 * beta[..., 0]
+    h = [zero] * n
+    for (i, j), gij in g.items():
+        gs = gij * sc[i, j][0]  # g_ij sin(theta_j - theta_i)
+        h[i] = h[i] - gs * (rate[j] * rate[j])
+        h[j] = h[j] + gs * (rate[i] * rate[i])
+    return stack(_suffix(h), axis=-1)
+
+
+def coriolis_matrix(q: Array, w: Array, beta: Array, lengths: Array) -> Array:
+    """A Coriolis matrix ``C(q, w)`` (..., n, n) [kg m^2/s] with ``C w`` = :func:`coriolis` and ``dM/dt - 2C`` skew.
+
+    In absolute angles ``C_ab = g_ab sin(theta_a - theta_b) theta_dot_b`` (a != b), whose
+    ``dH/dt - 2C`` has entries ``-g_ab sin(theta_a - theta_b) (theta_dot_a + theta_dot_b)``:
+    skew-symmetric; in joints ``T^T C T``.
+    """
+    n = q.shape[-1]
+    g, sc, rate = _theta_coriolis(q, w, beta, lengths)
+    zero = 0.0 * (q[..., 0] * w[..., 0]) + 0.0 * beta[..., 0]
+    X: dict[tuple[int, int], Array] = {}
+    for (i, j), gij in g.items():
+        gs = gij * sc[i, j][0]
+        X[i, j] = -gs * rate[j]
+        X[j, i] = gs * rate[i]
+    S = _congruence(X, n, zero)
+    return _matrix([[S[i][j] + zero for j in range(n)] for i in range(n)])
+
+
+def inverse_dynamics(q: Array, w: Array, dw: Array, beta: Array, lengths: Array) -> Array:
+    """Joint torques ``u = M(q) dw + C(q, w) w`` (..., n) [N m] for accelerations ``dw`` [rad/s^2]."""
+    M = mass_matrix(q, beta, lengths)
+    n = q.shape[-1]
+    c = coriolis(q, w, beta, lengths)
+    Mdw = [sum((M[..., i, j] * dw[..., j] for j in range(1, n)), M[..., i, 0] * dw[..., 0]) for i in range(n)]
+    return stack(Mdw, axis=-1) + c
+
+
+def regressor(q: Array, w: Array, dw: Array, lengths: Array) -> Array:
+    """``Y`` (..., n, 2n - 1) with ``inverse_dynamics(q, w, dw, beta, lengths) = Y beta`` (linear in ``beta``)."""
+    xp = namespace(q)
+    n = q.shape[-1]
+    eye = xp.eye(2 * n - 1, dtype=q.dtype)
+    cols = [inverse_dynamics(q, w, dw, eye[p], lengths) for p in range(2 * n - 1)]
+    return stack(cols, axis=-1)
+
+
+def forward_dynamics(q: Array, w: Array, u: Array, beta: Array, lengths: Array) -> Array:
+    """Joint accelerations ``dw/dt = M^-1 (u - C w)`` (..., n) [rad/s^2].
+
+    numpy: one batched LAPACK solve; other backends: the Cholesky factor and
+    two substitutions written out entry by entry (M is positive definite).
+    """
+    M = mass_matrix(q, beta, lengths)
+    rhs = u - coriolis(q, w, beta, lengths)
+    if namespace(M, rhs) is np:
+        M, rhs = np.broadcast_arrays(M, rhs[..., None])
+        return np.linalg.solve(M, rhs)[..., 0]
+    return _solve_spd_unrolled(M, rhs)
+
+
+def _solve_spd_unrolled(M: Array, rhs: Array) -> Array:
+    """``M^-1 rhs`` (..., n) for symmetric positive definite ``M`` (..., n, n), elementwise arithmetic only."""
+    from robustrack.primitives import cholesky_unrolled
+
+    L = cholesky_unrolled(M)
+    z = solve_lower(L, rhs)
+    n = M.shape[-1]
+    x: list[Array] = [None] * n
+    for i in range(n - 1, -1, -1):  # L^T x = z
+        s = z[..., i]
+        for k in range(i + 1, n):
+            s = s - L[..., k, i] * x[k]
+        x[i] = s / L[..., i, i]
+    return stack(x, axis=-1)
+
+
+# ----------------------------------------------------------------------------- kinematics
+
+
+def _link_sincos(q: Array) -> list[tuple[Array, Array]]:
+    return [sincos(t) for t in _cumulative(q, q.shape[-1])]
+
+
+def forward_kinematics(q: Array, lengths: Array, task: Task = "position") -> Array:
+    """End-effector ``[x, y]`` (..., 2) [m], or ``[x, y, phi]`` (..., 3) for ``task="pose"``.
+
+    ``x = sum_k l_k cos(theta_k)``, ``y = sum_k l_k sin(theta_k)``, ``phi = theta_{n-1}`` [rad].
+    """
+    n = q.shape[-1]
+    sc = _link_sincos(q)
+    x = sum((lengths[..., k] * sc[k][1] for k in range(1, n)), lengths[..., 0] * sc[0][1])
+    y = sum((lengths[..., k] * sc[k][0] for k in range(1, n)), lengths[..., 0] * sc[0][0])
+    if task == "position":
+        return stack([x, y], axis=-1)
+    phi = _cumulative(q, n)[-1] + 0.0 * lengths[..., 0]
+    return stack([x, y, phi], axis=-1)
+
+
+def jacobian(q: Array, lengths: Array, task: Task = "position") -> Array:
+    """Jacobian of :func:`forward_kinematics`, (..., 2, n) [m/rad] or (..., 3, n) for ``"pose"``.
+
+    ``dx/dq_j = -sum_{k>=j} l_k sin(theta_k)``, ``dy/dq_j = sum_{k>=j} l_k cos(theta_k)``, ``dphi/dq_j = 1``.
+    """
+    n = q.shape[-1]
+    sc = _link_sincos(q)
+    rx = _suffix([-lengths[..., k] * sc[k][0] for k in range(n)])
+    ry = _suffix([lengths[..., k] * sc[k][1] for k in range(n)])
+    rows = [stack(rx, axis=-1), stack(ry, axis=-1)]
+    if task == "pose":
+        one = 1.0 + 0.0 * rx[0]
+        rows.append(stack([one] * n, axis=-1))
+    return stack(rows, axis=-2)
+
+
+def jdot_w(q: Array, w: Array, lengths: Array, task: Task = "position") -> Array:
+    """``(dJ/dt) w`` (..., 2) [m/s^2] (or (..., 3), last entry 0 [rad/s^2], for ``"pose"``).
+
+    ``-[sum_k l_k cos(theta_k) theta_dot_k^2, sum_k l_k sin(theta_k) theta_dot_k^2]``.
+    """
+    n = q.shape[-1]
+    sc = _link_sincos(q)
+    rate = _cumulative(w, n)
+    lw2 = [lengths[..., k] * (rate[k] * rate[k]) for k in range(n)]
+    ax = -sum((lw2[k] * sc[k][1] for k in range(1, n)), lw2[0] * sc[0][1])
+    ay = -sum((lw2[k] * sc[k][0] for k in range(1, n)), lw2[0] * sc[0][0])
+    if task == "position":
+        return stack([ax, ay], axis=-1)
+    return stack([ax, ay, 0.0 * ax], axis=-1)
+
+
+# ----------------------------------------------------------------------------- the model as data
+
+
+def _floats(values: Sequence[float]) -> tuple[float, ...]:
+    return tuple(float(v) for v in values)
+
+
+@dataclass(frozen=True)
+class PlanarChain:
+    """An n-link planar arm's physical parameters (SI units), one entry per link, joint 1 at the origin.
+
+    ``masses`` m_k [kg], ``lengths`` l_k [m], ``com`` r_k [m] (joint k to the link's
+    centre of mass, on the link's line), ``inertias`` I_k [kg m^2] about the centre
+    of mass. The methods evaluate the module's functions with this arm's parameters.
+    """
+
+    masses: tuple[float, ...]
+    lengths: tuple[float, ...]
+    com: tuple[float, ...]
+    inertias: tuple[float, ...]
+
+    def __post_init__(self) -> None:
+        for name in ("masses", "lengths", "com", "inertias"):
+            object.__setattr__(self, name, _floats(getattr(self, name)))
+        n = len(self.masses)
+        if n < 1 or {len(self.lengths), len(self.com), len(self.inertias)} != {n}:
+            raise ValueError("a PlanarChain needs n >= 1 links and n values of each parameter")
+        if min(self.masses + self.lengths + self.inertias) <= 0.0 or not all(map(np.isfinite, self.com)):
+            raise ValueError("masses, lengths and inertias must be positive, centres of mass finite")
+
+    @classmethod
+    def from_scenario(cls, sc: Any) -> PlanarChain:
+        """The scenario's true arm (``sc.plant``, Table 2 for ``Scenario()``)."""
+        p = sc.plant
+        return cls((p.m1_kg, p.m2_kg), (p.L1_m, p.L2_m), (p.r1_m, p.r2_m), (p.I1_kgm2, p.I2_kgm2))
+
+    @classmethod
+    def paper(cls) -> PlanarChain:
+        """The paper's 2-link arm (Table 2): base parameters [a, b, d] = [0.6225, 0.125, 0.1625]."""
+        from robustrack.config import Scenario
+
+        return cls.from_scenario(Scenario())
+
+    @property
+    def n(self) -> int:
+        """Number of links (and joints)."""
+        return len(self.masses)
+
+    def base_parameters(self) -> np.ndarray:
+        """``beta`` (2n - 1,) [kg m^2], ordered as :func:`base_parameter_names`."""
+        return base_parameters(*(np.asarray(v) for v in (self.masses, self.lengths, self.com, self.inertias)))
+
+    def _args(self, q: Array) -> tuple[Array, Array]:
+        xp = namespace(q)
+        return xp.asarray(self.base_parameters()), xp.asarray(np.asarray(self.lengths))
+
+    def mass_matrix(self, q: Array) -> Array:
+        """``M(q)`` (..., n, n) [kg m^2]."""
+        return mass_matrix(q, *self._args(q))
+
+    def coriolis(self, q: Array, w: Array) -> Array:
+        """``C(q, w) w`` (..., n) [N m]."""
+        return coriolis(q, w, *self._args(q))
+
+    def coriolis_matrix(self, q: Array, w: Array) -> Array:
+        """``C(q, w)`` (..., n, n) with ``dM/dt - 2C`` skew-symmetric."""
+        return coriolis_matrix(q, w, *self._args(q))
+
+    def inverse_dynamics(self, q: Array, w: Array, dw: Array) -> Array:
+        """``M dw + C w`` (..., n) [N m]."""
+        return inverse_dynamics(q, w, dw, *self._args(q))
+
+    def forward_dynamics(self, q: Array, w: Array, u: Array) -> Array:
+        """``M^-1 (u - C w)`` (..., n) [rad/s^2]."""
+        return forward_dynamics(q, w, u, *self._args(q))
+
+    def forward_kinematics(self, q: Array, task: Task = "position") -> Array:
+        """End-effector position (..., 2) [m] or pose (..., 3)."""
+        return forward_kinematics(q, self._args(q)[1], task)
+
+    def jacobian(self, q: Array, task: Task = "position") -> Array:
+        """Task Jacobian (..., 2 or 3, n)."""
+        return jacobian(q, self._args(q)[1], task)
+
+    def jdot_w(self, q: Array, w: Array, task: Task = "position") -> Array:
+        """``(dJ/dt) w`` (..., 2 or 3)."""
+        return jdot_w(q, w, self._args(q)[1], task)
