@@ -12,7 +12,11 @@ from robustrack.chain import PlanarChain
 from robustrack.config import Scenario
 from robustrack.trials_last import TrialsLast
 
-pin = pytest.importorskip("pinocchio")
+try:  # the `pin` package (test extra): the independent rigid-body implementation
+    import pinocchio as pin
+except ImportError:
+    pin = None
+needs_pin = pytest.mark.skipif(pin is None, reason="needs Pinocchio: pip install pin")
 
 
 def _random_chain(rng: np.random.Generator, n: int) -> PlanarChain:
@@ -106,6 +110,7 @@ def _pinocchio_model(c: PlanarChain) -> tuple[object, int]:
     return model, frame
 
 
+@needs_pin
 @pytest.mark.parametrize("n", [1, 3, 4])
 def test_dynamics_equal_pinocchio(n: int) -> None:
     rng = np.random.default_rng(30 + n)
@@ -124,6 +129,7 @@ def test_dynamics_equal_pinocchio(n: int) -> None:
         np.testing.assert_allclose(acc[t], pin.aba(model, data, q[t], w[t], u[t]), rtol=0, atol=1e-10)
 
 
+@needs_pin
 @pytest.mark.parametrize("n", [1, 3, 4])
 def test_kinematics_equal_pinocchio(n: int) -> None:
     rng = np.random.default_rng(40 + n)
@@ -150,6 +156,7 @@ def test_kinematics_equal_pinocchio(n: int) -> None:
         np.testing.assert_allclose(Jdw[t], [a.linear[0], a.linear[1], a.angular[2]], rtol=0, atol=1e-10)
 
 
+@needs_pin
 @pytest.mark.parametrize("n", [1, 2, 3, 4])
 def test_base_parameters_are_the_identifiable_ones(n: int) -> None:
     """Pinocchio's regressor of the 10 standard parameters per link has rank 3n - 2 (Gautier & Khalil, planar
