@@ -34,6 +34,7 @@ Task outputs: ``"position"`` (x, y) [m] of the end of the last link, or
 
 from __future__ import annotations
 
+import functools
 from collections.abc import Sequence
 from dataclasses import dataclass
 from typing import Any, Literal
@@ -41,7 +42,7 @@ from typing import Any, Literal
 import numpy as np
 
 from robustrack._xp import namespace
-from robustrack.primitives import sincos, solve_lower, stack
+from robustrack.primitives import sincos, stack
 
 Array = Any
 Task = Literal["position", "pose"]
@@ -95,19 +96,17 @@ def base_parameters(masses: Array, lengths: Array, com: Array, inertias: Array) 
     return stack(beta, axis=-1)
 
 
-def _split(beta: Array, n: int) -> tuple[list[Array], list[Array | None]]:
-    # beta = [a_0, b_1, a_1, ...] -> a (n entries), b (n entries, b[0] unused).
-    return [beta[..., 2 * k] for k in range(n)], [None] + [beta[..., 2 * k - 1] for k in range(1, n)]
-
-
 def _couplings(beta: Array, lengths: Array, n: int) -> tuple[list[Array], dict[tuple[int, int], Array]]:
-    """``a_k`` and the couplings ``g_ab = l_a mu_b`` (a < b) from ``beta``: adjacent ones are ``b_b`` itself."""
-    a, b = _split(beta, n)
+    """``a_k`` and the couplings ``g_ab = l_a mu_b`` (a < b) from ``beta = [a_0, b_1, a_1, ...]``.
+
+    The adjacent coupling ``g_{b-1,b}`` is ``b_b`` itself, the others ``b_b l_a / l_{b-1}``.
+    """
+    a = [beta[..., 2 * k] for k in range(n)]
     g: dict[tuple[int, int], Array] = {}
     for j in range(1, n):
-        g[j - 1, j] = b[j]
+        bj = g[j - 1, j] = beta[..., 2 * j - 1]
         for i in range(j - 1):
-            g[i, j] = b[j] * (lengths[..., i] / lengths[..., j - 1])
+            g[i, j] = bj * (lengths[..., i] / lengths[..., j - 1])
     return a, g
 
 
@@ -134,17 +133,22 @@ def _cumulative(x: Array, n: int) -> list[Array]:
     return out
 
 
-def _suffix(v: list[Array]) -> list[Array]:
-    """Suffix sums ``v_k + ... + v_{n-1}`` (the ``T^T`` of ``theta = T q``)."""
+def _add(x: Array | None, y: Array | None) -> Array | None:
+    # None is a structural zero: no operation spent on it.
+    return y if x is None else x if y is None else x + y
+
+
+def _suffix(v: list[Array | None]) -> list[Array | None]:
+    """Suffix sums ``v_k + ... + v_{n-1}`` (the ``T^T`` of ``theta = T q``); None entries are zeros."""
     out = [v[-1]]
     for x in v[-2::-1]:
-        out.insert(0, x + out[0])
+        out.insert(0, _add(x, out[0]))
     return out
 
 
-def _congruence(X: dict[tuple[int, int], Array], n: int, zero: Array) -> list[list[Array]]:
+def _congruence(X: dict[tuple[int, int], Array], n: int) -> list[list[Array | None]]:
     """``(T^T X T)_ij = sum_{a>=i, b>=j} X_ab`` as nested lists; ``X`` sparse (missing entries zero)."""
-    rows = [_suffix([X.get((a, b), zero) for b in range(n)]) for a in range(n)]
+    rows = [_suffix([X.get((a, b)) for b in range(n)]) for a in range(n)]
     cols = [_suffix([rows[a][j] for a in range(n)]) for j in range(n)]
     return [[cols[j][i] for j in range(n)] for i in range(n)]
 
@@ -156,31 +160,87 @@ def _matrix(entries: list[list[Array]]) -> Array:
 # ----------------------------------------------------------------------------- dynamics
 
 
+Pairs = dict[tuple[int, int], Array]
+
+
+@functools.cache
+def _mass_plan(n: int) -> dict[tuple[int, int], tuple[tuple[tuple[int, int], float], ...]]:
+    """For ``i <= j``: the pairs ``a < b`` in ``M_ij - a_j = sum_{a'>=i, b'>=j, a' != b'} K_a'b'`` and their counts.
+
+    ``K_ab`` (symmetric) enters once through ``(a, b)`` if ``a >= i, b >= j`` and once through
+    ``(b, a)`` if ``a >= j``: a static plan per n, so the arithmetic is only the nonzero terms.
+    """
+    plan = {}
+    for i in range(n):
+        for j in range(i, n):
+            terms = []
+            for b in range(n):
+                for a in range(b):
+                    count = (a >= i and b >= j) + (a >= j)
+                    if count:
+                        terms.append(((a, b), float(count)))
+            plan[i, j] = tuple(terms)
+    return plan
+
+
+@functools.cache
+def _coriolis_plan(n: int) -> tuple[tuple[tuple[tuple[int, int], ...], tuple[tuple[int, int], ...]], ...]:
+    """For each joint i: the pairs ``a < b`` with ``a >= i`` and those with ``a < i <= b`` (see _coriolis_entries)."""
+    pairs = [(a, b) for b in range(n) for a in range(b)]
+    return tuple((tuple(p for p in pairs if p[0] >= i), tuple(p for p in pairs if p[0] < i <= p[1])) for i in range(n))
+
+
+def _mass_entries(a: list[Array], g: Pairs, sc: dict, zero: Array) -> list[list[Array]]:
+    """``M_ij`` as nested lists: ``a_{max(i,j)}`` plus the cosine terms ``K_ab = g_ab cos(theta_b - theta_a)``."""
+    n = len(a)
+    K = {p: gp * sc[p][1] for p, gp in g.items()}
+    rows: list[list[Array]] = [[None] * n for _ in range(n)]
+    for (i, j), terms in _mass_plan(n).items():
+        m = a[j]
+        for p, count in terms:
+            m = m + (K[p] if count == 1.0 else count * K[p])
+        # Upper triangle computed, lower mirrored: M is symmetric bit for bit.
+        rows[i][j] = rows[j][i] = m if terms else m + zero
+    return rows
+
+
+def _coriolis_entries(g: Pairs, sc: dict, rate: list[Array], zero: Array) -> list[Array]:
+    """``(C w)_i = sum_{a>=i} h_a`` with ``h_a = sum_{b != a} g_ab sin(theta_a - theta_b) theta_dot_b^2``.
+
+    A pair ``a < b`` gives ``h_a -= G theta_dot_b^2``, ``h_b += G theta_dot_a^2`` (``G = g_ab sin(theta_b -
+    theta_a)``), so it adds ``G (theta_dot_a^2 - theta_dot_b^2)`` to joints ``i <= a`` and ``G theta_dot_a^2``
+    to joints ``a < i <= b``.
+    """
+    n = len(rate)
+    sq = [r * r for r in rate] if n > 1 else []
+    G = {p: gp * sc[p][0] for p, gp in g.items()}
+    both: dict[tuple[int, int], Array] = {}
+    out = []
+    for inner, outer in _coriolis_plan(n):
+        c = None
+        for a, b in inner:
+            if (a, b) not in both:
+                both[a, b] = G[a, b] * (sq[a] - sq[b])
+            c = _add(c, both[a, b])
+        for a, b in outer:
+            c = _add(c, G[a, b] * sq[a])
+        out.append(zero if c is None else c)
+    return out
+
+
+def _parts(q: Array, beta: Array, lengths: Array) -> tuple[list[Array], Pairs, dict, Array]:
+    n = q.shape[-1]
+    a, g = _couplings(beta, lengths, n)
+    return a, g, _relative_sincos(q, n), 0.0 * q[..., 0]
+
+
 def mass_matrix(q: Array, beta: Array, lengths: Array) -> Array:
     """Mass matrix ``M(q)`` (..., n, n) [kg m^2], exactly symmetric.
 
     ``M_ij = a_{max(i,j)} + sum_{a>=i, b>=j, a != b} g_ab cos(q_{min+1} + ... + q_max)``.
     """
-    n = q.shape[-1]
-    a, g = _couplings(beta, lengths, n)
-    sc = _relative_sincos(q, n)
-    zero = 0.0 * q[..., 0]
-    K: dict[tuple[int, int], Array] = {}
-    for (i, j), gij in g.items():
-        K[i, j] = K[j, i] = gij * sc[i, j][1]
-    S = _congruence(K, n, zero)
-    # Upper triangle computed, lower mirrored: M is symmetric bit for bit.
-    up = {(i, j): a[j] + S[i][j] + zero for i in range(n) for j in range(i, n)}
-    return _matrix([[up[min(i, j), max(i, j)] for j in range(n)] for i in range(n)])
-
-
-def _theta_coriolis(
-    q: Array, w: Array, beta: Array, lengths: Array
-) -> tuple[dict[tuple[int, int], Array], dict[tuple[int, int], tuple[Array, Array]], list[Array]]:
-    """Couplings, relative sin/cos and absolute rates, shared by the Coriolis functions."""
-    n = q.shape[-1]
-    _, g = _couplings(beta, lengths, n)
-    return g, _relative_sincos(q, n), _cumulative(w, n)
+    a, g, sc, zero = _parts(q, beta, lengths)
+    return _matrix(_mass_entries(a, g, sc, zero))
 
 
 def coriolis(q: Array, w: Array, beta: Array, lengths: Array) -> Array:
@@ -189,15 +249,9 @@ def coriolis(q: Array, w: Array, beta: Array, lengths: Array) -> Array:
     In absolute angles ``h_a = sum_{b != a} g_ab sin(theta_a - theta_b) theta_dot_b^2``;
     the joint torque is ``T^T h``: ``(C w)_i = sum_{a>=i} h_a``.
     """
-    n = q.shape[-1]
-    g, sc, rate = _theta_coriolis(q, w, beta, lengths)
-    zero = 0.0 * (q[..., 0] * w[..., 0]) + 0.0 * beta[..., 0]
-    h = [zero] * n
-    for (i, j), gij in g.items():
-        gs = gij * sc[i, j][0]  # g_ij sin(theta_j - theta_i)
-        h[i] = h[i] - gs * (rate[j] * rate[j])
-        h[j] = h[j] + gs * (rate[i] * rate[i])
-    return stack(_suffix(h), axis=-1)
+    _, g, sc, zero = _parts(q, beta, lengths)
+    zero = zero * w[..., 0] + 0.0 * beta[..., 0]
+    return stack(_coriolis_entries(g, sc, _cumulative(w, q.shape[-1]), zero), axis=-1)
 
 
 def coriolis_matrix(q: Array, w: Array, beta: Array, lengths: Array) -> Array:
@@ -208,24 +262,26 @@ def coriolis_matrix(q: Array, w: Array, beta: Array, lengths: Array) -> Array:
     skew-symmetric; in joints ``T^T C T``.
     """
     n = q.shape[-1]
-    g, sc, rate = _theta_coriolis(q, w, beta, lengths)
-    zero = 0.0 * (q[..., 0] * w[..., 0]) + 0.0 * beta[..., 0]
-    X: dict[tuple[int, int], Array] = {}
+    _, g, sc, zero = _parts(q, beta, lengths)
+    zero = zero * w[..., 0] + 0.0 * beta[..., 0]
+    rate = _cumulative(w, n)
+    X: Pairs = {}
     for (i, j), gij in g.items():
         gs = gij * sc[i, j][0]
         X[i, j] = -gs * rate[j]
         X[j, i] = gs * rate[i]
-    S = _congruence(X, n, zero)
-    return _matrix([[S[i][j] + zero for j in range(n)] for i in range(n)])
+    S = _congruence(X, n)
+    return _matrix([[zero if S[i][j] is None else S[i][j] + zero for j in range(n)] for i in range(n)])
 
 
 def inverse_dynamics(q: Array, w: Array, dw: Array, beta: Array, lengths: Array) -> Array:
     """Joint torques ``u = M(q) dw + C(q, w) w`` (..., n) [N m] for accelerations ``dw`` [rad/s^2]."""
-    M = mass_matrix(q, beta, lengths)
     n = q.shape[-1]
-    c = coriolis(q, w, beta, lengths)
-    Mdw = [sum((M[..., i, j] * dw[..., j] for j in range(1, n)), M[..., i, 0] * dw[..., 0]) for i in range(n)]
-    return stack(Mdw, axis=-1) + c
+    a, g, sc, zero = _parts(q, beta, lengths)
+    M = _mass_entries(a, g, sc, zero)
+    c = _coriolis_entries(g, sc, _cumulative(w, n), zero * w[..., 0])
+    tau = [sum((M[i][j] * dw[..., j] for j in range(1, n)), c[i] + M[i][0] * dw[..., 0]) for i in range(n)]
+    return stack(tau, axis=-1)
 
 
 def regressor(q: Array, w: Array, dw: Array, lengths: Array) -> Array:
@@ -240,31 +296,47 @@ def regressor(q: Array, w: Array, dw: Array, lengths: Array) -> Array:
 def forward_dynamics(q: Array, w: Array, u: Array, beta: Array, lengths: Array) -> Array:
     """Joint accelerations ``dw/dt = M^-1 (u - C w)`` (..., n) [rad/s^2].
 
-    numpy: one batched LAPACK solve; other backends: the Cholesky factor and
-    two substitutions written out entry by entry (M is positive definite).
+    ``M`` and ``C w`` share their sines and cosines, and ``M`` (positive definite) is
+    solved by ``L D L^T`` written out entry by entry: elementwise arithmetic on every
+    backend, fewer operations than a batched LAPACK call of 2x2 to 6x6 matrices costs.
     """
-    M = mass_matrix(q, beta, lengths)
-    rhs = u - coriolis(q, w, beta, lengths)
-    if namespace(M, rhs) is np:
-        M, rhs = np.broadcast_arrays(M, rhs[..., None])
-        return np.linalg.solve(M, rhs)[..., 0]
-    return _solve_spd_unrolled(M, rhs)
+    n = q.shape[-1]
+    a, g, sc, zero = _parts(q, beta, lengths)
+    M = _mass_entries(a, g, sc, zero)
+    c = _coriolis_entries(g, sc, _cumulative(w, n), zero * w[..., 0])
+    return stack(_solve_ldl(M, [u[..., i] - c[i] for i in range(n)]), axis=-1)
 
 
-def _solve_spd_unrolled(M: Array, rhs: Array) -> Array:
-    """``M^-1 rhs`` (..., n) for symmetric positive definite ``M`` (..., n, n), elementwise arithmetic only."""
-    from robustrack.primitives import cholesky_unrolled
-
-    L = cholesky_unrolled(M)
-    z = solve_lower(L, rhs)
-    n = M.shape[-1]
+def _solve_ldl(M: list[list[Array]], r: list[Array]) -> list[Array]:
+    """``M^-1 r`` for symmetric positive definite ``M`` (lists of entries) by ``M = L D L^T`` (no pivoting)."""
+    n = len(r)
+    L: dict[tuple[int, int], Array] = {}
+    U: dict[tuple[int, int], Array] = {}  # U_ij = L_ij D_j, kept to save a product per use
+    dinv: list[Array] = []
+    for j in range(n):
+        d = M[j][j]
+        for k in range(j):
+            d = d - L[j, k] * U[j, k]
+        dinv.append(1.0 / d)
+        for i in range(j + 1, n):
+            s = M[i][j]
+            for k in range(j):
+                s = s - L[i, k] * U[j, k]
+            U[i, j] = s
+            L[i, j] = s * dinv[j]
+    z: list[Array] = []
+    for i in range(n):  # L z = r
+        s = r[i]
+        for k in range(i):
+            s = s - L[i, k] * z[k]
+        z.append(s)
     x: list[Array] = [None] * n
-    for i in range(n - 1, -1, -1):  # L^T x = z
-        s = z[..., i]
+    for i in range(n - 1, -1, -1):  # D L^T x = z
+        s = z[i] * dinv[i]
         for k in range(i + 1, n):
-            s = s - L[..., k, i] * x[k]
-        x[i] = s / L[..., i, i]
-    return stack(x, axis=-1)
+            s = s - L[k, i] * x[k]
+        x[i] = s
+    return x
 
 
 # ----------------------------------------------------------------------------- kinematics
