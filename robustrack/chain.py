@@ -190,10 +190,12 @@ def _coriolis_plan(n: int) -> tuple[tuple[tuple[tuple[int, int], ...], tuple[tup
     return tuple((tuple(p for p in pairs if p[0] >= i), tuple(p for p in pairs if p[0] < i <= p[1])) for i in range(n))
 
 
-def _mass_entries(a: list[Array], g: Pairs, sc: dict, zero: Array) -> list[list[Array]]:
+def _mass_entries(q: Array, a: list[Array], g: Pairs, sc: dict) -> list[list[Array]]:
     """``M_ij`` as nested lists: ``a_{max(i,j)}`` plus the cosine terms ``K_ab = g_ab cos(theta_b - theta_a)``."""
     n = len(a)
     K = {p: gp * sc[p][1] for p, gp in g.items()}
+    # M_nn = a_n has no q in it: broadcast it over q's batch axes.
+    zero = 0.0 * (K[n - 2, n - 1] if n > 1 else q[..., 0])
     rows: list[list[Array]] = [[None] * n for _ in range(n)]
     for (i, j), terms in _mass_plan(n).items():
         m = a[j]
@@ -204,7 +206,7 @@ def _mass_entries(a: list[Array], g: Pairs, sc: dict, zero: Array) -> list[list[
     return rows
 
 
-def _coriolis_entries(g: Pairs, sc: dict, rate: list[Array], zero: Array) -> list[Array]:
+def _coriolis_entries(g: Pairs, sc: dict, rate: list[Array], zero: Array | None) -> list[Array]:
     """``(C w)_i = sum_{a>=i} h_a`` with ``h_a = sum_{b != a} g_ab sin(theta_a - theta_b) theta_dot_b^2``.
 
     A pair ``a < b`` gives ``h_a -= G theta_dot_b^2``, ``h_b += G theta_dot_a^2`` (``G = g_ab sin(theta_b -
@@ -228,10 +230,15 @@ def _coriolis_entries(g: Pairs, sc: dict, rate: list[Array], zero: Array) -> lis
     return out
 
 
-def _parts(q: Array, beta: Array, lengths: Array) -> tuple[list[Array], Pairs, dict, Array]:
+def _parts(q: Array, beta: Array, lengths: Array) -> tuple[list[Array], Pairs, dict]:
     n = q.shape[-1]
     a, g = _couplings(beta, lengths, n)
-    return a, g, _relative_sincos(q, n), 0.0 * q[..., 0]
+    return a, g, _relative_sincos(q, n)
+
+
+def _zero(q: Array, w: Array, beta: Array) -> Array | None:
+    # C w of one link is zero, broadcast over every input's batch axes; none needed for n >= 2.
+    return 0.0 * (q[..., 0] * w[..., 0]) + 0.0 * beta[..., 0] if q.shape[-1] == 1 else None
 
 
 def mass_matrix(q: Array, beta: Array, lengths: Array) -> Array:
@@ -239,8 +246,8 @@ def mass_matrix(q: Array, beta: Array, lengths: Array) -> Array:
 
     ``M_ij = a_{max(i,j)} + sum_{a>=i, b>=j, a != b} g_ab cos(q_{min+1} + ... + q_max)``.
     """
-    a, g, sc, zero = _parts(q, beta, lengths)
-    return _matrix(_mass_entries(a, g, sc, zero))
+    a, g, sc = _parts(q, beta, lengths)
+    return _matrix(_mass_entries(q, a, g, sc))
 
 
 def coriolis(q: Array, w: Array, beta: Array, lengths: Array) -> Array:
@@ -249,9 +256,8 @@ def coriolis(q: Array, w: Array, beta: Array, lengths: Array) -> Array:
     In absolute angles ``h_a = sum_{b != a} g_ab sin(theta_a - theta_b) theta_dot_b^2``;
     the joint torque is ``T^T h``: ``(C w)_i = sum_{a>=i} h_a``.
     """
-    _, g, sc, zero = _parts(q, beta, lengths)
-    zero = zero * w[..., 0] + 0.0 * beta[..., 0]
-    return stack(_coriolis_entries(g, sc, _cumulative(w, q.shape[-1]), zero), axis=-1)
+    _, g, sc = _parts(q, beta, lengths)
+    return stack(_coriolis_entries(g, sc, _cumulative(w, q.shape[-1]), _zero(q, w, beta)), axis=-1)
 
 
 def coriolis_matrix(q: Array, w: Array, beta: Array, lengths: Array) -> Array:
@@ -262,8 +268,8 @@ def coriolis_matrix(q: Array, w: Array, beta: Array, lengths: Array) -> Array:
     skew-symmetric; in joints ``T^T C T``.
     """
     n = q.shape[-1]
-    _, g, sc, zero = _parts(q, beta, lengths)
-    zero = zero * w[..., 0] + 0.0 * beta[..., 0]
+    _, g, sc = _parts(q, beta, lengths)
+    zero = 0.0 * (q[..., 0] * w[..., 0]) + 0.0 * beta[..., 0]
     rate = _cumulative(w, n)
     X: Pairs = {}
     for (i, j), gij in g.items():
@@ -277,9 +283,9 @@ def coriolis_matrix(q: Array, w: Array, beta: Array, lengths: Array) -> Array:
 def inverse_dynamics(q: Array, w: Array, dw: Array, beta: Array, lengths: Array) -> Array:
     """Joint torques ``u = M(q) dw + C(q, w) w`` (..., n) [N m] for accelerations ``dw`` [rad/s^2]."""
     n = q.shape[-1]
-    a, g, sc, zero = _parts(q, beta, lengths)
-    M = _mass_entries(a, g, sc, zero)
-    c = _coriolis_entries(g, sc, _cumulative(w, n), zero * w[..., 0])
+    a, g, sc = _parts(q, beta, lengths)
+    M = _mass_entries(q, a, g, sc)
+    c = _coriolis_entries(g, sc, _cumulative(w, n), _zero(q, w, beta))
     tau = [sum((M[i][j] * dw[..., j] for j in range(1, n)), c[i] + M[i][0] * dw[..., 0]) for i in range(n)]
     return stack(tau, axis=-1)
 
@@ -301,9 +307,9 @@ def forward_dynamics(q: Array, w: Array, u: Array, beta: Array, lengths: Array) 
     backend, fewer operations than a batched LAPACK call of 2x2 to 6x6 matrices costs.
     """
     n = q.shape[-1]
-    a, g, sc, zero = _parts(q, beta, lengths)
-    M = _mass_entries(a, g, sc, zero)
-    c = _coriolis_entries(g, sc, _cumulative(w, n), zero * w[..., 0])
+    a, g, sc = _parts(q, beta, lengths)
+    M = _mass_entries(q, a, g, sc)
+    c = _coriolis_entries(g, sc, _cumulative(w, n), _zero(q, w, beta))
     return stack(_solve_ldl(M, [u[..., i] - c[i] for i in range(n)]), axis=-1)
 
 

@@ -5,8 +5,8 @@
 
 Each function is called on a batch of ``trials`` random states of the paper's
 arm (per-trial parameters, as the filter's sigma points have); the best of
-``--repeats`` timing runs of at least ``--min-time`` seconds is printed, for
-arm.py and chain.py side by side, and their ratio (above 1: the generic model
+``--repeats`` timing runs of at least ``--min-time`` seconds (the two sides'
+runs interleaved) is printed, for arm.py and chain.py side by side, and their ratio (above 1: the generic model
 is slower). JAX: each function compiled with ``jax.jit`` on its own, batch
 first, called on device arrays (dispatch included, as in a host loop).
 """
@@ -41,26 +41,34 @@ def cases(
     }
 
 
-def best_us(f: Callable[..., Any], args: tuple[Any, ...], min_time: float, repeats: int, sync: Callable) -> float:
-    """Best time of one call [us] over ``repeats`` runs of at least ``min_time`` s each."""
+def _calls(f: Callable[..., Any], args: tuple[Any, ...], min_time: float, sync: Callable) -> int:
+    """Calls per timing run: enough for ``min_time`` seconds."""
     sync(f(*args))
     n = 1
-    while True:  # calls per run: enough for min_time
+    while True:
         t0 = time.perf_counter()
         for _ in range(n):
             r = f(*args)
         sync(r)
         if time.perf_counter() - t0 >= min_time:
-            break
+            return n
         n *= 4
-    best = float("inf")
+
+
+def best_us(
+    fs: tuple[Callable[..., Any], ...], args: tuple[Any, ...], min_time: float, repeats: int, sync: Callable
+) -> list[float]:
+    """Best time of one call [us] of each of ``fs``, their runs interleaved (a shared machine's load hits both)."""
+    calls = [_calls(f, args, min_time, sync) for f in fs]
+    best = [float("inf")] * len(fs)
     for _ in range(repeats):
-        t0 = time.perf_counter()
-        for _ in range(n):
-            r = f(*args)
-        sync(r)
-        best = min(best, (time.perf_counter() - t0) / n)
-    return best * 1e6
+        for k, (f, n) in enumerate(zip(fs, calls, strict=True)):
+            t0 = time.perf_counter()
+            for _ in range(n):
+                r = f(*args)
+            sync(r)
+            best[k] = min(best[k], (time.perf_counter() - t0) / n)
+    return [b * 1e6 for b in best]
 
 
 def inputs(trials: int, rng: np.random.Generator) -> tuple[np.ndarray, ...]:
@@ -96,8 +104,7 @@ def main() -> None:
         for trials in sizes:
             arrays = [to_array(a) for a in inputs(trials, rng)]
             for fname, (f_arm, f_chain, fargs) in cases(*arrays).items():
-                t_arm = best_us(compile_(f_arm), fargs, args.min_time, args.repeats, sync)
-                t_chain = best_us(compile_(f_chain), fargs, args.min_time, args.repeats, sync)
+                t_arm, t_chain = best_us((compile_(f_arm), compile_(f_chain)), fargs, args.min_time, args.repeats, sync)
                 print(
                     f"{name:8s} {fname:20s} {trials:7d} {t_arm:10.2f} {t_chain:12.2f} {t_chain / t_arm:6.2f}",
                     flush=True,
