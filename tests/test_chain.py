@@ -118,9 +118,8 @@ def test_dynamics_equal_pinocchio(n: int) -> None:
     model, _ = _pinocchio_model(c)
     data = model.createData()
     q, w, dw = _states(rng, (40,), n)
-    M, tau = c.mass_matrix(q), c.inverse_dynamics(q, w, dw)
-    acc = c.forward_dynamics(q, w, tau + rng.normal(size=(40, n)))
-    u = chain.inverse_dynamics(q, w, acc, c.base_parameters(), np.asarray(c.lengths))
+    u = rng.normal(0.0, 2.0, (40, n))
+    M, tau, acc = c.mass_matrix(q), c.inverse_dynamics(q, w, dw), c.forward_dynamics(q, w, u)
     for t in range(40):
         M_pin = pin.crba(model, data, q[t])
         M_pin = np.triu(M_pin) + np.triu(M_pin, 1).T  # crba fills the upper triangle
