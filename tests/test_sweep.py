@@ -394,7 +394,7 @@ def test_the_slurm_job_script_is_generated_from_dask_config() -> None:
         "jobqueue.slurm.memory": "2GB",
         "jobqueue.slurm.walltime": "01:00:00",
         "jobqueue.slurm.queue": "short",
-        "jobqueue.slurm.scheduler-options": {"host": "127.0.0.1", "dashboard_address": None},
+        "jobqueue.slurm.scheduler-options": {"host": "127.0.0.1", "dashboard_address": "127.0.0.1:0"},
     }
     with dask.config.set(cfg):  # as a jobqueue.yaml would set them
         cluster = jobqueue_cluster("slurm")
