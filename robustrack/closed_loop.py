@@ -116,8 +116,11 @@ class TrialParams:
     @classmethod
     def from_scenario(cls, sc: Scenario, truth: np.ndarray) -> TrialParams:
         """The scenario's numbers, shared by its trials, with their true parameters ``truth`` (T, 5)."""
+        from robustrack import uncertainty  # config resolution, not loop maths
+
         std0 = sc.prior_std()
         dt = sc.simulation.dt_s
+        std_joint, std_pos = uncertainty.trial_noise_std(sc)
 
         def every(rate_hz: float) -> np.ndarray:
             return np.asarray(max(1, round(1.0 / (dt * rate_hz))), dtype=np.int64)
@@ -128,8 +131,8 @@ class TrialParams:
             x0_hat=sc.prior_mean(),
             P0=np.diag(std0**2),
             bound=sc.filter.divergence_sigma * std0,
-            std_joint=np.asarray(sc.sensors.joint.std_rad, dtype=float),
-            std_pos=np.asarray(sc.sensors.position.std_m, dtype=float),
+            std_joint=std_joint,
+            std_pos=std_pos,
             every_joint=every(sc.sensors.joint.rate_hz),
             every_pos=every(sc.sensors.position.rate_hz),
         )

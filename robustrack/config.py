@@ -45,6 +45,8 @@ __all__ = [
     "ScenarioError",
     "Sensors",
     "Simulation",
+    "UncertainParam",
+    "Uncertainty",
     "load_gain_file",
     "load_scenario",
     "validate_scenario",
@@ -92,6 +94,28 @@ PATH_CHECK_POINTS = 2_000_001
 SEED_LIMIT = 2**63
 PARAM_NAMES = ("a", "b", "d", "L1", "L2")
 STATE_NAMES = ("q1", "q2", "w1", "w2", *PARAM_NAMES)
+#: Names an ``uncertainty`` section may vary: the grouped dynamic parameters (eq. 18), or the physical ones they
+#: are made of (not both), the link lengths (kinematics, and a, b when physical), and the sensors' noise stds.
+UNCERTAIN_GROUPED = ("a", "b", "d")
+UNCERTAIN_PHYSICAL = ("m1_kg", "m2_kg", "r1_m", "r2_m", "I1_kgm2", "I2_kgm2")
+UNCERTAIN_LENGTHS = ("L1_m", "L2_m")
+UNCERTAIN_NOISE = ("joint_std_rad", "position_std_m")
+UNCERTAIN_NAMES = (*UNCERTAIN_GROUPED, *UNCERTAIN_PHYSICAL, *UNCERTAIN_LENGTHS, *UNCERTAIN_NOISE)
+UNCERTAIN_UNITS = {
+    "a": "kg m^2",
+    "b": "kg m^2",
+    "d": "kg m^2",
+    "m1_kg": "kg",
+    "m2_kg": "kg",
+    "r1_m": "m",
+    "r2_m": "m",
+    "I1_kgm2": "kg m^2",
+    "I2_kgm2": "kg m^2",
+    "L1_m": "m",
+    "L2_m": "m",
+    "joint_std_rad": "rad",
+    "position_std_m": "m",
+}
 
 
 def available_memory_bytes() -> int | None:
@@ -387,6 +411,57 @@ class FilterTuning(_Model):
     )
 
 
+Pct = Annotated[float, BeforeValidator(_not_bool), Field(gt=0.0, lt=100.0)]
+
+
+class UncertainParam(_Model):
+    """The range of one uncertain true parameter and the distribution that samples it."""
+
+    pct: Pct | None = Field(None, description="range: the nominal value +- this many percent [%], 0 < pct < 100")
+    range: tuple[Pos, Pos] | None = Field(None, description="range: [low, high] in the parameter's unit, 0 < low")
+    distribution: Literal["uniform", "truncnormal"] = Field(
+        "uniform",
+        description="'uniform' on the range, or 'truncnormal': normal about the range's midpoint with std 'std', "
+        "truncated to the range",
+    )
+    std: Pos | None = Field(None, description="truncnormal's std, in the parameter's unit [default: range width / 4]")
+
+    @model_validator(mode="after")
+    def _one_range(self) -> UncertainParam:
+        if (self.pct is None) == (self.range is None):
+            raise ValueError("give exactly one of 'pct' (nominal +- percent) or 'range' ([low, high])")
+        if self.range is not None and not self.range[0] < self.range[1]:
+            raise ValueError(f"range: low must be below high, got {list(self.range)}")
+        if self.std is not None and self.distribution != "truncnormal":
+            raise ValueError("'std' is truncnormal's; a uniform distribution has none")
+        return self
+
+    def bounds(self, nominal: float) -> tuple[float, float]:
+        """[low, high] of the range, resolved against the nominal value."""
+        if self.range is not None:
+            return float(self.range[0]), float(self.range[1])
+        f = self.pct / 100.0  # type: ignore[operator]
+        return nominal * (1.0 - f), nominal * (1.0 + f)
+
+
+class Uncertainty(_Model):
+    """Which true parameters vary, over which ranges (the box searched by worst-case and sensitivity).
+
+    The nominal values are the plant's (and the sensors' noise stds); the filter's prior is unchanged by it:
+    an ``offset_pct`` prior is resolved against the nominal plant, not against a trial's drawn truth
+    (docs/robustness.md).
+    """
+
+    parameters: dict[str, UncertainParam] = Field(
+        description="uncertain parameter -> its range: any of " + ", ".join(UNCERTAIN_NAMES)
+    )
+    at: dict[str, Num] | None = Field(
+        None,
+        description="with simulation.truth 'fixed': the true value of every uncertain parameter (a point of the "
+        "box, e.g. the worst case written by 'robustrack worst-case')",
+    )
+
+
 class Simulation(_Model):
     """Time grid, trials and logging."""
 
@@ -407,8 +482,9 @@ class Simulation(_Model):
     )
     truth: Literal["fixed", "sampled"] = Field(
         "fixed",
-        description="'fixed': the true parameters are the plant's (the paper); 'sampled': each trial draws "
-        "its true a, b, d, L1, L2 from N(prior estimate, prior std^2)",
+        description="'fixed': the true parameters are the plant's (the paper), or uncertainty.at; 'sampled': each "
+        "trial draws its true parameters from the uncertainty section, or without one its true a, b, d, L1, L2 "
+        "from N(prior estimate, prior std^2) clipped to 3 std",
     )
     log_every: Annotated[Int, Field(ge=1, le=MAX_STEPS)] = Field(1, description="log every n-th step [-]")
     log_float32: bool = Field(False, description="store logged time series as float32 (metrics use float64)")
@@ -434,13 +510,22 @@ class Scenario(_Model):
     controller: Controller = Controller()
     filter: FilterTuning = FilterTuning()
     simulation: Simulation = Simulation()
+    uncertainty: Uncertainty | None = Field(
+        None, description="uncertain true parameters and their ranges (robustrack worst-case, sensitivity)"
+    )
 
     @model_validator(mode="after")
     def _physical_checks(self) -> Scenario:
         sizes = self._check_sizes()
         if sizes:  # the other checks would allocate a grid of that size
             raise ValueError("\n".join(sizes))
-        problems = [*self._check_grid(), *self._check_controller(), *self._check_path(), *self._check_prior()]
+        problems = [
+            *self._check_grid(),
+            *self._check_controller(),
+            *self._check_path(),
+            *self._check_prior(),
+            *self._check_uncertainty(),
+        ]
         if self.mode == "filter" and not (self.sensors.joint.enabled or self.sensors.position.enabled):
             problems.append("sensors: mode 'filter' needs at least one enabled sensor")
         if problems:
@@ -557,10 +642,87 @@ class Scenario(_Model):
                 out.append(f"prior.{name}: the initial estimate {prior.mean(truth):g} must be positive")
         return out
 
+    def _check_uncertainty(self) -> list[str]:
+        unc = self.uncertainty
+        if unc is None:
+            return []
+        names = list(unc.parameters)
+        if not names:
+            return ["uncertainty.parameters: lists no parameter; name at least one of " + ", ".join(UNCERTAIN_NAMES)]
+        unknown = [n for n in names if n not in UNCERTAIN_NAMES]
+        if unknown:
+            return [
+                f"uncertainty.parameters.{n}: not an uncertain parameter; use one of " + ", ".join(UNCERTAIN_NAMES)
+                for n in unknown
+            ]
+        grouped = [n for n in names if n in UNCERTAIN_GROUPED]
+        physical = [n for n in names if n in UNCERTAIN_PHYSICAL]
+        if grouped and physical:
+            return [
+                f"uncertainty.parameters: {', '.join(grouped)} are made of {', '.join(physical)} (eq. 18): vary "
+                "either the grouped a, b, d or the physical masses, inertias and centre-of-mass distances"
+            ]
+        out = []
+        if unc.at is not None:
+            if set(unc.at) != set(names):
+                out.append(f"uncertainty.at: give a value for each uncertain parameter ({', '.join(names)})")
+            for n, v in unc.at.items():
+                if n in unc.parameters:
+                    lo, hi = self.uncertain_bounds()[names.index(n)]
+                    if not lo - 1e-12 * abs(lo) <= v <= hi + 1e-12 * abs(hi):
+                        out.append(f"uncertainty.at.{n}: {v:g} is outside its range [{lo:g}, {hi:g}]")
+        return out + self._check_box()
+
+    def _check_box(self) -> list[str]:
+        """Every point of the box a physical arm that reaches the path (checked at the box's corners)."""
+        names = list(self.uncertainty.parameters)  # type: ignore[union-attr]
+        b = self.uncertain_bounds()
+        corners = np.stack(np.meshgrid(*b, indexing="ij"), axis=-1).reshape(-1, len(names))
+        from robustrack import uncertainty as unc_mod
+
+        p = unc_mod.true_params_at(self, corners)
+        a, bb, d, L1, L2 = p.T
+        out = []
+        if np.any(a * d - d**2 - bb**2 <= 0.0):
+            out.append(
+                "uncertainty.parameters: at a corner of the box the mass matrix is not positive definite for every "
+                "elbow angle (a d - d^2 - b^2 <= 0); narrow the ranges of a, b, d"
+            )
+        t = np.linspace(0.0, self.simulation.duration_s, min(self.simulation.n_steps + 1, 10_001))
+        r = reference.radius(t, self.reference.path())
+        if np.any(np.abs(L1 - L2) >= r.min()) or np.any(r.max() >= L1 + L2):
+            out.append(
+                f"uncertainty.parameters: at a corner of the box the path (radius {r.min():.4g} to {r.max():.4g} m) "
+                "leaves the arm's reachable annulus (|L1 - L2|, L1 + L2); narrow the ranges of L1_m, L2_m"
+            )
+        return out
+
     # --- resolved numbers -------------------------------------------------
 
+    def uncertain_nominal(self) -> np.ndarray:
+        """Nominal value of each uncertain parameter (k,), in the uncertainty section's order."""
+        a, b, d = self.plant.abd()
+        values = {"a": a, "b": b, "d": d, "joint_std_rad": self.sensors.joint.std_rad}
+        values["position_std_m"] = self.sensors.position.std_m
+        names = list(self.uncertainty.parameters) if self.uncertainty is not None else []
+        return np.asarray([values[n] if n in values else getattr(self.plant, n) for n in names], dtype=float)
+
+    def uncertain_bounds(self) -> np.ndarray:
+        """[low, high] of each uncertain parameter (k, 2)."""
+        if self.uncertainty is None:
+            return np.zeros((0, 2))
+        params = self.uncertainty.parameters.values()
+        return np.asarray(
+            [p.bounds(float(v)) for p, v in zip(params, self.uncertain_nominal(), strict=True)], dtype=float
+        ).reshape(-1, 2)
+
     def true_params(self) -> np.ndarray:
-        """True ``[a, b, d, L1, L2]`` (5,)."""
+        """True ``[a, b, d, L1, L2]`` (5,): the plant's, or at ``uncertainty.at`` when given."""
+        if self.uncertainty is not None and self.uncertainty.at is not None:
+            from robustrack import uncertainty as unc_mod
+
+            x = [self.uncertainty.at[n] for n in self.uncertainty.parameters]
+            return unc_mod.true_params_at(self, np.asarray([x], dtype=float))[0]
         return np.asarray(self.plant.params(), dtype=float)
 
     def prior_mean(self) -> np.ndarray:
@@ -575,14 +737,17 @@ class Scenario(_Model):
 
     def with_overrides(self, **sections: dict[str, Any]) -> Scenario:
         """A re-validated copy with some fields replaced, e.g. ``simulation={"trials": 10}``."""
-        data = self.model_dump()
+        data = self.model_dump(exclude_none=False)
         for section, values in sections.items():
-            data[section] = {**data[section], **values}
+            data[section] = {**(data[section] or {}), **values}
         return validate_scenario(data, source="<overrides>")
 
     def to_yaml(self) -> str:
         """The fully resolved scenario as YAML (loads back to an equal scenario)."""
-        return yaml.safe_dump(self.model_dump(mode="json"), sort_keys=False)
+        data = self.model_dump(mode="json")
+        if data["uncertainty"] is None:  # absent, as in the files written before the section existed
+            data.pop("uncertainty")
+        return yaml.safe_dump(data, sort_keys=False)
 
 
 def _problems(exc: ValidationError) -> list[tuple[str, str]]:

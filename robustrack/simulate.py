@@ -114,6 +114,10 @@ def seed_rngs(seeds: Sequence[int]) -> tuple[list[np.random.Generator], list[np.
 def sample_truth(scenario: Scenario) -> np.ndarray:
     """True ``[a, b, d, L1, L2]`` of each trial (T, 5), from each trial's own truth stream."""
     trials = scenario.simulation.trials
+    if scenario.uncertainty is not None:  # fixed at uncertainty.at (or nominal), or drawn from the box
+        from robustrack import uncertainty
+
+        return uncertainty.true_params_at(scenario, uncertainty.points(scenario))
     if scenario.simulation.truth == "fixed":
         return np.broadcast_to(scenario.true_params(), (trials, 5)).copy()
     mean, std = scenario.prior_mean()[4:], scenario.prior_std()[4:]
@@ -182,6 +186,7 @@ def batch_key(scenario: Scenario) -> str:
     for field_ in ("seed", "trials", "truth"):
         d["simulation"].pop(field_)
     d["filter"].pop("divergence_sigma")
+    d.pop("uncertainty")  # its truth and noise stds are per trial
     d["controller"].pop("gain_file")  # its K is in the key
     return json.dumps(d, sort_keys=True)
 

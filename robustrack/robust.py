@@ -1,0 +1,222 @@
+"""Closed-loop studies over a scenario's uncertainty box: batched evaluation of designs, sensitivity indices.
+
+:func:`evaluate` runs a design of N box points (robustrack.uncertainty) with the UKF in the loop, each
+point with the same K noise seeds (common random numbers: ``simulation.seed + j``, j < K, for every point,
+so two points differ by their parameters only), as batched runs of the sweep engine
+(robustrack.sweep.run_task, robustrack.runner.metrics_batch): in this process, or on a Dask executor. A
+point's metric is the mean over its K seeds; a point with a failed trial has no value (NaN).
+
+:func:`sensitivity` computes Sobol or Morris indices (robustrack.sensitivity) of closed-loop metrics to the
+uncertain parameters, on the unit cube mapped through each parameter's inverse CDF, so the indices are
+with respect to the section's distributions.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from collections.abc import Callable
+from concurrent.futures import FIRST_COMPLETED, Executor, wait
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+
+from robustrack import interrupt, sensitivity, uncertainty
+from robustrack.config import PARAM_NAMES, Scenario
+from robustrack.metrics import METRICS, PARAM_METRICS
+
+__all__ = [
+    "DEFAULT_METRIC",
+    "Evaluation",
+    "SensitivityResult",
+    "evaluate",
+    "metric_names",
+    "sensitivity_study",
+]
+
+DEFAULT_METRIC = "tracking_error_max_after_10s_m"
+FILTER_ONLY = (
+    "position_estimate_error_max_m",
+    "position_estimate_error_final_m",
+    "within_3sigma_fraction",
+    "nees_mean",
+)
+#: Largest batch of one task [trials]: the memory of a batch grows with its trials (about 0.2 MB each).
+TASK_TRIALS = 2048
+#: Tasks are not cut below this many trials to give every worker two (numpy's cost per trial-step rises below).
+MIN_TASK_TRIALS = 64
+
+
+def metric_names(sc: Scenario) -> list[str]:
+    """The per-trial metrics a study of ``sc`` can use (those of ``robustrack run --json``, flattened)."""
+    names = [n for n in METRICS if sc.mode == "filter" or n not in FILTER_ONLY]
+    if sc.mode == "filter":
+        names += [f"{m}_{p}" for m in PARAM_METRICS for p in PARAM_NAMES]
+    return names
+
+
+def check_metric(sc: Scenario, metric: str) -> str | None:
+    """Why ``metric`` cannot be studied on ``sc``, or None."""
+    names = metric_names(sc)
+    if metric not in names:
+        extra = " (mode 'perfect' has no filter)" if metric in FILTER_ONLY or metric.startswith("param_") else ""
+        return f"'{metric}' is not a per-trial metric of this scenario{extra}; use one of {', '.join(names)}"
+    if metric == DEFAULT_METRIC and sc.simulation.duration_s <= 10.0:
+        return f"'{metric}' needs a run longer than 10 s (simulation.duration_s is {sc.simulation.duration_s:g} s)"
+    return None
+
+
+def _value(metric: str, v: np.ndarray) -> np.ndarray:
+    # A parameter's final error is signed; its size is what a worst case or an index is about.
+    return np.abs(v) if metric.startswith("param_error_final_") else v
+
+
+@dataclass
+class Evaluation:
+    """A design's closed-loop results: per point (N), seed (K) and metric (m)."""
+
+    X: np.ndarray  # (N, k) box points
+    metrics: tuple[str, ...]
+    seeds: np.ndarray  # (K,)
+    values: np.ndarray  # (N, K, m), NaN where a trial failed or the metric is not defined
+    failure: np.ndarray  # (N, K) int8 codes (robustrack.simulate.Failure)
+    wall_time_s: float
+    tasks: list[tuple[str, float, float, int]] = field(default_factory=list)  # worker, wall, compile, trials
+
+    @property
+    def mean(self) -> np.ndarray:
+        """Each point's metrics averaged over its seeds (N, m); NaN for a point with a failed trial."""
+        return self.values.mean(axis=1)
+
+    @property
+    def failed_points(self) -> np.ndarray:
+        """Points with at least one failed trial (N,) bool."""
+        return np.any(self.failure != 0, axis=1)
+
+
+def members(sc: Scenario, X: np.ndarray, seeds: int) -> list[Scenario]:
+    """One scenario per box point, truth fixed there, trials ``seeds`` from ``simulation.seed`` (CRN)."""
+    return [uncertainty.at_scenario(sc, x, trials=seeds, seed=sc.simulation.seed) for x in np.atleast_2d(X)]
+
+
+def _groups(n: int, seeds: int, workers: int) -> list[range]:
+    """Points 0 .. n - 1 in consecutive groups: at most TASK_TRIALS trials each, two per worker if possible."""
+    per = max(1, TASK_TRIALS // seeds)
+    count = math.ceil(n / per)
+    while count < 2 * workers and math.ceil(n / (count + 1)) * seeds >= MIN_TASK_TRIALS and count < n:
+        count += 1
+    size = math.ceil(n / count)
+    return [range(a, min(n, a + size)) for a in range(0, n, size)]
+
+
+def evaluate(
+    sc: Scenario,
+    X: np.ndarray,
+    metrics: tuple[str, ...],
+    seeds: int,
+    backend: str = "numpy",
+    executor: Executor | None = None,
+    workers: int = 1,
+    stop_event: str | None = None,
+    progress: Callable[[int], None] | None = None,
+) -> Evaluation:
+    """Run the box points ``X`` (N, k) with ``seeds`` common seeds each; see the module docstring.
+
+    ``executor`` (robustrack.executor.dask_executor's): tasks run there, ``workers`` of them at once;
+    None: one task after another in this process. ``progress(points_done)`` after each task.
+    """
+    from robustrack import sweep
+
+    X = np.atleast_2d(np.asarray(X, dtype=float))
+    mem = members(sc, X, seeds)
+    groups = _groups(len(mem), seeds, workers if executor is not None else 1)
+    tasks = [sweep.Task(tuple((i, 0, seeds) for i in g), tuple(mem[i] for i in g)) for g in groups]
+    values = np.full((len(mem), seeds, len(metrics)), np.nan)
+    failure = np.zeros((len(mem), seeds), np.int8)
+    ev = Evaluation(X, tuple(metrics), sc.simulation.seed + np.arange(seeds), values, failure, 0.0)
+    t0 = time.perf_counter()
+    done = 0
+
+    def collect(res: Any) -> None:
+        nonlocal done
+        for (i, _, _), r in zip(res.blocks, res.results, strict=True):
+            for j, m in enumerate(metrics):
+                values[i, :, j] = _value(m, r.metrics[m])
+            failure[i] = r.failure
+        ev.tasks.append((res.worker, res.wall_time_s, res.compile_s, sum(b - a for _, a, b in res.blocks)))
+        done += len(res.blocks)
+        if progress is not None:
+            progress(done)
+
+    if executor is None:
+        for task in tasks:
+            interrupt.checkpoint()
+            collect(sweep.run_task(task, backend))
+    else:
+        pending = {executor.submit(sweep.run_task, t, backend, None, None, stop_event) for t in tasks}
+        try:
+            while pending:
+                finished, pending = wait(pending, timeout=0.1, return_when=FIRST_COMPLETED)
+                interrupt.checkpoint()
+                for fut in finished:
+                    collect(fut.result())
+        finally:
+            for fut in pending:
+                fut.cancel()
+    ev.wall_time_s = time.perf_counter() - t0
+    return ev
+
+
+@dataclass
+class SensitivityResult:
+    """Indices of each metric (m) to each uncertain parameter (k), with the evaluation behind them."""
+
+    method: str  # 'sobol' or 'morris'
+    names: tuple[str, ...]
+    indices: dict[str, np.ndarray]  # name -> (m, k): S1, S1_conf, ST, ST_conf, or mu, mu_star, mu_star_conf, sigma
+    conf_level: float
+    evaluation: Evaluation
+    U: np.ndarray  # (N, k) the design on the unit cube
+    filled: np.ndarray  # (m,) points whose failed trials were given the metric's largest value
+
+
+def sensitivity_study(
+    sc: Scenario,
+    metrics: tuple[str, ...],
+    method: str = "sobol",
+    n: int = 64,
+    seeds: int = 4,
+    levels: int = 4,
+    num_resamples: int = 1000,
+    conf_level: float = 0.95,
+    **run: Any,
+) -> SensitivityResult:
+    """Sobol (``n`` a power of two: n (k + 2) points) or Morris (``n`` trajectories: n (k + 1) points) indices.
+
+    A point with a failed trial counts as the metric's largest value over the design (a broken loop is
+    at least as bad as the worst one that ran); how many were so filled is reported.
+    """
+    names = uncertainty.names(sc)
+    unit = sensitivity.Problem(names, np.tile([0.0, 1.0], (len(names), 1)))
+    if method == "sobol":
+        U = sensitivity.sobol_design(unit, n, seed=sc.simulation.seed)
+    elif method == "morris":
+        U = sensitivity.morris_design(unit, n, levels=levels, seed=sc.simulation.seed)
+    else:
+        raise ValueError(f"unknown method {method!r}: use sobol or morris")
+    X = uncertainty.from_unit(sc, U)
+    ev = evaluate(sc, X, metrics, seeds, **run)
+    Y = ev.mean.copy()
+    bad = ~np.isfinite(Y)
+    filled = bad.sum(axis=0)
+    if np.any(np.all(bad, axis=0)):
+        raise RuntimeError("every point of the design failed: no index can be computed")
+    Y = np.where(bad, np.nanmax(np.where(bad, np.nan, Y), axis=0), Y)
+    if method == "sobol":
+        res = sensitivity.sobol_analyse(unit, Y, sc.simulation.seed, num_resamples, conf_level)
+        idx = {k: getattr(res, k) for k in ("S1", "S1_conf", "ST", "ST_conf")}
+    else:
+        mres = sensitivity.morris_analyse(unit, U, Y, levels, sc.simulation.seed, num_resamples, conf_level)
+        idx = {k: getattr(mres, k) for k in ("mu", "mu_star", "mu_star_conf", "sigma")}
+    return SensitivityResult(method, names, idx, conf_level, ev, U, filled)

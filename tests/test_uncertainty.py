@@ -1,0 +1,124 @@
+"""The uncertainty section: validation, draws from the box, and batched design runs equal single runs."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import yaml
+from scipy import stats
+
+from robustrack import arm, robust, runner, simulate, uncertainty
+from robustrack.config import Scenario, ScenarioError, validate_scenario
+
+PCT10 = {n: {"pct": 10} for n in ("a", "b", "d", "L1_m", "L2_m")}
+
+
+def scenario(parameters: dict, **sections: dict) -> Scenario:
+    data = {"uncertainty": {"parameters": parameters}, **sections}
+    return validate_scenario(data)
+
+
+def test_no_section_keeps_the_scenario_and_its_yaml() -> None:
+    sc = Scenario()
+    assert sc.uncertainty is None and "uncertainty" not in sc.to_yaml()
+    sampled = sc.with_overrides(simulation={"truth": "sampled", "trials": 3})
+    mean, std = sc.prior_mean()[4:], sc.prior_std()[4:]
+    _, rngs = simulate.trial_rngs(0, 3)
+    expected = mean + std * np.clip(np.stack([r.standard_normal(5) for r in rngs]), -3, 3)
+    assert np.array_equal(simulate.sample_truth(sampled), expected)
+
+
+def test_pct_ranges_are_about_the_nominal_plant_and_fixed_truth_is_nominal() -> None:
+    sc = scenario(PCT10)
+    nominal = np.array([0.6225, 0.125, 0.1625, 0.5, 0.5])
+    assert np.allclose(sc.uncertain_bounds(), np.stack([0.9 * nominal, 1.1 * nominal], axis=1))
+    assert np.allclose(simulate.sample_truth(sc.with_overrides(simulation={"trials": 2})), nominal)
+    # The filter's prior does not move with the box: it is resolved against the nominal plant.
+    assert np.array_equal(sc.prior_mean(), Scenario().prior_mean())
+
+
+def test_sampled_truth_is_uniform_or_truncated_normal_on_the_ranges() -> None:
+    params = {"a": {"range": [0.5, 0.7]}, "d": {"pct": 10, "distribution": "truncnormal", "std": 0.01}}
+    sc = scenario(params, simulation={"truth": "sampled", "trials": 4000})
+    truth = simulate.sample_truth(sc)
+    assert stats.kstest(truth[:, 0], stats.uniform(0.5, 0.2).cdf).pvalue > 1e-3
+    lo, hi = 0.9 * 0.1625, 1.1 * 0.1625
+    ref = stats.truncnorm((lo - 0.1625) / 0.01, (hi - 0.1625) / 0.01, loc=0.1625, scale=0.01)
+    assert stats.kstest(truth[:, 2], ref.cdf).pvalue > 1e-3
+    assert np.all(truth[:, 1] == 0.125) and np.all(truth[:, 3:] == 0.5)  # not listed: the plant's
+    # Trial k's draw depends on its seed only (the same as a one-trial run with seed + k).
+    one = sc.with_overrides(simulation={"trials": 1, "seed": 17})
+    assert np.array_equal(simulate.sample_truth(one)[0], truth[17])
+
+
+def test_physical_parameters_enter_through_eq_18() -> None:
+    params = {"m2_kg": {"pct": 20}, "r2_m": {"range": [0.2, 0.3]}, "L1_m": {"pct": 5}}
+    sc = scenario(params, simulation={"truth": "sampled", "trials": 50})
+    X = uncertainty.points(sc)
+    truth = simulate.sample_truth(sc)
+    p = sc.plant
+    for x, t in zip(X, truth, strict=True):
+        m2, r2, L1 = x
+        expected = arm.abd_from_physical(L1, p.r1_m, r2, p.m1_kg, m2, p.I1_kgm2, p.I2_kgm2)
+        assert np.allclose(t, [*expected, L1, p.L2_m], rtol=1e-14, atol=0)
+
+
+@pytest.mark.parametrize(
+    ("parameters", "extra", "message"),
+    [
+        ({}, {}, "lists no parameter"),
+        ({"m3_kg": {"pct": 10}}, {}, "not an uncertain parameter"),
+        ({"a": {"pct": 10}, "m1_kg": {"pct": 10}}, {}, "vary either the grouped"),
+        ({"a": {"pct": 100}}, {}, "less than 100"),
+        ({"a": {"pct": 10, "range": [0.5, 0.6]}}, {}, "exactly one"),
+        ({"a": {"range": [0.6, 0.5]}}, {}, "low must be below high"),
+        ({"a": {"pct": 10, "std": 0.01}}, {}, "truncnormal's"),
+        ({"L1_m": {"range": [0.2, 0.5]}}, {}, "reachable annulus"),
+        ({"b": {"range": [0.1, 0.4]}}, {}, "not positive definite"),
+        ({"a": {"pct": 10}}, {"at": {"a": 0.9}}, "outside its range"),
+        ({"a": {"pct": 10}, "b": {"pct": 10}}, {"at": {"a": 0.6}}, "a value for each"),
+    ],
+)
+def test_bad_sections_name_the_field(parameters: dict, extra: dict, message: str) -> None:
+    with pytest.raises(ScenarioError, match=message) as exc:
+        validate_scenario({"uncertainty": {"parameters": parameters, **extra}})
+    assert "uncertainty" in str(exc.value)
+
+
+def test_a_box_point_written_as_yaml_loads_back_to_the_same_numbers() -> None:
+    params = {**PCT10, "position_std_m": {"range": [0.01, 0.1]}}
+    sc = scenario(params, simulation={"truth": "sampled", "trials": 3, "seed": 5})
+    x = uncertainty.points(sc)[2]
+    replay = validate_scenario(yaml.safe_load(uncertainty.at_scenario(sc, x).to_yaml()))
+    assert np.array_equal(replay.true_params(), simulate.sample_truth(sc)[2])
+    assert float(uncertainty.trial_noise_std(replay)[1]) == uncertainty.trial_noise_std(sc)[1][2]
+
+
+def test_a_design_in_one_batch_equals_each_point_run_alone_as_a_plain_scenario() -> None:
+    """Points of physical parameters and noise levels against scenarios that set those fields directly."""
+    params = {"m1_kg": {"pct": 10}, "I2_kgm2": {"pct": 10}, "L2_m": {"pct": 10}, "position_std_m": {"pct": 50}}
+    sc = scenario(params, simulation={"duration_s": 1.0, "seed": 3})
+    X = uncertainty.from_unit(sc, np.array([[0.1, 0.9, 0.3, 0.0], [0.7, 0.2, 1.0, 0.6], [0.5, 0.5, 0.5, 1.0]]))
+    metrics = ("tracking_error_max_m", "nees_mean", "param_error_final_L2")
+    ev = robust.evaluate(sc, X, metrics, seeds=2)
+    for i, (m1, I2, L2, std) in enumerate(X):
+        plain = validate_scenario(
+            {
+                "plant": {"m1_kg": m1, "I2_kgm2": I2, "L2_m": L2},
+                "sensors": {"position": {"std_m": std}},
+                "simulation": {"duration_s": 1.0, "seed": 3, "trials": 2},
+            }
+        )
+        rep = runner.execute(plain, None, backend="numpy", workers=1)
+        for j, name in enumerate(metrics):
+            alone = [t[name] if name in t else abs(t["param_error_final"]["L2"]) for t in rep["per_trial"]]
+            # Bit-identical, and common random numbers: seed 3 + j for every point.
+            assert np.array_equal(ev.values[i, :, j], alone), (i, name)
+    assert np.array_equal(ev.seeds, [3, 4])
+
+
+def test_groups_bound_the_tasks_and_keep_every_point_once() -> None:
+    groups = robust._groups(1000, 4, workers=2)
+    assert [i for g in groups for i in g] == list(range(1000))
+    assert max(len(g) for g in groups) * 4 <= robust.TASK_TRIALS and len(groups) >= 4
+    assert len(robust._groups(10, 4, workers=8)) == 1  # not cut below MIN_TASK_TRIALS
