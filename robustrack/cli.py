@@ -812,6 +812,201 @@ def _guarded_long(work: Callable[[], T], message: Callable[[], str]) -> T:
 SWEEP_GRACE_S = 5.0
 
 
+# --- studies of the uncertainty box -----------------------------------------------------------------------
+
+
+def _study_scenario(scenario: Path, duration: float | None, seed: int | None) -> Scenario:
+    """The scenario of a study, with its overrides; one line and exit 2 without an uncertainty section."""
+    _check_seed(seed)
+    sc = _load(scenario)
+    overrides = {k: v for k, v in {"duration_s": duration, "seed": seed}.items() if v is not None}
+    if overrides:
+        try:
+            sc = sc.with_overrides(simulation=overrides)
+        except ScenarioError as exc:
+            _fail(str(exc).replace("<overrides>", f"{scenario} with command-line overrides"))
+    if sc.uncertainty is None:
+        _fail(
+            f"{scenario}: has no uncertainty section; add 'uncertainty: parameters:' listing the true parameters "
+            "that vary and their ranges (docs/robustness.md)"
+        )
+    return sc
+
+
+def _study_options(sc: Scenario, metrics: list[str], backend: str, scheduler: str | None, workers: int | None) -> None:
+    import importlib.util
+
+    from robustrack.robust import check_metric
+
+    if backend not in ("numpy", "jax"):
+        _fail(f"--backend: '{backend}' is not one of numpy, jax")
+    if backend == "jax" and importlib.util.find_spec("jax") is None:
+        _fail("--backend jax needs JAX: pip install 'robustrack[jax]'")
+    if scheduler is not None and workers is not None:
+        _fail("--scheduler and --workers exclude each other: a running cluster has its own workers")
+    if scheduler is not None and not scheduler.strip():
+        _fail("--scheduler: give the address of a running Dask scheduler, e.g. tcp://127.0.0.1:8786")
+    for m in metrics:
+        why = check_metric(sc, m)
+        if why is not None:
+            _fail(f"--metric: {why}")
+
+
+@contextlib.contextmanager
+def _study_executor(scheduler: str | None, workers: int | None) -> Any:
+    """None (this process), or a Dask run: ``--scheduler``'s cluster or a local one of ``--workers`` processes."""
+    if scheduler is None and workers is None:
+        yield None
+        return
+    from robustrack.executor import dask_executor
+
+    with dask_executor(scheduler, None, workers) as dask:
+        yield dask
+
+
+def _check_out_dir(out: Path, files: list[str], stores: list[str]) -> None:
+    from robustrack.outpath import check as check_file
+    from robustrack.plot import _is_figure
+    from robustrack.store import StoreError, check_study
+
+    if out.exists() and not out.is_dir():
+        _fail(f"--out: {out} is a file; give a directory for the study's outputs")
+    try:
+        for name in stores:
+            check_study(out / name)
+        for name in files:
+            check_file(out / name, _is_figure if name.endswith(".png") else _is_robustrack_yaml, "study output")
+    except (StoreError, OutputError) as exc:
+        _fail(str(exc))
+
+
+def _is_robustrack_yaml(path: Path) -> bool:
+    try:
+        return path.read_text(errors="replace").startswith("# robustrack")
+    except OSError:
+        return False
+
+
+def _run_study(work: Callable[[], T], distributed: bool) -> T:
+    def message() -> str:
+        return "interrupted: nothing written (a study writes its outputs when it has finished)"
+
+    return _guarded_long(work, message) if distributed else _guarded(work, message)
+
+
+@app.command("sensitivity")
+def sensitivity_command(
+    scenario: Annotated[Path, typer.Argument(help="scenario YAML file with an uncertainty section")],
+    metric: Annotated[
+        list[str] | None,
+        typer.Option(
+            help="per-trial metric of 'robustrack run --json' (repeat for several) "
+            "[default: tracking_error_max_after_10s_m]"
+        ),
+    ] = None,
+    method: Annotated[str, typer.Option(help="sobol (first-order and total indices) or morris (screening)")] = "sobol",
+    n: Annotated[
+        int | None,
+        typer.Option(
+            "--n",
+            help="sobol: base sample, a power of two (n (k + 2) points); morris: trajectories "
+            "(n (k + 1) points) [default: 64 sobol, 10 morris]",
+        ),
+    ] = None,
+    seeds: Annotated[int, typer.Option(min=1, max=4096, help="noise seeds per point, the same for every point")] = 4,
+    json_out: Annotated[bool, typer.Option("--json", help="print the indices as JSON on stdout, nothing else")] = False,
+    out: Annotated[Path | None, typer.Option(help="output directory [default: results/<scenario>_sensitivity]")] = None,
+    duration: Annotated[float | None, typer.Option(help="override simulation.duration_s [s]")] = None,
+    seed: Annotated[int | None, typer.Option(help="override simulation.seed (noise seeds and the design's)")] = None,
+    backend: Annotated[str, typer.Option(help="numpy or jax")] = "numpy",
+    scheduler: Annotated[str | None, typer.Option(help="address of a running Dask scheduler")] = None,
+    workers: Annotated[
+        int | None, typer.Option(min=1, max=4096, help="run on a local Dask cluster of this many processes")
+    ] = None,
+) -> None:
+    """Global sensitivity of closed-loop metrics to the uncertain parameters (Sobol or Morris, SALib).
+
+    Writes DIR/sensitivity.zarr (the design, every trial's metrics, the indices) and DIR/sensitivity.png.
+
+    Examples:
+
+      robustrack sensitivity study.yaml --metric tracking_error_max_after_10s_m --n 64 --seeds 4
+
+      robustrack sensitivity study.yaml --method morris --n 10 --json
+    """
+    import shlex
+
+    metrics = list(dict.fromkeys(metric or ["tracking_error_max_after_10s_m"]))
+    if method not in ("sobol", "morris"):
+        _fail(f"--method: '{method}' is not one of sobol, morris")
+    n = n if n is not None else (64 if method == "sobol" else 10)
+    if method == "sobol" and (n < 2 or n & (n - 1) or n > 2**16):
+        _fail(f"--n: {n} must be a power of two in 2 .. 65536 for a Sobol design")
+    if method == "morris" and not 2 <= n <= 10_000:
+        _fail(f"--n: {n} trajectories must be in 2 .. 10000")
+    sc = _study_scenario(scenario, duration, seed)
+    _study_options(sc, metrics, backend, scheduler, workers)
+    out_dir = out or Path("results") / f"{scenario.stem}_sensitivity"
+    _check_out_dir(out_dir, ["sensitivity.png"], ["sensitivity.zarr"])
+    command = shlex.join(["robustrack", *sys.argv[1:]])
+
+    def work() -> dict[str, Any]:
+        from robustrack import plot, plot_robust, robust, store
+
+        with _study_executor(scheduler, workers) as dask:
+            run = {"backend": backend}
+            if dask is not None:
+                run.update(executor=dask.executor, workers=dask.workers, stop_event=dask.stop_event)
+            res = robust.sensitivity_study(sc, tuple(metrics), method, n, seeds, **run)
+        report = robust.sensitivity_report(res)
+        report["scenario"] = str(scenario)
+        attrs = store.study_attrs("sensitivity", sc.to_yaml(), str(scenario), command, backend)
+        store.write_study(robust.sensitivity_dataset(sc, res, attrs), out_dir / "sensitivity.zarr")
+        plot.save_figure(plot_robust.fig_sensitivity(report), out_dir / "sensitivity.png", "png")
+        report["outputs"] = {"store": str(out_dir / "sensitivity.zarr"), "figure": str(out_dir / "sensitivity.png")}
+        return report
+
+    try:
+        report = _run_study(work, scheduler is not None or workers is not None)
+    except RuntimeError as exc:
+        _fail(str(exc), code=EXIT_FAILED)
+    if json_out:
+        emit(jsonout.dumps(report, indent=2) + "\n")
+    else:
+        show(_sensitivity_table(report))
+        show(
+            f"{report['points']} points x {len(report['seeds'])} seeds = {report['closed_loop_trials']} closed-loop "
+            f"trials in {report['wall_time_s']:.1f} s; results: {report['outputs']['store']}, "
+            f"figure: {report['outputs']['figure']}"
+        )
+    if interrupt.requested():
+        interrupt.hard_exit()
+
+
+def _sensitivity_table(report: dict[str, Any]) -> Table:
+    sobol = report["method"] == "sobol"
+    conf = f"{100 * report['conf_level']:g} %"
+    table = Table(
+        title=f"{report['scenario']}: {report['method']} indices ({conf} bootstrap half-widths)",
+        box=box.SIMPLE_HEAD,
+        show_edge=False,
+        pad_edge=False,
+        padding=(0, 1),
+        title_justify="left",
+        collapse_padding=True,
+    )
+    cols = ("metric", "param", "S1", "+-", "ST", "+-") if sobol else ("metric", "param", "mu*", "+-", "mu", "sigma")
+    keys = ("S1", "S1_conf", "ST", "ST_conf") if sobol else ("mu_star", "mu_star_conf", "mu", "sigma")
+    for col in cols:
+        table.add_column(col, justify="left" if col in ("metric", "param") else "right", no_wrap=True)
+    for m, idx in report["indices"].items():
+        for i, p in enumerate(report["parameters"]):
+            table.add_row(m if i == 0 else "", p, *(fmt_number(idx[p][k]) for k in keys))
+        if idx["failed_points_filled"]:
+            table.add_row("", f"({idx['failed_points_filled']} failed points given the largest value)", "", "", "", "")
+    return table
+
+
 @config_app.command("show")
 def config_show(
     scenario: Annotated[Path | None, typer.Argument(help="scenario YAML file; none: the paper's default")] = None,

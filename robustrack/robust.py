@@ -220,3 +220,96 @@ def sensitivity_study(
         mres = sensitivity.morris_analyse(unit, U, Y, levels, sc.simulation.seed, num_resamples, conf_level)
         idx = {k: getattr(mres, k) for k in ("mu", "mu_star", "mu_star_conf", "sigma")}
     return SensitivityResult(method, names, idx, conf_level, ev, U, filled)
+
+
+# --- results as datasets -------------------------------------------------------------------------------------
+
+
+def _units(metric: str) -> tuple[str, str]:
+    if metric in METRICS:
+        return METRICS[metric]
+    base, p = metric.rsplit("_", 1)
+    from robustrack.metrics import PARAM_UNITS
+
+    return PARAM_UNITS[p], f"{PARAM_METRICS[base]} {p}" + (" (absolute value)" if "error" in base else "")
+
+
+def evaluation_vars(sc: Scenario, ev: Evaluation) -> tuple[dict[str, Any], dict[str, Any]]:
+    """The design's variables (point, seed) and coordinates, as in a sweep store."""
+    from robustrack.config import UNCERTAIN_UNITS
+    from robustrack.store import FAILURE_FLAGS
+
+    names = uncertainty.names(sc)
+    data: dict[str, Any] = {
+        "X": (("point", "param"), ev.X, {"long_name": "the point's true value of each uncertain parameter"}),
+        "failure": (
+            ("point", "seed_index"),
+            ev.failure,
+            {"flag_values": list(FAILURE_FLAGS), "flag_meanings": " ".join(FAILURE_FLAGS.values())},
+        ),
+        "true_params": (
+            ("point", "abdL"),
+            uncertainty.true_params_at(sc, ev.X),
+            {"long_name": "the point's true a, b, d [kg m^2], L1, L2 [m]"},
+        ),
+    }
+    for j, m in enumerate(ev.metrics):
+        units, long_name = _units(m)
+        data[m] = (("point", "seed_index"), ev.values[:, :, j], {"units": units, "long_name": long_name})
+    coords = {
+        "point": np.arange(len(ev.X)),
+        "seed_index": np.arange(len(ev.seeds)),
+        "seed": (("seed_index",), ev.seeds, {"long_name": "noise seed, the same for every point (CRN)"}),
+        "param": list(names),
+        "param_units": (("param",), [UNCERTAIN_UNITS[n] for n in names]),
+        "abdL": list(PARAM_NAMES),
+        "lower": (("param",), sc.uncertain_bounds()[:, 0]),
+        "upper": (("param",), sc.uncertain_bounds()[:, 1]),
+    }
+    return data, coords
+
+
+def sensitivity_dataset(sc: Scenario, res: SensitivityResult, attrs: dict[str, Any]) -> Any:
+    """The study as an xarray Dataset: the design and its results, the indices (metric, param)."""
+    import xarray as xr
+
+    data, coords = evaluation_vars(sc, res.evaluation)
+    data["U"] = (("point", "param"), res.U, {"long_name": "the design on the unit cube (CDF of each parameter)"})
+    long = {
+        "S1": "Sobol first-order index",
+        "ST": "Sobol total index",
+        "mu": "Morris mean elementary effect over the whole range",
+        "mu_star": "Morris mean absolute elementary effect over the whole range",
+        "sigma": "Morris std of the elementary effects",
+    }
+    for k, v in res.indices.items():
+        name = long.get(k, f"{long[k.removesuffix('_conf')]}: bootstrap half-width at {res.conf_level:g}")
+        data[k] = (("metric", "param"), v, {"long_name": name})
+    data["failed_points_filled"] = (
+        ("metric",),
+        res.filled,
+        {"long_name": "points with a failed trial, given the metric's largest value over the design"},
+    )
+    coords["metric"] = list(res.evaluation.metrics)
+    return xr.Dataset(data, coords=coords, attrs={**attrs, "method": res.method, "conf_level": res.conf_level})
+
+
+def sensitivity_report(res: SensitivityResult) -> dict[str, Any]:
+    """The indices as JSON: per metric, per parameter."""
+    ev = res.evaluation
+    return {
+        "method": res.method,
+        "parameters": list(res.names),
+        "conf_level": res.conf_level,
+        "points": len(ev.X),
+        "seeds": ev.seeds.tolist(),
+        "closed_loop_trials": int(ev.values.shape[0] * ev.values.shape[1]),
+        "wall_time_s": ev.wall_time_s,
+        "indices": {
+            m: {
+                "failed_points_filled": int(res.filled[i]),
+                **{p: {k: float(v[i, j]) for k, v in res.indices.items()} for j, p in enumerate(res.names)},
+            }
+            for i, m in enumerate(ev.metrics)
+        },
+    }

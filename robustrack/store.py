@@ -35,7 +35,18 @@ from robustrack.config import PARAM_NAMES
 from robustrack.metrics import METRICS, PARAM_METRICS, PARAM_UNITS
 from robustrack.outpath import Claim, OutputError, lock
 
-__all__ = ["STORE_FORMAT", "Store", "StoreError", "is_store", "open_dataset", "open_for", "sweep_text"]
+__all__ = [
+    "STORE_FORMAT",
+    "Store",
+    "StoreError",
+    "check_study",
+    "is_store",
+    "is_study",
+    "open_dataset",
+    "open_for",
+    "sweep_text",
+    "write_study",
+]
 
 STORE_FORMAT = 1
 FAILURE_FLAGS = {-1: "not_run", 0: "ok", 1: "covariance_not_pd", 2: "diverged", 3: "jacobian_singular"}
@@ -291,3 +302,59 @@ def open_dataset(path: Path, grid: bool = False) -> Any:
     if len(axes) == 1:
         return ds.swap_dims(point=axes[0]).drop_vars("point")
     return ds.set_index(point=axes).unstack("point")
+
+
+# --- studies of the uncertainty box (robustrack sensitivity, worst-case) ------------------------------------
+
+
+def is_study(path: Path) -> bool:
+    """Whether ``path`` is a store written by robustrack sensitivity or worst-case."""
+    attrs = _attrs(Path(path)) if Path(path).is_dir() else None
+    return bool(attrs) and attrs.get("robustrack_study") in ("sensitivity", "worst-case")
+
+
+def check_study(path: Path) -> None:
+    """Raise :class:`StoreError` unless ``path`` is absent, an empty directory, or a study store (replaced)."""
+    path = Path(path)
+    if path.exists() and not path.is_dir():
+        raise StoreError(f"{path}: exists and is a file, not a study store; choose another --out")
+    if path.is_dir() and any(path.iterdir()) and not is_study(path):
+        raise StoreError(
+            f"{path}: exists and is not a robustrack study store; robustrack does not replace what it did not write"
+        )
+    parent = path.parent
+    while not parent.exists() and parent != parent.parent:
+        parent = parent.parent
+    if parent.exists() and not parent.is_dir():
+        raise StoreError(f"{path}: its parent {parent} is a file, not a directory")
+
+
+def study_attrs(kind: str, scenario_yaml: str, source: str, command: str, backend: str) -> dict[str, Any]:
+    """Provenance attributes of a study store (the same as a sweep store's, where they apply)."""
+    now = datetime.datetime.now(datetime.UTC).isoformat(timespec="seconds")
+    return {
+        "robustrack_study": kind,
+        "title": f"robustrack {kind} {Path(source).name}",
+        "scenario_source": source,
+        "scenario_yaml": scenario_yaml,
+        "backend": backend,
+        "robustrack_version": __version__,
+        "versions": json.dumps(_versions()),
+        "created_utc": now,
+        "command": command,
+        "history": f"{now}: {command}",
+    }
+
+
+def write_study(ds: Any, path: Path) -> None:
+    """Write a study's Dataset whole (Zarr v2, consolidated) via ``PATH.partial``; replaces only a study store."""
+    path = Path(path)
+    check_study(path)
+    partial = path.with_name(path.name + ".partial")
+    if partial.exists():
+        shutil.rmtree(partial)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    ds.to_zarr(str(partial), mode="w", zarr_format=2, consolidated=True)
+    if path.exists():
+        shutil.rmtree(path)
+    partial.rename(path)

@@ -1,0 +1,116 @@
+"""robustrack sensitivity and worst-case from the command line: outputs, invariants and one-line errors."""
+
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+import yaml
+
+CLI = [sys.executable, "-m", "robustrack"]
+PCT10 = {n: {"pct": 10} for n in ("a", "b", "d", "L1_m", "L2_m")}
+
+
+def rr(*args: str, cwd: Path | None = None, timeout: float = 600) -> subprocess.CompletedProcess:
+    return subprocess.run(
+        [*CLI, *args], capture_output=True, text=True, timeout=timeout, cwd=cwd, env={**os.environ, "COLUMNS": "80"}
+    )
+
+
+def write(path: Path, data: dict) -> Path:
+    path.write_text(yaml.safe_dump(data))
+    return path
+
+
+def one_error(res: subprocess.CompletedProcess, *needles: str) -> None:
+    """Exit 2, no traceback, exactly one line on stderr, starting 'error:' and holding every needle."""
+    assert res.returncode == 2, res.stdout + res.stderr
+    lines = res.stderr.strip().splitlines()
+    assert len(lines) == 1 and lines[0].startswith("error: "), res.stderr
+    for needle in needles:
+        assert needle in lines[0], lines[0]
+
+
+@pytest.fixture
+def study(tmp_path: Path) -> Path:
+    return write(tmp_path / "study.yaml", {"uncertainty": {"parameters": PCT10}, "simulation": {"duration_s": 2.0}})
+
+
+@pytest.mark.parametrize("command", ["sensitivity"])
+@pytest.mark.parametrize(
+    ("args", "needles"),
+    [
+        (["--metric", "no_such_metric"], ["--metric", "no_such_metric", "tracking_error_final_m"]),
+        (["--metric", "tracking_error_max_after_10s_m"], ["longer than 10 s"]),
+        (["--backend", "cuda"], ["--backend", "cuda"]),
+        (["--seeds", "0"], ["--seeds"]),
+        (["--scheduler", "tcp://127.0.0.1:1", "--workers", "2"], ["exclude each other"]),
+    ],
+)
+def test_bad_options_give_one_line_and_exit_2(study: Path, command: str, args: list[str], needles: list[str]) -> None:
+    base = [] if "--metric" in args else ["--metric", "tracking_error_final_m"]
+    one_error(rr(command, str(study), *base, *args, "--out", str(study.parent / "out")), *needles)
+    assert not (study.parent / "out").exists()
+
+
+@pytest.mark.parametrize("command", ["sensitivity"])
+def test_no_or_empty_uncertainty_section_gives_one_line_and_exit_2(tmp_path: Path, command: str) -> None:
+    plain = write(tmp_path / "plain.yaml", {"simulation": {"duration_s": 2.0}})
+    one_error(rr(command, str(plain)), "has no uncertainty section")
+    empty = write(tmp_path / "empty.yaml", {"uncertainty": {"parameters": {}}})
+    one_error(rr(command, str(empty)), "uncertainty.parameters", "lists no parameter")
+
+
+def test_sensitivity_option_errors(study: Path, tmp_path: Path) -> None:
+    metric = ["--metric", "tracking_error_final_m"]
+    one_error(rr("sensitivity", str(study), *metric, "--method", "fast"), "--method", "sobol, morris")
+    one_error(rr("sensitivity", str(study), *metric, "--n", "100"), "--n", "power of two")
+    (tmp_path / "afile").write_text("x")
+    one_error(rr("sensitivity", str(study), *metric, "--out", str(tmp_path / "afile")), "is a file")
+    foreign = tmp_path / "foreign" / "sensitivity.zarr"
+    foreign.mkdir(parents=True)
+    (foreign / "mine.txt").write_text("not robustrack's")
+    one_error(rr("sensitivity", str(study), *metric, "--out", str(foreign.parent)), "not a robustrack study store")
+    perfect = write(tmp_path / "perfect.yaml", {"mode": "perfect", "uncertainty": {"parameters": PCT10}})
+    one_error(rr("sensitivity", str(perfect), "--metric", "nees_mean", "--duration", "2"), "mode 'perfect'")
+
+
+def test_sensitivity_of_a_parameter_the_metric_ignores_is_exactly_zero(tmp_path: Path) -> None:
+    """Mode 'perfect' feeds the controller the truth: the joint-sensor noise level cannot move the torque.
+
+    Its total index is then exactly 0 (every Saltelli difference along it vanishes) and a's first-order index,
+    the only input left, is 1 within its interval. The JSON, the table and the store hold the same numbers.
+    """
+    sc = {
+        "mode": "perfect",
+        "uncertainty": {"parameters": {"a": {"pct": 10}, "joint_std_rad": {"range": [0.001, 0.05]}}},
+        "simulation": {"duration_s": 2.0},
+    }
+    path = write(tmp_path / "perfect.yaml", sc)
+    out = tmp_path / "out"
+    res = rr(
+        "sensitivity", str(path), "--metric", "torque_max_Nm", "--n", "16", "--seeds", "1", "--json", "--out", str(out)
+    )
+    assert res.returncode == 0, res.stderr
+    report = json.loads(res.stdout)
+    idx = report["indices"]["torque_max_Nm"]
+    assert idx["joint_std_rad"]["ST"] == 0.0 and idx["joint_std_rad"]["S1"] == 0.0
+    assert abs(idx["a"]["S1"] - 1.0) <= idx["a"]["S1_conf"] and abs(idx["a"]["ST"] - 1.0) <= idx["a"]["ST_conf"]
+    assert report["points"] == 16 * 4 and report["closed_loop_trials"] == 64
+    import xarray as xr
+
+    ds = xr.open_zarr(out / "sensitivity.zarr")
+    assert ds.attrs["robustrack_study"] == "sensitivity" and ds["torque_max_Nm"].attrs["units"] == "N m"
+    assert float(ds["S1"].sel(metric="torque_max_Nm", param="a")) == idx["a"]["S1"]
+    # The design's points are inside the box and its truth follows them (a varies, b, d, L1, L2 nominal).
+    X = ds["X"].values
+    assert np.all((ds["lower"].values <= X) & (ds["upper"].values >= X))
+    assert np.array_equal(ds["true_params"].values[:, 0], X[:, 0])
+    assert (out / "sensitivity.png").read_bytes()[:4] == b"\x89PNG"
+    table = rr("sensitivity", str(path), "--metric", "torque_max_Nm", "--n", "16", "--seeds", "1", "--out", str(out))
+    assert table.returncode == 0 and "joint_std_rad" in table.stdout and "S1" in table.stdout
