@@ -983,6 +983,182 @@ def sensitivity_command(
         interrupt.hard_exit()
 
 
+@app.command("worst-case")
+def worst_case_command(
+    scenario: Annotated[Path, typer.Argument(help="scenario YAML file with an uncertainty section")],
+    metric: Annotated[
+        str, typer.Option(help="per-trial metric of 'robustrack run --json' to maximise")
+    ] = "tracking_error_max_after_10s_m",
+    seeds: Annotated[int, typer.Option(min=1, max=4096, help="noise seeds per point, the same for every point")] = 4,
+    budget: Annotated[
+        int, typer.Option(min=4, max=1_000_000, help="points the search may evaluate (each with every seed)")
+    ] = 200,
+    json_out: Annotated[bool, typer.Option("--json", help="print the report as JSON on stdout, nothing else")] = False,
+    out: Annotated[Path | None, typer.Option(help="output directory [default: results/<scenario>_worst_case]")] = None,
+    duration: Annotated[float | None, typer.Option(help="override simulation.duration_s [s]")] = None,
+    seed: Annotated[int | None, typer.Option(help="override simulation.seed (noise seeds and the search's)")] = None,
+    backend: Annotated[str, typer.Option(help="numpy or jax")] = "numpy",
+    scheduler: Annotated[str | None, typer.Option(help="address of a running Dask scheduler")] = None,
+    workers: Annotated[
+        int | None, typer.Option(min=1, max=4096, help="run on a local Dask cluster of this many processes")
+    ] = None,
+    certificate: Annotated[
+        bool, typer.Option(help="check whether synth-gain's LMI certificate of K covers the worst case")
+    ] = True,
+) -> None:
+    """Search the uncertainty box for the true parameters that maximise a metric (differential evolution).
+
+    Each generation is one batched closed-loop run; the same budget of random points and the box's corners
+    are evaluated beside it. Writes DIR/worst.yaml (replay: robustrack run DIR/worst.yaml), DIR/worst_case.zarr
+    (every point evaluated), DIR/convergence.png and DIR/tracking.png (worst case against nominal).
+
+    Examples:
+
+      robustrack worst-case study.yaml --seeds 4 --budget 200
+
+      robustrack worst-case study.yaml --metric torque_max_Nm --json
+    """
+    import shlex
+
+    import numpy as np
+
+    from robustrack.robust import population_size
+
+    sc = _study_scenario(scenario, duration, seed)
+    _study_options(sc, [metric], backend, scheduler, workers)
+    k = len(sc.uncertainty.parameters)  # type: ignore[union-attr]
+    if budget < 2 * population_size(k, budget):  # two generations of at least 2 k points
+        _fail(
+            f"--budget: {budget} points is less than two generations of the search for {k} parameters; give at "
+            f"least {4 * k}"
+        )
+    out_dir = out or Path("results") / f"{scenario.stem}_worst_case"
+    files = ["worst.yaml", "convergence.png", "tracking.png"]
+    _check_out_dir(out_dir, files, ["worst_case.zarr"])
+    _check_logs(out_dir)
+    command = shlex.join(["robustrack", *sys.argv[1:]])
+
+    def work() -> dict[str, Any]:
+        from robustrack import plot, plot_robust, robust, store
+
+        with _study_executor(scheduler, workers) as dask:
+            run = {"backend": backend}
+            if dask is not None:
+                run.update(executor=dask.executor, workers=dask.workers, stop_event=dask.stop_event)
+            wc = robust.worst_case_search(sc, metric, seeds, budget, **run)
+        report = robust.worst_case_report(wc)
+        report["scenario"] = str(scenario)
+        worst_x = np.asarray([report["worst"]["parameters"][n] for n in wc.names])
+        if certificate:
+            report["certificate"] = robust.certificate_at(sc, worst_x, seed=sc.simulation.seed)
+        attrs = store.study_attrs("worst-case", sc.to_yaml(), str(scenario), command, backend)
+        attrs["report_json"] = jsonout.dumps({k: v for k, v in report.items() if k != "history"})
+        store.write_study(robust.worst_case_dataset(sc, wc, attrs), out_dir / "worst_case.zarr")
+        _write_worst_yaml(sc, worst_x, report, seeds, out_dir / "worst.yaml")
+        plot.save_figure(plot_robust.fig_convergence(report), out_dir / "convergence.png", "png")
+        _tracking_figure(sc, worst_x, out_dir)
+        report["outputs"] = {
+            "scenario": str(out_dir / "worst.yaml"),
+            "store": str(out_dir / "worst_case.zarr"),
+            "figures": [str(out_dir / "convergence.png"), str(out_dir / "tracking.png")],
+        }
+        return report
+
+    try:
+        report = _run_study(work, scheduler is not None or workers is not None)
+    except (RuntimeError, ValueError) as exc:
+        _fail(str(exc), code=EXIT_FAILED)
+    if json_out:
+        emit(jsonout.dumps(report, indent=2) + "\n")
+    else:
+        show(_worst_case_table(report))
+        cert = report.get("certificate")
+        if cert is not None:
+            show(
+                f"LMI certificate of K: {'covers' if cert['covered'] else 'does not cover'} the worst case (cover "
+                f"bound max ||F|| = {cert['cover_bound_at_worst']:.3g} there, {'<=' if cert['inside_cover'] else '>'} "
+                f"1; LMI {'feasible' if cert['lmi_feasible'] else 'infeasible'}); error-dynamics poles at the worst "
+                f"case: slowest {cert['poles_at_worst']['max_real']:.3g} 1/s, "
+                f"{100 * cert['poles_at_worst']['stable_fraction']:.4g} % of {cert['samples']} estimate samples stable"
+            )
+        show(f"replay: robustrack run {report['outputs']['scenario']}; results: {report['outputs']['store']}")
+    if interrupt.requested():
+        interrupt.hard_exit()
+
+
+def _check_logs(out_dir: Path) -> None:
+    from robustrack.log import is_log
+    from robustrack.outpath import check as check_file
+
+    try:
+        for name in ("worst.h5", "nominal.h5"):
+            check_file(out_dir / name, is_log, "log")
+    except OutputError as exc:
+        _fail(str(exc))
+
+
+def _write_worst_yaml(sc: Scenario, x: Any, report: dict[str, Any], seeds: int, path: Path) -> None:
+    from robustrack import uncertainty
+    from robustrack.log import write_text_atomic
+
+    worst = uncertainty.at_scenario(sc, x, trials=seeds, seed=sc.simulation.seed)
+    w = report["worst"]
+    value = "failed" if w["failed"] else f"{w['metric']!r}"
+    head = (
+        f"# robustrack worst-case of {report['scenario']}: {report['metric']} = {value}, the mean over the\n"
+        f"# {seeds} trials (seeds {sc.simulation.seed} .. {sc.simulation.seed + seeds - 1}) with the truth fixed at "
+        f"uncertainty.at (found by {w['found_by']}).\n# Replay: robustrack run {path}\n"
+    )
+    write_text_atomic(path, head + worst.to_yaml(), _is_robustrack_yaml, "study output")
+
+
+def _tracking_figure(sc: Scenario, x: Any, out_dir: Path) -> None:
+    """One trial (the first seed) at the worst case and at the nominal point, logged, on shared axes."""
+    from robustrack import plot, uncertainty
+    from robustrack.log import read_log
+    from robustrack.runner import execute
+
+    logs = []
+    for name, point in (("worst", x), ("nominal", sc.uncertain_nominal())):
+        path = out_dir / f"{name}.h5"
+        execute(uncertainty.at_scenario(sc, point, trials=1, seed=sc.simulation.seed), path, backend="numpy", workers=1)
+        logs.append(read_log(path))
+    fig = plot.fig_comparison(logs)
+    fig.suptitle("worst case against the nominal plant (first seed)")
+    plot.save_figure(fig, out_dir / "tracking.png", "png")
+
+
+def _worst_case_table(report: dict[str, Any]) -> Table:
+    table = Table(
+        title=f"{report['scenario']}: largest {report['metric']} (mean over {len(report['seeds'])} seeds)",
+        box=box.SIMPLE_HEAD,
+        show_edge=False,
+        pad_edge=False,
+        padding=(0, 1),
+        title_justify="left",
+        collapse_padding=True,
+    )
+    rows = [("search", report["search"]), ("random", report["random"])]
+    if report["corners"] is not None:
+        rows.append(("corners", report["corners"]))
+    rows.append(("nominal", report["nominal"]))
+    table.add_column("found by", no_wrap=True)
+    table.add_column("points", justify="right", no_wrap=True)
+    table.add_column("metric", justify="right", no_wrap=True)
+    for p in report["parameters"]:
+        table.add_column(p, justify="right", no_wrap=True)
+    for name, r in rows:
+        value = "failed" if r["failed"] else fmt_number(r["metric"])
+        points = str(r.get("points", 1))
+        table.add_row(
+            name + (" *" if report["worst"]["found_by"] == name else ""),
+            points,
+            value,
+            *(fmt_number(v) for v in r["parameters"].values()),
+        )
+    return table
+
+
 def _sensitivity_table(report: dict[str, Any]) -> Table:
     sobol = report["method"] == "sobol"
     conf = f"{100 * report['conf_level']:g} %"

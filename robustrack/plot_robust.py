@@ -65,10 +65,11 @@ def fig_convergence(report: dict[str, Any]) -> Figure:
         a.plot(h["evaluations"], h["best"], color=RED, marker="o", markersize=2, label="differential evolution")
         r = report["random"]["running_max"]
         a.plot(np.arange(1, len(r) + 1), r, color=BLUE, label="random sample")
-        if report.get("corners"):
+        if report.get("corners") and report["corners"]["metric"] is not None:
             a.axhline(report["corners"]["metric"], color=GREY, linestyle="--", label="best box corner")
-        a.axhline(report["nominal"]["metric"], color=GREY, linestyle=":", label="nominal")
-        a.set_xlabel("closed-loop evaluations (points, each with every seed)")
+        if report["nominal"]["metric"] is not None:
+            a.axhline(report["nominal"]["metric"], color=GREY, linestyle=":", label="nominal")
+        a.set_xlabel("points evaluated (each with every seed)")
         a.set_ylabel(report["metric"])
         a.legend(loc="lower right")
     return fig

@@ -313,3 +313,248 @@ def sensitivity_report(res: SensitivityResult) -> dict[str, Any]:
             for i, m in enumerate(ev.metrics)
         },
     }
+
+
+# --- worst case ----------------------------------------------------------------------------------------------
+
+#: What a search maximises at a point whose loop failed (a broken loop is worse than any number it gives).
+FAILED_VALUE = 1e9
+
+
+@dataclass
+class SearchResult:
+    """A population search's result: the best point and value, and one history row per generation."""
+
+    x: np.ndarray  # (k,)
+    value: float
+    evaluations: int
+    history: dict[str, list[Any]]  # generation, evaluations, best, best_x, population_max
+    popsize: int
+    generations: int
+
+
+def population_size(k: int, budget: int) -> int:
+    """Points per generation: about twenty generations in the budget, 2 k to 15 k (scipy's popsize, times k).
+
+    A larger population is a larger batch (cheaper per point) and explores more; more generations refine.
+    """
+    return max(2, min(15, round(budget / (20 * k)))) * k
+
+
+def de_search(
+    objective: Callable[[np.ndarray], np.ndarray], bounds: np.ndarray, budget: int, seed: int = 0
+) -> SearchResult:
+    """Maximise ``objective(X (N, k)) -> (N,)`` over the box ``bounds`` (k, 2) with at most ``budget`` calls' points.
+
+    scipy's ``differential_evolution`` with ``vectorized=True`` and ``updating='deferred'``: each generation
+    is one call of the objective on the whole population (one batched closed-loop run), the trial
+    population is judged only after it is complete, and no polishing step (a gradient method would spend
+    single evaluations, each a whole closed-loop run, on a noisy function). ``tol=0``: the whole budget is
+    used, so a random sample of the same size is a fair comparison.
+    """
+    from scipy.optimize import differential_evolution
+
+    bounds = np.asarray(bounds, dtype=float)
+    k = bounds.shape[0]
+    pop = population_size(k, budget)
+    if budget < 2 * pop:
+        raise ValueError(f"a budget of {budget} points is less than two generations of {pop}; give at least {2 * pop}")
+    generations = budget // pop - 1
+    history: dict[str, list[Any]] = {k_: [] for k_ in ("generation", "evaluations", "best", "best_x", "population_max")}
+    best = {"value": -np.inf, "x": bounds.mean(axis=1)}
+
+    def func(xT: np.ndarray) -> np.ndarray:
+        X = np.atleast_2d(xT.T)
+        v = np.asarray(objective(X), dtype=float)
+        v = np.where(np.isfinite(v), v, FAILED_VALUE)
+        i = int(np.argmax(v))
+        if v[i] > best["value"]:
+            best.update(value=float(v[i]), x=X[i].copy())
+        history["generation"].append(len(history["generation"]))
+        history["evaluations"].append((history["evaluations"] or [0])[-1] + len(X))
+        history["best"].append(best["value"])
+        history["best_x"].append(best["x"].tolist())
+        history["population_max"].append(float(v[i]))
+        return -v
+
+    differential_evolution(
+        func,
+        bounds,
+        maxiter=generations,
+        popsize=pop // k,
+        tol=0.0,
+        atol=0.0,
+        polish=False,
+        init="latinhypercube",
+        vectorized=True,
+        updating="deferred",
+        rng=np.random.default_rng(seed),
+    )
+    return SearchResult(best["x"], best["value"], history["evaluations"][-1], history, pop, generations)
+
+
+def corners(bounds: np.ndarray, limit: int = 1024) -> np.ndarray:
+    """The box's 2^k corners (2^k, k); none, (0, k), when there are more than ``limit``."""
+    k = bounds.shape[0]
+    if 2**k > limit:
+        return np.zeros((0, k))
+    return np.stack(np.meshgrid(*bounds, indexing="ij"), axis=-1).reshape(-1, k)
+
+
+@dataclass
+class WorstCase:
+    """The worst-case search on a scenario and what it is compared with."""
+
+    metric: str
+    names: tuple[str, ...]
+    bounds: np.ndarray
+    search: SearchResult
+    searched: list[Evaluation]  # one per generation
+    reference: Evaluation  # nominal, corners, random sample, in that order
+    n_corners: int
+    seeds: int
+
+    def _slice(self, what: str) -> slice:
+        n_random = self.search.evaluations
+        return {"nominal": slice(0, 1), "corners": slice(1, 1 + self.n_corners)}.get(
+            what, slice(1 + self.n_corners, 1 + self.n_corners + n_random)
+        )
+
+    def values(self, what: str) -> np.ndarray:
+        """Seed-averaged metric of the reference points 'nominal', 'corners' or 'random' (n,); failed: inf."""
+        v = self.reference.mean[self._slice(what), 0]
+        return np.where(np.isfinite(v), v, np.inf)
+
+    def points(self, what: str) -> np.ndarray:
+        return self.reference.X[self._slice(what)]
+
+
+def worst_case_search(sc: Scenario, metric: str, seeds: int = 4, budget: int = 200, **run: Any) -> WorstCase:
+    """The box point that maximises ``metric`` (seed-averaged, common seeds), by :func:`de_search`.
+
+    Also evaluates, in one batch, the nominal point, the box's corners (up to 2^10) and a uniform random
+    sample of the box with as many points as the search evaluated (the same closed-loop budget).
+    """
+    names = uncertainty.names(sc)
+    bounds = sc.uncertain_bounds()
+    searched: list[Evaluation] = []
+
+    def objective(X: np.ndarray) -> np.ndarray:
+        ev = evaluate(sc, X, (metric,), seeds, **run)
+        searched.append(ev)
+        return ev.mean[:, 0]
+
+    search = de_search(objective, bounds, budget, seed=sc.simulation.seed)
+    rng = np.random.default_rng([sc.simulation.seed, 14])
+    random = bounds[:, 0] + rng.random((search.evaluations, len(names))) * (bounds[:, 1] - bounds[:, 0])
+    corner = corners(bounds)
+    nominal = sc.uncertain_nominal()[None, :]
+    reference = evaluate(sc, np.concatenate([nominal, corner, random]), (metric,), seeds, **run)
+    return WorstCase(metric, names, bounds, search, searched, reference, len(corner), seeds)
+
+
+def certificate_at(sc: Scenario, x: np.ndarray, n: int = 2000, seed: int = 0) -> dict[str, Any]:
+    """Whether synth-gain's LMI certificate of the scenario's K covers the truth at box point ``x``.
+
+    The cover is fitted as synth-gain fits it (``I~`` samples with the truth at the nominal plant, the
+    estimate uniform in the prior's ranges); at ``x`` the same estimates give other ``I~``. The certificate
+    covers ``x`` when every one of them is inside the cover (max ``||F||`` <= 1) and LMI (15) certifies K
+    over the cover. Beside it, the poles of ``A + B(I~) K`` at ``x`` (the linearised error dynamics).
+    """
+    from robustrack import gain
+
+    K = np.asarray(sc.controller.K, dtype=float)
+    nominal = uncertainty.at_scenario(sc, sc.uncertain_nominal())
+    cover = gain.fit_cover(gain.sample_uncertainty(nominal, n, seed).I_tilde, check=False)
+    cert = gain.certify(K, cover, bisect=False)
+    at_x = gain.sample_uncertainty(uncertainty.at_scenario(sc, x), n, seed)
+    bound, _ = gain._cover_stats(at_x.I_tilde, cover.B0, cover.D, cover.E)
+    poles = gain.pole_stats(gain.pole_cloud(K, at_x.I_tilde), K)
+    inside = bound <= 1.0 + 1e-9
+    return {
+        "cover_method": cover.method,
+        "cover_bound_at_worst": bound,
+        "inside_cover": bool(inside),
+        "lmi_feasible": bool(cert["feasible"]),
+        "lmi_margin": cert["margin"],
+        "covered": bool(inside and cert["feasible"]),
+        "poles_at_worst": {k: poles[k] for k in ("max_real", "fastest", "min_damping", "stable_fraction")},
+        "samples": n,
+    }
+
+
+def worst_case_report(wc: WorstCase) -> dict[str, Any]:
+    """The search and its comparisons as JSON (values seed-averaged; a failed point's value is null, 'failed')."""
+
+    def point(x: np.ndarray, v: float) -> dict[str, Any]:
+        failed = not np.isfinite(v) or v >= FAILED_VALUE
+        return {
+            "parameters": {n: float(val) for n, val in zip(wc.names, x, strict=True)},
+            "metric": None if failed else float(v),
+            "failed": bool(failed),
+        }
+
+    rand = wc.values("random")
+    corner = wc.values("corners")
+    h = wc.search.history
+    found = {
+        "search": (wc.search.x, wc.search.value),
+        "nominal": (wc.points("nominal")[0], float(wc.values("nominal")[0])),
+        "random": (wc.points("random")[int(np.argmax(rand))], float(rand.max())),
+    }
+    if corner.size:
+        found["corners"] = (wc.points("corners")[int(np.argmax(corner))], float(corner.max()))
+    source = max(found, key=lambda k: min(found[k][1], FAILED_VALUE))
+    out: dict[str, Any] = {
+        "metric": wc.metric,
+        "parameters": list(wc.names),
+        "bounds": wc.bounds.tolist(),
+        "seeds": wc.searched[0].seeds.tolist(),
+        "worst": {**point(*found[source]), "found_by": source},
+        "search": {
+            **point(*found["search"]),
+            "method": "scipy.optimize.differential_evolution (best1bin, vectorized, updating='deferred')",
+            "population": wc.search.popsize,
+            "generations": len(h["generation"]),
+            "points": wc.search.evaluations,
+            "closed_loop_trials": wc.search.evaluations * wc.seeds,
+            "wall_time_s": float(sum(e.wall_time_s for e in wc.searched)),
+        },
+        "random": {
+            **point(*found["random"]),
+            "points": int(rand.size),
+            "running_max": np.maximum.accumulate(np.where(np.isfinite(rand), rand, FAILED_VALUE)).tolist(),
+        },
+        "corners": {**point(*found["corners"]), "points": int(corner.size)} if corner.size else None,
+        "nominal": point(*found["nominal"]),
+        "history": dict(h),
+    }
+    out["search_beats_random"] = bool(wc.search.value > rand.max())
+    return out
+
+
+def worst_case_dataset(sc: Scenario, wc: WorstCase, attrs: dict[str, Any]) -> Any:
+    """Every evaluated point (search generations, nominal, corners, random sample) as an xarray Dataset."""
+    import xarray as xr
+
+    parts = [*wc.searched, wc.reference]
+    X = np.concatenate([e.X for e in parts])
+    merged = Evaluation(
+        X,
+        parts[0].metrics,
+        parts[0].seeds,
+        np.concatenate([e.values for e in parts]),
+        np.concatenate([e.failure for e in parts]),
+        sum(e.wall_time_s for e in parts),
+    )
+    data, coords = evaluation_vars(sc, merged)
+    source = [f"generation {g}" for g, e in enumerate(wc.searched) for _ in range(len(e.X))]
+    source += ["nominal"] + ["corner"] * wc.n_corners + ["random"] * int(wc.search.evaluations)
+    coords["source"] = (("point",), np.asarray(source, dtype=object), {"long_name": "what evaluated the point"})
+    h = wc.search.history
+    data["history_best"] = (("generation",), np.asarray(h["best"]), {"long_name": f"best {wc.metric} so far"})
+    data["history_best_x"] = (("generation", "param"), np.asarray(h["best_x"]), {"long_name": "best point so far"})
+    data["history_evaluations"] = (("generation",), np.asarray(h["evaluations"]), {"long_name": "points so far"})
+    data["worst_x"] = (("param",), wc.search.x, {"long_name": f"the point that maximises {wc.metric}"})
+    coords["generation"] = np.asarray(h["generation"])
+    return xr.Dataset(data, coords=coords, attrs={**attrs, "metric": wc.metric, "worst_value": wc.search.value})

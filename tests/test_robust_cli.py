@@ -41,7 +41,7 @@ def study(tmp_path: Path) -> Path:
     return write(tmp_path / "study.yaml", {"uncertainty": {"parameters": PCT10}, "simulation": {"duration_s": 2.0}})
 
 
-@pytest.mark.parametrize("command", ["sensitivity"])
+@pytest.mark.parametrize("command", ["sensitivity", "worst-case"])
 @pytest.mark.parametrize(
     ("args", "needles"),
     [
@@ -58,7 +58,7 @@ def test_bad_options_give_one_line_and_exit_2(study: Path, command: str, args: l
     assert not (study.parent / "out").exists()
 
 
-@pytest.mark.parametrize("command", ["sensitivity"])
+@pytest.mark.parametrize("command", ["sensitivity", "worst-case"])
 def test_no_or_empty_uncertainty_section_gives_one_line_and_exit_2(tmp_path: Path, command: str) -> None:
     plain = write(tmp_path / "plain.yaml", {"simulation": {"duration_s": 2.0}})
     one_error(rr(command, str(plain)), "has no uncertainty section")
@@ -114,3 +114,42 @@ def test_sensitivity_of_a_parameter_the_metric_ignores_is_exactly_zero(tmp_path:
     assert (out / "sensitivity.png").read_bytes()[:4] == b"\x89PNG"
     table = rr("sensitivity", str(path), "--metric", "torque_max_Nm", "--n", "16", "--seeds", "1", "--out", str(out))
     assert table.returncode == 0 and "joint_std_rad" in table.stdout and "S1" in table.stdout
+
+
+def test_worst_case_budget_must_hold_two_generations(study: Path) -> None:
+    one_error(rr("worst-case", str(study), "--metric", "tracking_error_final_m", "--budget", "12"), "--budget", "20")
+
+
+def test_worst_case_on_the_paper_beats_random_and_its_yaml_replays_the_number(tmp_path: Path) -> None:
+    """The paper's scenario, +-10 % on a, b, d, L1, L2, 10.5 s, 2 seeds, 60 points: the search against 60 random
+    points with the same seeds; worst.yaml run alone gives the reported mean bit for bit."""
+    path = write(tmp_path / "paper.yaml", {"uncertainty": {"parameters": PCT10}, "simulation": {"duration_s": 10.5}})
+    out = tmp_path / "wc"
+    res = rr("worst-case", str(path), "--seeds", "2", "--budget", "60", "--json", "--out", str(out))
+    assert res.returncode == 0, res.stderr
+    report = json.loads(res.stdout)
+    assert report["search"]["points"] == 60 and report["random"]["points"] == 60 and report["corners"]["points"] == 32
+    assert report["search"]["metric"] > report["random"]["metric"] > report["nominal"]["metric"]
+    assert report["search_beats_random"]
+    worst = report["worst"]
+    assert worst["metric"] == max(report[k]["metric"] for k in ("search", "random", "corners", "nominal"))
+    lo, hi = np.asarray(report["bounds"]).T
+    assert np.all((lo <= list(worst["parameters"].values())) & (list(worst["parameters"].values()) <= hi))
+    replay = rr("run", str(out / "worst.yaml"), "--json", "--no-log")
+    assert replay.returncode == 0, replay.stderr
+    again = json.loads(replay.stdout)
+    assert again["summary"]["tracking_error_max_after_10s_m"]["mean"] == worst["metric"]
+    assert again["summary"]["tracking_error_max_after_10s_m"]["n"] == 2
+    # The history is monotone and ends at the search's best; the store holds every point evaluated.
+    best = report["history"]["best"]
+    assert best == sorted(best) and best[-1] == report["search"]["metric"]
+    import xarray as xr
+
+    ds = xr.open_zarr(out / "worst_case.zarr")
+    assert ds.sizes["point"] == 60 + 1 + 32 + 60 and ds.attrs["robustrack_study"] == "worst-case"
+    means = ds["tracking_error_max_after_10s_m"].mean("seed_index").values
+    assert float(np.nanmax(means)) == worst["metric"]
+    cert = report["certificate"]
+    assert cert["covered"] == (cert["inside_cover"] and cert["lmi_feasible"]) and cert["cover_bound_at_worst"] > 0
+    for name in ("convergence.png", "tracking.png"):
+        assert (out / name).read_bytes()[:4] == b"\x89PNG"

@@ -87,3 +87,42 @@ def test_bad_inputs_are_refused() -> None:
     # A constant output has nothing to apportion: zero indices, not NaN.
     res = sa.sobol(problem, lambda X: np.ones(len(X)), n=8)
     assert res.S1[0, 0] == 0.0 and res.ST[0, 0] == 0.0
+
+
+def test_de_search_finds_a_known_interior_maximiser() -> None:
+    from robustrack import robust
+
+    bounds = np.array([[0.0, 1.0], [0.0, 2.0], [-1.0, 1.0], [0.5, 1.5]])
+    width = bounds[:, 1] - bounds[:, 0]
+    peak = np.array([0.3, 1.7, -0.2, 0.6])
+    calls: list[int] = []
+
+    def f(X: np.ndarray) -> np.ndarray:
+        calls.append(len(X))
+        r2 = np.sum(((X - peak) / width) ** 2, axis=1)
+        # A peak with a ripple of local maxima around it, highest at the peak.
+        return np.exp(-r2 / 0.05) + 0.3 * np.cos(8 * np.pi * (X[:, 0] - peak[0])) * np.exp(-r2)
+
+    res = robust.de_search(f, bounds, budget=1600, seed=0)
+    assert np.all(np.abs(res.x - peak) <= 0.02 * width), res.x
+    assert sum(calls) == res.evaluations <= 1600 and len(set(calls)) == 1  # one batch per generation
+    assert len(calls) == len(res.history["best"]) and res.history["best"][-1] == res.value
+
+
+def test_de_search_finds_a_corner_maximiser_and_beats_random() -> None:
+    """A monotone metric, like a tracking error that grows with every parameter's distance from the prior."""
+    from robustrack import robust
+
+    bounds = np.array([[0.9, 1.1], [0.45, 0.55], [0.1, 0.2], [0.0, 1.0], [2.0, 3.0]])
+    c = np.array([1.0, -2.0, 0.5, 0.1, -0.3])
+
+    def f(X: np.ndarray) -> np.ndarray:
+        return X @ c + 0.1 * np.sin(X @ c)
+
+    res = robust.de_search(f, bounds, budget=400, seed=1)
+    corner = np.where(c > 0, bounds[:, 1], bounds[:, 0])
+    assert np.allclose(res.x, corner, rtol=0, atol=0.03 * (bounds[:, 1] - bounds[:, 0]).max())
+    rng = np.random.default_rng(2)
+    random = bounds[:, 0] + rng.random((res.evaluations, 5)) * (bounds[:, 1] - bounds[:, 0])
+    assert res.value > f(random).max()
+    assert f(corner[None])[0] >= res.value
