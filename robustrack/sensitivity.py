@@ -113,7 +113,7 @@ def sobol_analyse(
             calc_second_order=False,
             num_resamples=num_resamples,
             conf_level=conf_level,
-            seed=seed,
+            seed=seed + 1,  # SALib's Sobol analysis leaves the bootstrap unseeded for a seed of 0 ('if seed:')
         )
         for key in out:
             out[key].append(np.asarray(res[key], dtype=float))

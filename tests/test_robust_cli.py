@@ -153,3 +153,52 @@ def test_worst_case_on_the_paper_beats_random_and_its_yaml_replays_the_number(tm
     assert cert["covered"] == (cert["inside_cover"] and cert["lmi_feasible"]) and cert["cover_bound_at_worst"] > 0
     for name in ("convergence.png", "tracking.png"):
         assert (out / name).read_bytes()[:4] == b"\x89PNG"
+
+
+@pytest.fixture(scope="module")
+def dask_scheduler() -> object:
+    distributed = pytest.importorskip("distributed")
+    with distributed.LocalCluster(
+        n_workers=1, threads_per_worker=1, processes=True, host="127.0.0.1", dashboard_address=None
+    ) as cluster:
+        yield cluster.scheduler_address
+
+
+def _json(res: subprocess.CompletedProcess) -> dict:
+    assert res.returncode == 0, res.stderr
+    return json.loads(res.stdout)
+
+
+def test_both_commands_on_a_dask_scheduler_give_the_in_process_numbers(tmp_path: Path, dask_scheduler: str) -> None:
+    path = write(tmp_path / "s.yaml", {"uncertainty": {"parameters": PCT10}, "simulation": {"duration_s": 1.0}})
+    common = ["--metric", "tracking_error_max_m", "--seeds", "2", "--json"]
+    sens = ["sensitivity", str(path), "--n", "4", *common]
+    local = _json(rr(*sens, "--out", str(tmp_path / "local")))
+    remote = _json(rr(*sens, "--scheduler", dask_scheduler, "--out", str(tmp_path / "remote")))
+    assert remote["indices"] == local["indices"]  # bit-identical: the same batches of the same trials
+    wc = ["worst-case", str(path), "--budget", "20", "--no-certificate", *common]
+    local = _json(rr(*wc, "--out", str(tmp_path / "wlocal")))
+    remote = _json(rr(*wc, "--scheduler", dask_scheduler, "--out", str(tmp_path / "wremote")))
+    assert remote["worst"] == local["worst"] and remote["history"] == local["history"]
+
+
+def test_both_commands_on_jax_agree_with_numpy(tmp_path: Path) -> None:
+    pytest.importorskip("jax")
+    path = write(tmp_path / "s.yaml", {"uncertainty": {"parameters": PCT10}, "simulation": {"duration_s": 1.0}})
+    common = ["--metric", "tracking_error_max_m", "--seeds", "2", "--json"]
+    sens = ["sensitivity", str(path), "--n", "4", *common]
+    ref = _json(rr(*sens, "--out", str(tmp_path / "np")))
+    jx = _json(rr(*sens, "--backend", "jax", "--out", str(tmp_path / "jax")))
+    for p in ref["parameters"]:
+        for k in ("S1", "ST"):
+            m = "tracking_error_max_m"
+            assert jx["indices"][m][p][k] == pytest.approx(ref["indices"][m][p][k], rel=1e-6, abs=1e-9)
+    import xarray as xr
+
+    a = xr.open_zarr(tmp_path / "np" / "sensitivity.zarr")["tracking_error_max_m"].values
+    b = xr.open_zarr(tmp_path / "jax" / "sensitivity.zarr")["tracking_error_max_m"].values
+    np.testing.assert_allclose(b, a, rtol=0, atol=1e-10)
+    wc = ["worst-case", str(path), "--budget", "20", "--no-certificate", *common]
+    ref = _json(rr(*wc, "--out", str(tmp_path / "wnp")))
+    jx = _json(rr(*wc, "--backend", "jax", "--out", str(tmp_path / "wjax")))
+    assert jx["worst"]["metric"] == pytest.approx(ref["worst"]["metric"], rel=0, abs=1e-10)

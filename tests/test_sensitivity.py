@@ -126,3 +126,13 @@ def test_de_search_finds_a_corner_maximiser_and_beats_random() -> None:
     random = bounds[:, 0] + rng.random((res.evaluations, 5)) * (bounds[:, 1] - bounds[:, 0])
     assert res.value > f(random).max()
     assert f(corner[None])[0] >= res.value
+
+
+def test_the_bootstrap_intervals_are_reproducible() -> None:
+    problem = sa.Problem(("x1", "x2", "x3"), np.array([[-np.pi, np.pi]] * 3))
+    X = sa.sobol_design(problem, 256, seed=0)
+    a, b = (sa.sobol_analyse(problem, ishigami(X), seed=0, num_resamples=50) for _ in range(2))
+    assert np.array_equal(a.S1_conf, b.S1_conf) and np.array_equal(a.ST_conf, b.ST_conf)
+    Xm = sa.morris_design(problem, 10, seed=0)
+    m1, m2 = (sa.morris_analyse(problem, Xm, ishigami(Xm), seed=0, num_resamples=50) for _ in range(2))
+    assert np.array_equal(m1.mu_star_conf, m2.mu_star_conf)
