@@ -202,3 +202,26 @@ def test_both_commands_on_jax_agree_with_numpy(tmp_path: Path) -> None:
     ref = _json(rr(*wc, "--out", str(tmp_path / "wnp")))
     jx = _json(rr(*wc, "--backend", "jax", "--out", str(tmp_path / "wjax")))
     assert jx["worst"]["metric"] == pytest.approx(ref["worst"]["metric"], rel=0, abs=1e-10)
+
+
+@pytest.mark.parametrize("command", ["sensitivity", "worst-case"])
+def test_sigint_stops_a_study_with_exit_130_and_writes_nothing(tmp_path: Path, command: str) -> None:
+    import signal
+    import time
+
+    path = write(tmp_path / "s.yaml", {"uncertainty": {"parameters": PCT10}, "simulation": {"duration_s": 50.0}})
+    out = tmp_path / "out"
+    start = [
+        sys.executable,
+        "-c",
+        "import os, signal, sys; signal.signal(signal.SIGINT, signal.SIG_DFL); "
+        "os.execv(sys.executable, [sys.executable, '-m', 'robustrack', *sys.argv[1:]])",
+    ]
+    args = [command, str(path), "--metric", "tracking_error_final_m", "--seeds", "2", "--out", str(out)]
+    proc = subprocess.Popen([*start, *args], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    time.sleep(4.0)  # past the imports, into the closed-loop runs (a signal during imports also gives 130)
+    proc.send_signal(signal.SIGINT)
+    _, err = proc.communicate(timeout=60)
+    assert proc.returncode == 130, err
+    assert "Traceback" not in err and "interrupted" in err, err
+    assert not any(out.glob("*.zarr")) and not any(out.glob("*.yaml"))
