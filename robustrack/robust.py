@@ -557,4 +557,4 @@ def worst_case_dataset(sc: Scenario, wc: WorstCase, attrs: dict[str, Any]) -> An
     data["history_evaluations"] = (("generation",), np.asarray(h["evaluations"]), {"long_name": "points so far"})
     data["worst_x"] = (("param",), wc.search.x, {"long_name": f"the point that maximises {wc.metric}"})
     coords["generation"] = np.asarray(h["generation"])
-    return xr.Dataset(data, coords=coords, attrs={**attrs, "metric": wc.metric, "worst_value": wc.search.value})
+    return xr.Dataset(data, coords=coords, attrs={**attrs, "metric": wc.metric, "search_best_value": wc.search.value})
