@@ -225,3 +225,43 @@ def test_sigint_stops_a_study_with_exit_130_and_writes_nothing(tmp_path: Path, c
     assert proc.returncode == 130, err
     assert "Traceback" not in err and "interrupted" in err, err
     assert not any(out.glob("*.zarr")) and not any(out.glob("*.yaml"))
+
+
+def test_failed_points_are_counted_filled_and_a_failed_worst_case_replays_as_failed(tmp_path: Path) -> None:
+    """A tight divergence bound (4 prior stds) makes the loop fail at some lengths of the box and not others."""
+    sc = {
+        "filter": {"divergence_sigma": 4},
+        "uncertainty": {"parameters": {"L1_m": {"pct": 10}, "L2_m": {"pct": 10}}},
+        "simulation": {"duration_s": 2.0},
+    }
+    path = write(tmp_path / "f.yaml", sc)
+    common = ["--metric", "tracking_error_max_m", "--seeds", "1", "--json"]
+    report = _json(rr("sensitivity", str(path), "--n", "8", *common, "--out", str(tmp_path / "s")))
+    import xarray as xr
+
+    ds = xr.open_zarr(tmp_path / "s" / "sensitivity.zarr")
+    failed = (ds["failure"].values != 0).any(axis=1)
+    assert 0 < failed.sum() < len(failed)
+    assert report["indices"]["tracking_error_max_m"]["failed_points_filled"] == int(failed.sum())
+    assert np.all(np.isnan(ds["tracking_error_max_m"].values[failed]))
+    wc = _json(rr("worst-case", str(path), "--budget", "8", "--no-certificate", *common, "--out", str(tmp_path / "w")))
+    assert wc["worst"]["failed"] and wc["worst"]["metric"] is None
+    replay = rr("run", str(tmp_path / "w" / "worst.yaml"), "--no-log")
+    assert replay.returncode == 1 and "every trial failed" in replay.stderr
+
+
+def test_morris_of_a_parameter_the_metric_ignores_is_exactly_zero(tmp_path: Path) -> None:
+    sc = {
+        "mode": "perfect",
+        "uncertainty": {"parameters": {"a": {"pct": 10}, "joint_std_rad": {"range": [0.001, 0.05]}}},
+        "simulation": {"duration_s": 1.0},
+    }
+    path = write(tmp_path / "p.yaml", sc)
+    args = ["--metric", "torque_max_Nm", "--method", "morris", "--n", "4", "--seeds", "1"]
+    report = _json(rr("sensitivity", str(path), *args, "--json", "--out", str(tmp_path / "m")))
+    idx = report["indices"]["torque_max_Nm"]
+    assert report["points"] == 4 * 3
+    assert idx["joint_std_rad"]["mu_star"] == 0.0 and idx["joint_std_rad"]["sigma"] == 0.0
+    assert idx["a"]["mu_star"] > 0.0
+    table = rr("sensitivity", str(path), *args, "--out", str(tmp_path / "m"))
+    assert table.returncode == 0 and "mu*" in table.stdout
