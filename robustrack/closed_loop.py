@@ -15,11 +15,14 @@ batch can hold trials of several scenarios.
 Shapes: ``T`` trials, written ``(T, ...)`` below; the step is batch-first
 throughout, so the same code also runs with the trials stored last (the JAX
 driver's ``TrialsLast``). carry: ``x`` (T, 4) truth, ``x_hat`` (T, 9), ``P``
-(T, 9, 9), ``sig`` (T, 19, 9) sigma points of the last time update, ``e_int``
-(T, 2), ``failure`` (T,) int8 codes, ``failure_step`` (T,). inputs: ``k``
-step index, ``noise`` (T, 4) standard normals (joint 2, position 2),
-``last`` (scalar), ``corrupt`` (T,) bool (fault injection: replace P by -I
-before the predict, for tests).
+(T, 9, 9) covariance (filter ``ukf``) or ``S`` (T, 9, 9) its lower Cholesky
+factor (filter ``srukf``, :mod:`robustrack.srukf`), ``sig`` (T, 19, 9) sigma
+points of the last time update, ``e_int`` (T, 2), ``failure`` (T,) int8
+codes, ``failure_step`` (T,). inputs: ``k`` step index, ``noise`` (T, 4)
+standard normals (joint 2, position 2), ``last`` (scalar), ``corrupt`` (T,)
+bool (fault injection: replace P by -I, or S by NaN, before the predict, for
+tests). The records are the same for both filters (``P_diag``, ``P`` from
+``S S^T``).
 """
 
 from __future__ import annotations
@@ -30,7 +33,7 @@ from typing import Any
 
 import numpy as np
 
-from robustrack import arm, control, reference, ukf
+from robustrack import arm, control, reference, srukf, ukf
 from robustrack._xp import namespace
 from robustrack.config import Scenario
 
@@ -63,9 +66,11 @@ class LoopParams:
     sin_min: float
     path: reference.PathParams
     filter: bool  # mode 'filter' (else 'perfect')
+    kind: str  # estimator: 'ukf' (covariance P in the carry) or 'srukf' (its factor S)
     joint_on: bool
     pos_on: bool
     Q: np.ndarray  # (9, 9)
+    Q_root: np.ndarray  # (9, 9), Q = Q_root Q_root^T (for srukf)
     weights: ukf.UKFWeights
     reuse_sigma: bool
     full_cov: bool
@@ -74,6 +79,7 @@ class LoopParams:
     def from_scenario(cls, sc: Scenario) -> LoopParams:
         f = sc.filter
         q_rate = f.rate_noise_std_rad_s**2
+        Q = np.diag([0.0, 0.0, q_rate, q_rate, *f.param_noise_var.values()])
         return cls(
             dt=sc.simulation.dt_s,
             substeps=sc.simulation.substeps,
@@ -81,9 +87,11 @@ class LoopParams:
             sin_min=sc.controller.sin_elbow_min,
             path=sc.reference.path(),
             filter=sc.mode == "filter",
+            kind=f.kind,
             joint_on=sc.mode == "filter" and sc.sensors.joint.enabled,
             pos_on=sc.mode == "filter" and sc.sensors.position.enabled,
-            Q=np.diag([0.0, 0.0, q_rate, q_rate, *f.param_noise_var.values()]),
+            Q=Q,
+            Q_root=srukf.matrix_root(Q),
             weights=ukf.ukf_weights(9, f.alpha, f.beta, f.kappa),
             reuse_sigma=f.update_sigma_points == "propagated",
             full_cov=sc.simulation.log_full_covariance,
@@ -199,7 +207,7 @@ def init_carry(params: LoopParams, trial: TrialParams, xp: Any = np) -> dict[str
     return {
         "x": xp.asarray(np.array(trial.full("x0"), dtype=float)),
         "x_hat": x_hat,
-        "P": P,
+        _cov_key(params): L if params.kind == "srukf" else P,
         # The first update comes before any predict: its sigma points are the prior's.
         "sig": ukf.sigma_points(x_hat, L, params.weights.gamma),
         "e_int": xp.asarray(np.zeros((T, 2))),
@@ -219,6 +227,17 @@ def schedule(k: Any, N: int) -> dict[str, Any]:
 def fires(k: Any, every: Array) -> Array:
     """Whether a sensor measuring every ``every`` steps (per trial, >= 1) fires at step ``k``: (T,) bool."""
     return (k % every) == 0
+
+
+def _cov_key(params: LoopParams) -> str:
+    """The carry key of the estimate's uncertainty: ``S`` (the factor, srukf) or ``P`` (the covariance, ukf)."""
+    return "S" if params.kind == "srukf" else "P"
+
+
+def _noise(xp: Any, std: Array, sr: bool, dtype: Any) -> Array:
+    """A 2-D sensor's noise covariance ``std^2 I`` (ukf), or its root ``std I`` (srukf): (T, 2, 2)."""
+    scale = std if sr else std * std
+    return scale[..., None, None] * xp.eye(2, dtype=dtype)
 
 
 def _fail(xp: Any, failure: Array, failure_step: Array, mask: Array, code: int, k: Array) -> tuple[Array, Array]:
@@ -252,19 +271,20 @@ def step(
     }
     nan2 = xp.full(z_true.shape, xp.nan, dtype=x.dtype)
 
+    sr, key = params.kind == "srukf", _cov_key(params)
     if params.filter:
-        x_hat, P = carry["x_hat"], carry["P"]
+        # C is the covariance P (ukf) or its lower Cholesky factor S (srukf).
+        x_hat, C = carry["x_hat"], carry[key]
         w = params.weights
         if params.pos_on:
             std = trial.std_pos
             y_pos = z_true + std[..., None] * inp["noise"][..., 2:4]
-            R_pos = (std * std)[..., None, None] * xp.eye(2, dtype=x.dtype)
-            xu, Pu, ok = ukf.unscented_update(
-                x_hat, P, _h_pos, y_pos, R_pos, w, sig=carry["sig"] if params.reuse_sigma else None
-            )
+            update = srukf.unscented_update if sr else ukf.unscented_update
+            sig = carry["sig"] if params.reuse_sigma else None
+            xu, Cu, ok = update(x_hat, C, _h_pos, y_pos, _noise(xp, std, sr, x.dtype), w, sig=sig)
             fire = fires(k, trial.every_pos)
             x_hat = xp.where(fire[..., None], xu, x_hat)
-            P = xp.where(fire[..., None, None], Pu, P)
+            C = xp.where(fire[..., None, None], Cu, C)
             failure, failure_step = _fail(xp, failure, failure_step, fire & ~ok, COVARIANCE_NOT_PD, k)
             rec["y_pos"] = xp.where(fire[..., None], y_pos, nan2)
         else:
@@ -272,11 +292,15 @@ def step(
         if params.joint_on:
             std = trial.std_joint
             y_joint = x[..., 0:2] + std[..., None] * inp["noise"][..., 0:2]
-            R_joint = (std * std)[..., None, None] * xp.eye(2, dtype=x.dtype)
-            xu, Pu = ukf.leading_update(x_hat, P, y_joint, R_joint)
+            R_joint = _noise(xp, std, sr, x.dtype)
             fire = fires(k, trial.every_joint)
+            if sr:  # a downdate can fail; the Joseph form cannot (its failures show in the next Cholesky)
+                xu, Cu, ok = srukf.leading_update(x_hat, C, y_joint, R_joint)
+                failure, failure_step = _fail(xp, failure, failure_step, fire & ~ok, COVARIANCE_NOT_PD, k)
+            else:
+                xu, Cu = ukf.leading_update(x_hat, C, y_joint, R_joint)
             x_hat = xp.where(fire[..., None], xu, x_hat)
-            P = xp.where(fire[..., None, None], Pu, P)
+            C = xp.where(fire[..., None, None], Cu, C)
             rec["y_joint"] = xp.where(fire[..., None], y_joint, nan2)
         else:
             rec["y_joint"] = nan2
@@ -286,7 +310,7 @@ def step(
         alive = failure == 0
         # A failed trial keeps its last good estimate, so its numbers stay finite.
         x_hat = xp.where(alive[..., None], x_hat, carry["x_hat"])
-        P = xp.where(alive[..., None, None], P, carry["P"])
+        C = xp.where(alive[..., None, None], C, carry[key])
         est_q, est_w, est_abd, est_L = x_hat[..., 0:2], x_hat[..., 2:4], x_hat[..., 4:7], x_hat[..., 7:9]
     else:
         est_q, est_w, est_abd, est_L = x[..., 0:2], x[..., 2:4], abd_true, L_true
@@ -307,22 +331,31 @@ def step(
         "failure_step": failure_step,
     }
     if params.filter:
-        rec.update(x_hat=x_hat, P_diag=xp.linalg.diagonal(P), z_hat=z_hat)
+        # The records hold the covariance whichever the filter: P = S S^T (its diagonal: S's row sums of squares).
+        P_diag = xp.sum(C * C, axis=-1) if sr else xp.linalg.diagonal(C)
+        rec.update(x_hat=x_hat, P_diag=P_diag, z_hat=z_hat)
         if params.full_cov:
-            rec["P"] = P
-        eye9 = xp.eye(9, dtype=x.dtype)
-        P_in = xp.where(inp["corrupt"][..., None, None], -eye9, P)
-        # One factor serves the NEES and the time update's sigma points.
-        chol = ukf.cholesky(P_in)
-        rec["nees"] = xp.where(alive & chol[1], ukf.nees_from_factor(err, chol[0]), xp.nan)
+            rec["P"] = srukf.covariance(C) if sr else C
 
         def process(sig: Array) -> Array:
             # Each sigma point moves with its own a, b, d; the parameters are a random walk.
             x4 = arm.rk4_step(sig[..., 0:4], u[..., None, :], sig[..., 4:7], params.dt, 1)
             return xp.concat([x4, sig[..., 4:]], axis=-1)
 
-        Q = xp.asarray(params.Q, dtype=x.dtype)
-        x_pred, P_pred, sig_pred, ok = ukf.predict(x_hat, P_in, process, Q, params.weights, chol=chol)
+        corrupt = inp["corrupt"][..., None, None]
+        if sr:
+            S_in = xp.where(corrupt, xp.nan, C)
+            finite = xp.all(xp.isfinite(S_in), axis=(-2, -1))
+            rec["nees"] = xp.where(alive & finite, ukf.nees_from_factor(err, S_in), xp.nan)
+            Q_root = xp.asarray(params.Q_root, dtype=x.dtype)
+            x_pred, C_pred, sig_pred, ok = srukf.predict(x_hat, S_in, process, Q_root, w)
+        else:
+            P_in = xp.where(corrupt, -xp.eye(9, dtype=x.dtype), C)
+            # One factor serves the NEES and the time update's sigma points.
+            chol = ukf.cholesky(P_in)
+            rec["nees"] = xp.where(alive & chol[1], ukf.nees_from_factor(err, chol[0]), xp.nan)
+            Q = xp.asarray(params.Q, dtype=x.dtype)
+            x_pred, C_pred, sig_pred, ok = ukf.predict(x_hat, P_in, process, Q, w, chol=chol)
         # A failure in the predict after the last record belongs to no logged step.
         failure, failure_step = _fail(xp, failure, failure_step, ~ok & ~inp["last"], COVARIANCE_NOT_PD, k)
         alive = failure == 0
@@ -330,12 +363,12 @@ def step(
             failure=failure,
             failure_step=failure_step,
             x_hat=xp.where(alive[..., None], x_pred, x_hat),
-            # A dead trial's covariance is reset to the prior so its Cholesky stays defined.
-            P=xp.where(alive[..., None, None], P_pred, trial.P0),
+            # A dead trial's covariance is reset to the prior (its factor kept) so it stays factorable.
+            **{key: xp.where(alive[..., None, None], C_pred, C if sr else trial.P0)},
             sig=sig_pred,
         )
     else:
-        new.update(x_hat=carry["x_hat"], P=carry["P"], sig=carry["sig"])
+        new.update(x_hat=carry["x_hat"], sig=carry["sig"], **{key: carry[key]})
     return new, rec
 
 

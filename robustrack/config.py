@@ -386,6 +386,14 @@ class ParamNoise(_Model):
 class FilterTuning(_Model):
     """Augmented UKF tuning; defaults are justified in docs/filter.md."""
 
+    kind: Literal["ukf", "srukf"] = Field(
+        "ukf",
+        description="estimator: 'ukf', the covariance form (the paper's), or 'srukf', the square-root form "
+        "(van der Merwe & Wan 2001), which propagates a Cholesky factor of the covariance by QR and rank-one "
+        "updates and stays positive definite where rounding makes the covariance form's P indefinite "
+        "(very precise sensors, wide priors); the same numbers otherwise, at a higher cost per step "
+        "(docs/filter.md)",
+    )
     alpha: Annotated[float, BeforeValidator(_not_bool), Field(ge=1e-4, le=1.0)] = Field(
         1.0, description="sigma-point spread alpha [-] (1: all weights non-negative for n=9, kappa=0)"
     )

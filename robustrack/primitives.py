@@ -36,6 +36,7 @@ __all__ = [
     "cholesky_unrolled",
     "matmul",
     "matmul_unrolled",
+    "qr_r",
     "sincos",
     "sincos_poly",
     "solve_lower",
@@ -200,3 +201,20 @@ def solve_lower(L: Array, b: Array) -> Array:
             s = s - L[..., i, k] * z[k]
         z.append(s / L[..., i, i])
     return stack(z, axis=-1)
+
+
+def qr_r(A: Array) -> Array:
+    """Triangular factor ``R`` (..., n, n) of the QR decomposition of each ``A`` (..., N, n), N >= n.
+
+    ``R^T R = A^T A``; the signs of R's diagonal are LAPACK's (Householder),
+    not normalised. numpy (``np.linalg.qr``, mode 'r': no Q formed) and
+    jax.numpy both take stacks of matrices and loop LAPACK's geqrf over the
+    leading axes; a :class:`~robustrack.trials_last.TrialsLast` array moves
+    its trial axis to the front for the call and back after it. Elsewhere
+    the array API's ``linalg.qr`` (reduced mode; under ``jit`` the unused Q
+    is dropped by dead-code elimination).
+    """
+    xp = namespace(A)
+    if xp is np:
+        return np.linalg.qr(A, mode="r")
+    return xp.linalg.qr(A)[1]

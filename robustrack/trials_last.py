@@ -146,6 +146,13 @@ class _Linalg:
         n = d.shape[-2]
         return TrialsLast(self._xp.stack([d[..., i, i, :] for i in range(n)], axis=-2))
 
+    def qr(self, x: Any, mode: str = "reduced") -> Any:
+        """``(Q, R)`` of each matrix; the library batches over leading axes only, so the trial axis goes first."""
+        if not isinstance(x, TrialsLast):
+            return self._xp.linalg.qr(x, mode=mode)
+        q, r = self._xp.linalg.qr(self._xp.moveaxis(x.data, -1, 0), mode=mode)
+        return TrialsLast(self._xp.moveaxis(q, 0, -1)), TrialsLast(self._xp.moveaxis(r, 0, -1))
+
 
 class Namespace:
     """The array-API functions of the maths, on :class:`TrialsLast` arrays mixed with plain ones.
@@ -211,6 +218,12 @@ class Namespace:
         if self._trials([condition, x1, x2]) is None:
             return self._xp.where(condition, x1, x2)
         return TrialsLast(self._xp.where(_physical(condition), _physical(x1), _physical(x2)))
+
+    def broadcast_to(self, x: Any, shape: Sequence[int]) -> Any:
+        """``x`` broadcast to the logical ``shape`` (a trial array keeps its trial axis last)."""
+        if isinstance(x, TrialsLast):
+            return TrialsLast(self._xp.broadcast_to(x.data, (*shape, x.trials)))
+        return self._xp.broadcast_to(x, tuple(shape))
 
     def matrix_transpose(self, x: Any) -> Any:
         if not isinstance(x, TrialsLast):

@@ -53,6 +53,8 @@ class UKFWeights:
     gamma: float
     wm: np.ndarray  # (2n+1,) mean weights
     wc: np.ndarray  # (2n+1,) covariance weights
+    #: Wc0 < 0 (small alpha): a static fact, since the square-root filter then needs a Cholesky downdate.
+    wc0_negative: bool
 
 
 def ukf_weights(n: int, alpha: float, beta: float, kappa: float) -> UKFWeights:
@@ -68,7 +70,7 @@ def ukf_weights(n: int, alpha: float, beta: float, kappa: float) -> UKFWeights:
     wc = np.full(2 * n + 1, wi)
     wm[0] = lam / (n + lam)
     wc[0] = lam / (n + lam) + 1.0 - alpha * alpha + beta
-    return UKFWeights(n=n, lam=lam, gamma=float(np.sqrt(n + lam)), wm=wm, wc=wc)
+    return UKFWeights(n=n, lam=lam, gamma=float(np.sqrt(n + lam)), wm=wm, wc=wc, wc0_negative=bool(wc[0] < 0.0))
 
 
 def symmetrise(P: Array) -> Array:
