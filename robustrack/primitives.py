@@ -37,6 +37,7 @@ __all__ = [
     "matmul",
     "matmul_unrolled",
     "qr_r",
+    "qr_r_unrolled",
     "sincos",
     "sincos_poly",
     "solve_lower",
@@ -206,15 +207,44 @@ def solve_lower(L: Array, b: Array) -> Array:
 def qr_r(A: Array) -> Array:
     """Triangular factor ``R`` (..., n, n) of the QR decomposition of each ``A`` (..., N, n), N >= n.
 
-    ``R^T R = A^T A``; the signs of R's diagonal are LAPACK's (Householder),
-    not normalised. numpy (``np.linalg.qr``, mode 'r': no Q formed) and
-    jax.numpy both take stacks of matrices and loop LAPACK's geqrf over the
-    leading axes; a :class:`~robustrack.trials_last.TrialsLast` array moves
-    its trial axis to the front for the call and back after it. Elsewhere
-    the array API's ``linalg.qr`` (reduced mode; under ``jit`` the unused Q
-    is dropped by dead-code elimination).
+    ``R^T R = A^T A``; the signs of R's diagonal are not normalised. numpy:
+    ``np.linalg.qr`` (mode 'r': no Q formed), which loops LAPACK's geqrf over
+    the leading axes; compiled backends: :func:`qr_r_unrolled`. jax.numpy's
+    ``linalg.qr`` also batches (a trials-last array would move its trial axis
+    to the front for it), but its LAPACK call inside the sharded loop over two
+    host devices never returned (jaxlib 0.10.2, 64 trials per device; 16
+    were fine): the XLA:CPU thread pool wedges, as other projects report.
     """
     xp = namespace(A)
     if xp is np:
         return np.linalg.qr(A, mode="r")
-    return xp.linalg.qr(A)[1]
+    return qr_r_unrolled(A)
+
+
+def qr_r_unrolled(A: Array) -> Array:
+    """:func:`qr_r` by Householder reflections written out column by column, each entry an array over the batch.
+
+    Reflection k maps the active part ``x`` of column k to ``alpha e_1`` with
+    ``alpha = -sign(x_0) |x|`` (no cancellation in ``x_0 - alpha``) and is
+    applied to the columns right of it; a zero column gives a zero row of R.
+    """
+    xp = namespace(A)
+    n = A.shape[-1]
+    cols = [A[..., :, j] for j in range(n)]  # active parts, (..., N - k) at step k
+    R: list[list[Array]] = [[None] * n for _ in range(n)]
+    for k in range(n):
+        x = cols[k]
+        norm = xp.sqrt(xp.sum(x * x, axis=-1))
+        x0 = x[..., 0]
+        alpha = xp.where(x0 >= 0.0, -norm, norm)
+        v = xp.concat([(x0 - alpha)[..., None], x[..., 1:]], axis=-1)
+        vv = 2.0 * norm * (norm + xp.abs(x0))  # v^T v
+        beta = xp.where(vv > 0.0, 2.0 / xp.where(vv > 0.0, vv, 1.0), 0.0)
+        R[k][k] = alpha
+        for j in range(k + 1, n):
+            y = cols[j]
+            y = y - (beta * xp.sum(v * y, axis=-1))[..., None] * v
+            R[k][j] = y[..., 0]
+            cols[j] = y[..., 1:]
+    zero = 0.0 * A[..., 0, 0]
+    return stack([stack([R[i][j] if j >= i else zero for j in range(n)], axis=-1) for i in range(n)], axis=-2)

@@ -146,13 +146,6 @@ class _Linalg:
         n = d.shape[-2]
         return TrialsLast(self._xp.stack([d[..., i, i, :] for i in range(n)], axis=-2))
 
-    def qr(self, x: Any, mode: str = "reduced") -> Any:
-        """``(Q, R)`` of each matrix; the library batches over leading axes only, so the trial axis goes first."""
-        if not isinstance(x, TrialsLast):
-            return self._xp.linalg.qr(x, mode=mode)
-        q, r = self._xp.linalg.qr(self._xp.moveaxis(x.data, -1, 0), mode=mode)
-        return TrialsLast(self._xp.moveaxis(q, 0, -1)), TrialsLast(self._xp.moveaxis(r, 0, -1))
-
 
 class Namespace:
     """The array-API functions of the maths, on :class:`TrialsLast` arrays mixed with plain ones.

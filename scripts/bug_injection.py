@@ -38,9 +38,9 @@ BUGS = [
     # The four of issue 11.
     Bug(
         "robustrack/closed_loop.py",
-        "R_joint = (std * std)[..., None, None] * xp.eye(2, dtype=x.dtype)",
-        "R_joint = std[..., None, None] * xp.eye(2, dtype=x.dtype)",
-        "joint sensor's R set to sigma instead of sigma^2",
+        "scale = std if sr else std * std",
+        "scale = std",
+        "the sensors' R set to sigma instead of sigma^2 (covariance-form UKF)",
     ),
     Bug(
         "robustrack/closed_loop.py",

@@ -118,3 +118,20 @@ def test_stack_equals_np_stack(shape: tuple[int, ...], axis: int) -> None:
     np.testing.assert_array_equal(got, expected)
     with pytest.raises(ValueError):
         primitives.stack([arrays[0], rng.standard_normal((*shape, 2))], axis=axis)
+
+
+@pytest.mark.parametrize("shape", [(28, 9), (11, 11), (21, 2), (3, 1)])
+def test_qr_r_unrolled_equals_lapack_up_to_row_signs(shape: tuple[int, int]) -> None:
+    A = np.random.default_rng(sum(shape)).normal(size=(5, *shape))
+    R = primitives.qr_r_unrolled(A)
+    ref = np.linalg.qr(A, mode="r")
+    np.testing.assert_array_equal(np.tril(R, -1), 0.0)
+    signs = np.sign(np.diagonal(R, axis1=-2, axis2=-1) * np.diagonal(ref, axis1=-2, axis2=-1))
+    np.testing.assert_allclose(signs[..., :, None] * R, ref, rtol=0, atol=1e-13)
+
+
+def test_qr_r_unrolled_of_rank_deficient_matrix_is_finite() -> None:
+    A = np.zeros((2, 6, 3))
+    A[:, :, 0] = 1.0  # rank 1: columns 2 and 3 are zero
+    R = primitives.qr_r_unrolled(A)
+    np.testing.assert_allclose(np.swapaxes(R, -1, -2) @ R, np.swapaxes(A, -1, -2) @ A, atol=1e-15)

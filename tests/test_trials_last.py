@@ -45,9 +45,6 @@ def test_array_operations_match_batch_first() -> None:
     np.testing.assert_array_equal(
         _as_batch_first(xp.linalg.diagonal(sq), T), np.diagonal(_as_batch_first(sq, T), axis1=-2, axis2=-1)
     )
-    # QR per trial (the library batches leading axes: the trial axis is moved to the front for it).
-    _, R = xp.linalg.qr(a)
-    np.testing.assert_allclose(_as_batch_first(R, T), np.linalg.qr(A, mode="r"), rtol=0, atol=1e-14)
     np.testing.assert_array_equal(_as_batch_first(xp.broadcast_to(b, (4, 5)) + 0.0 * a, T), np.broadcast_to(b, A.shape))
     np.testing.assert_array_equal(_as_batch_first(xp.broadcast_to(a[..., :1], (4, 5)), T), np.repeat(A[..., :1], 5, -1))
 
