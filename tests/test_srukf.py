@@ -224,3 +224,29 @@ def test_srukf_reports_a_forced_failure_for_that_trial_only(backend: str) -> Non
     np.testing.assert_array_equal(forced["x_hat"][:, [0, 2]], clean["x_hat"][:, [0, 2]])
     # The failed trial keeps its last estimate and a finite covariance.
     assert np.all(forced["x_hat"][20:, 1] == forced["x_hat"][20, 1]) and np.all(np.isfinite(forced["P_diag"]))
+
+
+@pytest.mark.parametrize("kind", ["ukf", "srukf"])
+def test_compiled_step_calls_no_lapack(kind: str) -> None:
+    """The JAX step is elementwise: a LAPACK QR inside the loop sharded over two host devices never returned."""
+    pytest.importorskip("jax")
+    from robustrack.backend_jax import setup
+
+    jax = setup()
+    import jax.numpy as jnp
+
+    T = 4
+    sc = Scenario().with_overrides(simulation={"trials": T, "duration_s": 0.1}, filter={"kind": kind})
+    params = closed_loop.LoopParams.from_scenario(sc)
+    trial = closed_loop.TrialParams.from_scenario(sc, simulate.sample_truth(sc))
+    carry = {k: jnp.asarray(np.moveaxis(v, 0, -1)) for k, v in closed_loop.init_carry(params, trial).items()}
+    trial_last = trial.map(lambda a: jnp.asarray(np.moveaxis(a, 0, -1)), jnp.asarray)
+    noise, corrupt = jnp.zeros((4, T)), jnp.zeros(T, dtype=bool)
+
+    def step(c: dict, tr: closed_loop.TrialParams) -> tuple[dict, dict]:
+        inp = {"k": jnp.asarray(3), "noise": tl.TrialsLast(noise), "last": False, "corrupt": tl.TrialsLast(corrupt)}
+        new, rec = closed_loop.step(params, tr.map(tl.TrialsLast), {k: tl.TrialsLast(v) for k, v in c.items()}, inp)
+        return {k: tl.unwrap(v, T, jnp) for k, v in new.items()}, {k: tl.unwrap(v, T, jnp) for k, v in rec.items()}
+
+    hlo = jax.jit(step).lower(carry, trial_last).as_text()
+    assert "custom_call" not in hlo
