@@ -127,6 +127,25 @@ BUGS = [
         'model_config = ConfigDict(extra="forbid", frozen=True, validate_default=True)',
         "NaN and inf accepted in scenario fields",
     ),
+    # The square-root UKF's (issue 13).
+    Bug(
+        "robustrack/srukf.py",
+        "below = (col[..., 1:] + sign * s[..., None] * x[..., 1:]) / c[..., None]",
+        "below = (col[..., 1:] + s[..., None] * x[..., 1:]) / c[..., None]",
+        "Cholesky downdate's subdiagonal rotated with the update's sign",
+    ),
+    Bug(
+        "robustrack/srukf.py",
+        "first = 1 if w.wc0_negative else 0",
+        "first = 0",
+        "a negative Wc0 point enters the QR as well as the downdate (so it drops out)",
+    ),
+    Bug(
+        "robustrack/srukf.py",
+        "C = matmul(xp.matrix_transpose((sig - x[..., None, :]) * wc[:, None]), dy)  # (..., n, m)",
+        "C = matmul(xp.matrix_transpose((sig - x[..., None, :]) * wm[:, None]), dy)  # (..., n, m)",
+        "Wm instead of Wc in the square-root update's cross-covariance (seen only with propagated sigma points)",
+    ),
 ]
 
 
