@@ -146,6 +146,25 @@ BUGS = [
         "C = matmul(xp.matrix_transpose((sig - x[..., None, :]) * wm[:, None]), dy)  # (..., n, m)",
         "Wm instead of Wc in the square-root update's cross-covariance (seen only with propagated sigma points)",
     ),
+    # The n-link arm model's (issue 13); invisible to every n = 2 test.
+    Bug(
+        "robustrack/chain.py",
+        "outboard[k] = outboard[k + 1] + m[k + 1]",
+        "outboard[k] = m[k + 1]",
+        "mass beyond a link counts only the next link",
+    ),
+    Bug(
+        "robustrack/chain.py",
+        "g[i, j] = bj * (lengths[..., i] / lengths[..., j - 1])",
+        "g[i, j] = bj * (lengths[..., i] / lengths[..., j])",
+        "coupling of non-adjacent links scaled by the wrong link length",
+    ),
+    Bug(
+        "robustrack/chain.py",
+        "            d = d - L[j, k] * U[j, k]",
+        "            d = d - L[j, k] * L[j, k]",
+        "L D L^T pivot computed without D",
+    ),
 ]
 
 
