@@ -880,6 +880,10 @@ def _check_out_dir(out: Path, files: list[str], stores: list[str]) -> None:
         _fail(str(exc))
 
 
+def _over_seeds(k: int) -> str:
+    return "one noise seed" if k == 1 else f"mean over {k} noise seeds"
+
+
 def _is_robustrack_yaml(path: Path) -> bool:
     try:
         return path.read_text(errors="replace").startswith("# robustrack")
@@ -1130,7 +1134,7 @@ def _tracking_figure(sc: Scenario, x: Any, out_dir: Path) -> None:
 
 def _worst_case_table(report: dict[str, Any]) -> Table:
     table = Table(
-        title=f"{report['scenario']}: largest {report['metric']} (mean over {len(report['seeds'])} seeds)",
+        title=f"{report['scenario']}: largest {report['metric']} ({_over_seeds(len(report['seeds']))})",
         box=box.SIMPLE_HEAD,
         show_edge=False,
         pad_edge=False,
