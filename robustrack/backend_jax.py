@@ -24,6 +24,8 @@ driver, so both backends see identical measurements.
 from __future__ import annotations
 
 import dataclasses
+import importlib.util
+import logging
 import os
 import sys
 import time
@@ -40,30 +42,93 @@ from robustrack.trials_last import TrialsLast, unwrap
 __all__ = ["device_description", "run_jax", "setup"]
 
 BLOCK_PER_DEVICE = 512
+log = logging.getLogger(__name__)
+
+
+#: The XLA flags :func:`setup` adds to ``XLA_FLAGS`` (name: value, computed when it runs), each only where the
+#: installed jaxlib knows it (:mod:`robustrack.xla_flags`; an unknown flag makes XLA abort the process) and
+#: only when ``XLA_FLAGS`` does not set it already.
+XLA_FLAG_VALUES: dict[str, Callable[[], str]] = {
+    # One host device per core (or ROBUSTRACK_JAX_HOST_DEVICES): splitting the trials over them uses every
+    # core (XLA's own threading does not help this loop).
+    "xla_force_host_platform_device_count": lambda: str(host_devices()),
+    # YNNPACK's reduce fusions run the step's small sums (covariances, matrix products) about 3x slower than
+    # XLA's own loops (docs/performance.md).
+    "xla_cpu_experimental_ynn_fusion_type": lambda: "-reduce",
+}
+
+#: What the first :func:`setup` of this process did with :data:`XLA_FLAG_VALUES`: flags set, flags skipped
+#: (each with the reason); a run reports the skipped ones (``run.xla_flags_skipped`` of ``run --json``).
+FLAG_REPORT: dict[str, list[str]] = {"set": [], "skipped": []}
+_configured = False
+
+
+def host_devices() -> int:
+    """XLA CPU devices to create: ``ROBUSTRACK_JAX_HOST_DEVICES`` if set (a sweep's workers share the cores), else
+    one per core."""
+    value = os.environ.get("ROBUSTRACK_JAX_HOST_DEVICES", "")
+    if value.strip().isdigit() and int(value) >= 1:
+        return int(value)
+    return os.cpu_count() or 1
+
+
+def cache_dir() -> Path:
+    """The persistent compilation cache's folder (``ROBUSTRACK_JAX_CACHE`` overrides it)."""
+    return Path(os.environ.get("ROBUSTRACK_JAX_CACHE", str(Path.home() / ".cache" / "robustrack" / "jax")))
+
+
+def _backend_started() -> bool:
+    """Whether JAX has created its backends (XLA has then read XLA_FLAGS: changing it does nothing)."""
+    if "jax" not in sys.modules:
+        return False
+    from jax._src import xla_bridge  # importing jax (cvxpy does) does not start XLA; jax.devices() does
+
+    return bool(xla_bridge.backends_are_initialized())
+
+
+def _set_flags() -> None:
+    """Add :data:`XLA_FLAG_VALUES` to ``XLA_FLAGS``, each where jaxlib knows it; record what was done."""
+    from robustrack import xla_flags
+
+    flags = os.environ.get("XLA_FLAGS", "")
+    wanted = {name: value() for name, value in XLA_FLAG_VALUES.items() if name not in flags}
+    if not wanted:
+        return
+    if _backend_started():
+        FLAG_REPORT["skipped"] += [f"{n} (JAX's backend had already started)" for n in wanted]
+        return
+    for name, ok in xla_flags.known(wanted, cache_dir() / "robustrack_xla_flags.json").items():
+        if ok:
+            flags += f" --{name}={wanted[name]}"
+            FLAG_REPORT["set"].append(f"{name}={wanted[name]}")
+        else:
+            FLAG_REPORT["skipped"].append(f"{name} (unknown to the installed jaxlib)")
+    for line in FLAG_REPORT["skipped"]:
+        log.debug("XLA flag not set: %s", line)
+    os.environ["XLA_FLAGS"] = flags.strip()
 
 
 def setup() -> Any:
-    """Import and configure JAX (x64, host devices, compilation cache); return the module."""
-    if "jax" not in sys.modules:
-        flags = os.environ.get("XLA_FLAGS", "")
-        if "xla_force_host_platform_device_count" not in flags:
-            # One host device per core: splitting the trials over them uses both cores (XLA's own
-            # threading does not help this loop).
-            flags += f" --xla_force_host_platform_device_count={os.cpu_count() or 1}"
-        if "xla_cpu_experimental_ynn_fusion_type" not in flags:
-            # YNNPACK's reduce fusions run the step's small sums (covariances, matrix products) about
-            # 3x slower than XLA's own loops (docs/performance.md).
-            flags += " --xla_cpu_experimental_ynn_fusion_type=-reduce"
-        os.environ["XLA_FLAGS"] = flags.strip()
-    try:
-        import jax
-    except ImportError:
-        raise RuntimeError("the JAX backend needs JAX: pip install 'robustrack[jax]'") from None
+    """Import and configure JAX (XLA flags, x64, compilation cache); return the module.
+
+    The only place robustrack changes process-wide JAX state: importing any
+    robustrack module leaves it alone (tests/test_backend_policy.py). The
+    first call sets the XLA flags (before XLA starts), later calls only
+    return the module.
+    """
+    global _configured
+    if _configured:
+        return sys.modules["jax"]
+    if importlib.util.find_spec("jax") is None:
+        raise RuntimeError("the JAX backend needs JAX: pip install 'robustrack[jax]'")
+    _set_flags()
+    import jax
+
     jax.config.update("jax_enable_x64", True)
-    cache = os.environ.get("ROBUSTRACK_JAX_CACHE", str(Path.home() / ".cache" / "robustrack" / "jax"))
-    jax.config.update("jax_compilation_cache_dir", cache)
+    jax.config.update("jax_compilation_cache_dir", str(cache_dir()))
     jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.0)
     _register_parameters(jax)
+    _configured = True
     return jax
 
 
@@ -289,5 +354,10 @@ def run_jax(
     return (
         failure,
         failure_step,
-        {"compile_s": startup_s + compile_s, "device": device_description(), "records_run": records_run},
+        {
+            "compile_s": startup_s + compile_s,
+            "device": device_description(),
+            "records_run": records_run,
+            "xla_flags_skipped": list(FLAG_REPORT["skipped"]),
+        },
     )

@@ -331,6 +331,8 @@ def _print_run(report: dict[str, Any], log_path: Path | None) -> None:
         lo, hi = r["nees_band_95"]
         line += f"; NEES mean {r['nees_mean']:.3g} (95 % band {lo:.3g}-{hi:.3g})"
     show(line)
+    if r.get("xla_flags_skipped"):
+        show("XLA flags not set: " + ", ".join(r["xla_flags_skipped"]))
     if log_path is not None:
         show(f"log: {log_path}")
     for i, s in enumerate(report["per_trial"]):
@@ -715,7 +717,8 @@ def sweep_command(
 
         cores = os.cpu_count() or 1
         workers = workers or 1
-        env = {"XLA_FLAGS": f"--xla_force_host_platform_device_count={max(1, cores // workers)}"}
+        # robustrack.backend_jax.setup turns this into the XLA flag, where the installed jaxlib knows it.
+        env = {"ROBUSTRACK_JAX_HOST_DEVICES": str(max(1, cores // workers))}
     bar = Progress(
         TextColumn("{task.description}", markup=False),
         BarColumn(),

@@ -185,6 +185,8 @@ def _report(
         "backend_reason": why,
         "device": result.extras.get("device", "cpu") + f" ({platform.machine()})",
         "compile_s": result.extras.get("compile_s", 0.0),
+        # XLA flags the JAX backend wanted but did not set (unknown to the installed jaxlib, or XLA already up).
+        "xla_flags_skipped": result.extras.get("xla_flags_skipped", []),
     }
     return {
         "scenario": source,

@@ -1,0 +1,151 @@
+"""The backend policy: what changes process-wide JAX state and when, which XLA flags are set, which primitive forms run.
+
+Process-wide state is checked in fresh subprocesses: a test process has usually imported and configured JAX already.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+import textwrap
+from pathlib import Path
+
+import pytest
+
+from robustrack import xla_flags
+
+ROOT = Path(__file__).resolve().parents[1]
+MADE_UP = "xla_robustrack_made_up_flag_for_tests"
+KNOWN = "xla_force_host_platform_device_count"
+
+# Imports every robustrack module, then checks that none of them touched JAX's process-wide state.
+IMPORT_ALL_AND_CHECK = """
+import importlib, os, pkgutil, sys
+after_import = globals().get("after_import", lambda name: None)
+flags_before = os.environ.get("XLA_FLAGS")
+import robustrack
+names = sorted(m.name for m in pkgutil.walk_packages(robustrack.__path__, "robustrack."))
+for name in names:
+    importlib.import_module(name)
+    after_import(name)
+assert len(names) >= 30 and "robustrack.backend_jax" in names and "robustrack.cli" in names, names
+import jax
+from jax._src import xla_bridge
+problems = []
+if jax.config.jax_enable_x64:
+    problems.append("jax_enable_x64 is True")
+if os.environ.get("XLA_FLAGS") != flags_before:
+    problems.append(f"XLA_FLAGS changed: {flags_before!r} -> {os.environ.get('XLA_FLAGS')!r}")
+if jax.config.jax_compilation_cache_dir is not None:
+    problems.append(f"compilation cache dir set: {jax.config.jax_compilation_cache_dir}")
+if xla_bridge.backends_are_initialized():
+    problems.append("JAX's backends started (XLA_FLAGS can no longer take effect)")
+assert not problems, "; ".join(problems)
+print("imported", len(names), "modules")
+"""
+
+
+def _python(code: str, env: dict[str, str] | None = None) -> subprocess.CompletedProcess[str]:
+    full_env = {**os.environ, "PYTHONPATH": str(ROOT), "JAX_PLATFORMS": "cpu", **(env or {})}
+    full_env.pop("JAX_ENABLE_X64", None)
+    return subprocess.run(
+        [sys.executable, "-c", textwrap.dedent(code)], env=full_env, capture_output=True, text=True, timeout=600
+    )
+
+
+def test_importing_every_module_changes_no_jax_state() -> None:
+    """x64 off, XLA_FLAGS as it was, no compilation cache folder, XLA not started, after importing all of robustrack."""
+    pytest.importorskip("jax")
+    res = _python(IMPORT_ALL_AND_CHECK, env={"XLA_FLAGS": "--xla_cpu_use_thunk_runtime=true"})
+    assert res.returncode == 0, res.stderr[-2000:]
+    assert "imported" in res.stdout
+
+
+def test_the_import_check_catches_setup_at_import() -> None:
+    """The same check fails when backend_jax.setup() runs at import time (the bug it guards against)."""
+    pytest.importorskip("jax")
+    # As if backend_jax called setup() at module level: it runs as soon as that module is imported.
+    hook = "def after_import(name):\n    if name == 'robustrack.backend_jax':\n        sys.modules[name].setup()\n"
+    injected = "import sys\n" + hook + IMPORT_ALL_AND_CHECK
+    res = _python(injected, env={"ROBUSTRACK_JAX_CACHE": "/tmp/robustrack-policy-test-cache"})
+    assert res.returncode != 0
+    for problem in ("jax_enable_x64 is True", "XLA_FLAGS changed", "compilation cache dir set"):
+        assert problem in res.stderr
+
+
+def test_flag_lookup_knows_a_real_flag_and_not_a_made_up_one(tmp_path: Path) -> None:
+    pytest.importorskip("jax")
+    assert xla_flags.libraries(), "no jaxlib library with an XLA_FLAGS parser found"
+    cache = tmp_path / "flags.json"
+    got = xla_flags.known({KNOWN: "2", "xla_cpu_experimental_ynn_fusion_type": "-reduce", MADE_UP: "1"}, cache)
+    assert got == {KNOWN: True, "xla_cpu_experimental_ynn_fusion_type": True, MADE_UP: False}
+    # A prefix of a real flag is not a flag: both NUL delimiters are required.
+    assert xla_flags.known({KNOWN[:-3]: "1"}, None) == {KNOWN[:-3]: False}
+    assert json.loads(cache.read_text())["flags"][MADE_UP] is False
+
+
+def test_flag_lookup_answers_from_its_cache(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    pytest.importorskip("jax")
+    cache = tmp_path / "flags.json"
+    xla_flags.known({KNOWN: "2", MADE_UP: "1"}, cache)
+    monkeypatch.setattr(xla_flags, "_contains", lambda *a: pytest.fail("searched the library again"))
+    assert xla_flags.known({KNOWN: "2", MADE_UP: "1"}, cache) == {KNOWN: True, MADE_UP: False}
+    # Another jaxlib (its library changed): the cache no longer applies.
+    data = json.loads(cache.read_text())
+    cache.write_text(json.dumps({**data, "key": "jaxlib 0.0.1", "flags": {MADE_UP: True}}))
+    monkeypatch.undo()
+    assert xla_flags.known({MADE_UP: "1"}, cache) == {MADE_UP: False}
+
+
+def test_flag_probe_fallback(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    """Without a library to search, each flag is tried once in a subprocess (an unknown one aborts XLA)."""
+    pytest.importorskip("jax")
+    monkeypatch.setattr(xla_flags, "libraries", lambda: [])
+    monkeypatch.setenv("JAX_PLATFORMS", "cpu")
+    cache = tmp_path / "flags.json"
+    assert xla_flags.known({KNOWN: "1", MADE_UP: "1"}, cache) == {KNOWN: True, MADE_UP: False}
+    monkeypatch.setattr(xla_flags, "probe", lambda name, value: pytest.fail("probed again"))
+    assert xla_flags.known({MADE_UP: "1"}, cache) == {MADE_UP: False}
+
+
+SETUP_WITH_MADE_UP_FLAG = f"""
+import os, sys
+{{before}}
+from robustrack import backend_jax
+backend_jax.XLA_FLAG_VALUES["{MADE_UP}"] = lambda: "1"
+jax = backend_jax.setup()
+assert len(jax.devices()) == 3, jax.devices()  # XLA started: the made-up flag did not abort it
+assert "{MADE_UP}" not in os.environ["XLA_FLAGS"], os.environ["XLA_FLAGS"]
+assert "--{KNOWN}=3" in os.environ["XLA_FLAGS"], os.environ["XLA_FLAGS"]
+assert backend_jax.FLAG_REPORT["skipped"] == ["{MADE_UP} (unknown to the installed jaxlib)"], backend_jax.FLAG_REPORT
+assert jax.config.jax_enable_x64
+print("ok")
+"""
+
+
+@pytest.mark.parametrize("before", ["", "import cvxpy  # imports jax, which must not stop the flags"])
+def test_setup_skips_an_unknown_flag_and_sets_known_ones(tmp_path: Path, before: str) -> None:
+    pytest.importorskip("jax")
+    env = {"ROBUSTRACK_JAX_HOST_DEVICES": "3", "ROBUSTRACK_JAX_CACHE": str(tmp_path)}
+    env.pop("XLA_FLAGS", None)
+    res = _python(SETUP_WITH_MADE_UP_FLAG.replace("{before}", before), env={**env, "XLA_FLAGS": ""})
+    assert res.returncode == 0, res.stderr[-2000:]
+    assert (tmp_path / "robustrack_xla_flags.json").exists()
+
+
+def test_a_run_reports_a_skipped_flag(tmp_path: Path) -> None:
+    """``run --json``'s run.xla_flags_skipped names the flag (a 0.05 s JAX run in a subprocess)."""
+    pytest.importorskip("jax")
+    code = f"""
+    import json
+    from robustrack import backend_jax, runner
+    from robustrack.config import Scenario
+    backend_jax.XLA_FLAG_VALUES["{MADE_UP}"] = lambda: "1"
+    sc = Scenario().with_overrides(simulation={{"duration_s": 0.05, "trials": 1}})
+    print(json.dumps(runner.execute(sc, None, backend="jax")["run"]["xla_flags_skipped"]))
+    """
+    res = _python(code, env={"ROBUSTRACK_JAX_CACHE": str(tmp_path), "XLA_FLAGS": ""})
+    assert res.returncode == 0, res.stderr[-2000:]
+    assert json.loads(res.stdout.strip().splitlines()[-1]) == [f"{MADE_UP} (unknown to the installed jaxlib)"]
