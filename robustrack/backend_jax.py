@@ -5,7 +5,8 @@ The maths is :func:`robustrack.closed_loop.step`, unchanged. This driver:
 * hands it the trials stored last (``robustrack.trials_last.TrialsLast``),
   so every XLA loop runs contiguously across trials; ``vmap`` does not give
   that layout (its batching rules move the trial axis to the front), and
-  the compiled backends take the elementwise ``robustrack.primitives``;
+  the primitives take the forms of the platform (on the CPU the elementwise
+  ones: ``robustrack.primitives.PLATFORM_FORMS``);
 * runs it in a ``lax.while_loop`` over a chunk of steps inside one ``jit``
   (the step count is traced: one compiled program for every chunk and every
   run length), and launches the next chunk before handing the current one's
@@ -35,7 +36,7 @@ from typing import Any
 
 import numpy as np
 
-from robustrack import closed_loop, interrupt, reference, ukf
+from robustrack import closed_loop, interrupt, primitives, reference, ukf
 from robustrack.config import Scenario
 from robustrack.trials_last import TrialsLast, unwrap
 
@@ -281,6 +282,8 @@ def run_jax(
 
     compiled = None
     compile_s = 0.0
+    # The primitives' forms are chosen when the step is traced (robustrack.primitives.PLATFORM_FORMS).
+    forms = repr(primitives.forms()[primitives.platform(jnp)])
 
     def launch(c0: int) -> tuple[int, list[Any]]:
         """Start every block's loop over the chunk from record c0; JAX returns before they finish."""
@@ -312,7 +315,7 @@ def run_jax(
             if compiled is None:
                 args = (params, carries[i], trial_blocks[i], xs, n_steps)
                 # Everything the program depends on: chunk length, block size, devices, argument structure.
-                key = (S, B, tuple(str(d) for d in devs), jax.tree.structure(args), _avals(jax, args))
+                key = (S, B, tuple(str(d) for d in devs), jax.tree.structure(args), _avals(jax, args), forms)
                 t0 = time.perf_counter()
                 compiled = _COMPILED.get(key) or _COMPILED.setdefault(key, run_chunk.lower(*args).compile())
                 compile_s = time.perf_counter() - t0
@@ -359,5 +362,6 @@ def run_jax(
             "device": device_description(),
             "records_run": records_run,
             "xla_flags_skipped": list(FLAG_REPORT["skipped"]),
+            "primitives": primitives.forms()[primitives.platform(jnp)],
         },
     )

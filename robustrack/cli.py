@@ -143,6 +143,12 @@ def _main(
     ] = False,
 ) -> None:
     """Robust output-feedback tracking of a 2-DOF arm with an augmented UKF in the loop."""
+    from robustrack import primitives
+
+    try:  # a bad ROBUSTRACK_PRIMITIVES is a one-line error before any work
+        primitives.configure()
+    except ValueError as exc:
+        _fail(str(exc))
 
 
 def _short_exponent(text: str) -> str:

@@ -1,20 +1,21 @@
-"""Small-matrix and trigonometric primitives of the hot loop, one implementation per kind of backend.
+"""Small-matrix and trigonometric primitives of the hot loop, in the form that is fastest on each platform.
 
 The maths modules call these instead of ``xp.sin``, ``xp.matmul``,
-``xp.linalg.cholesky``: the operation is the same on every backend, but the
-fastest way to compute it is not (docs/performance.md):
+``xp.linalg.cholesky``: the operation is the same everywhere, but the
+fastest way to compute it is not (docs/performance.md). Each primitive has
+two forms:
 
-* **numpy** pays microseconds of overhead per call, so it gets its own
-  routines (``np.sin``, ``np.matmul``, batched LAPACK, a ``stack`` without
-  ``np.stack``'s checks): few calls, each on a whole batch;
-* **compiled backends** (JAX/XLA) get elementwise formulations. With the
+* **library**: the namespace's own routine (``sin``/``cos``, ``matmul``,
+  ``linalg.cholesky``): few calls, each on a whole batch;
+* **elementwise**: a polynomial ``sincos`` (:func:`sincos_poly`), unrolled
+  Cholesky and matrix products, written in plain array arithmetic. With the
   trial axis stored last (``robustrack.backend_jax``), each is one
-  vectorised loop across trials: a polynomial ``sincos`` instead of XLA's
-  scalar float64 ``sin``/``cos`` (about 12 ns an element), and unrolled
-  Cholesky, triangular solve and matrix products for 9x9 and smaller
-  matrices instead of one library call per trial.
+  vectorised loop across trials.
 
-The elementwise versions are plain array-API code, so the tests run them on
+Which form runs is chosen per platform (numpy, XLA CPU, XLA GPU, other) by
+:data:`PLATFORM_FORMS`, from the measurements cited there, and can be
+overridden with ``ROBUSTRACK_PRIMITIVES`` (:func:`configure`). The
+elementwise versions are plain array-API code, so the tests run them on
 numpy too and compare them with numpy's routines (``tests/test_primitives.py``).
 Shapes: ``(..., n, n)`` matrices and ``(..., n)`` vectors with any leading
 batch axes.
@@ -25,17 +26,25 @@ from __future__ import annotations
 from collections.abc import Sequence
 from typing import Any
 
+import array_api_compat
 import numpy as np
 
 from robustrack._xp import namespace
+from robustrack.trials_last import Namespace as TrialsLastNamespace
 
 Array = Any
 
 __all__ = [
+    "FORMS",
+    "PLATFORM_FORMS",
+    "PRIMITIVES",
     "cholesky_lower",
     "cholesky_unrolled",
+    "configure",
+    "forms",
     "matmul",
     "matmul_unrolled",
+    "platform",
     "qr_r",
     "qr_r_unrolled",
     "sincos",
@@ -68,6 +77,103 @@ _COS = (
     4.16666666666665929218e-2,
 )
 
+#: The primitives with two forms (:func:`solve_lower` and :func:`stack` have one form everywhere).
+PRIMITIVES = ("sincos", "matmul", "weighted_cov", "cholesky")
+FORMS = ("library", "elementwise")
+_LIBRARY = dict.fromkeys(PRIMITIVES, "library")
+
+#: The form of each primitive on each platform. Measurements: docs/performance.md, on this 2-core VM.
+PLATFORM_FORMS: dict[str, dict[str, str]] = {
+    # numpy pays about 0.3-1 us per call whatever the array (scripts/numpy_step_floor.py): the polynomial
+    # sincos is about 30 calls against 2, the unrolled 9x9 Cholesky about 130 against one batched LAPACK call.
+    "numpy": _LIBRARY,
+    # XLA CPU, trials stored last (scripts/bench_kernels.py, 512 trials, per core; docs/performance.md): float64
+    # sin + cos 16.7 ns an element (XLA's are scalar) against 3.3 for the polynomial; Cholesky 0.35 us a 9x9
+    # matrix (one LAPACK call per trial) against 0.10 unrolled; covariance of 19 sigma points 0.67 us against
+    # 0.055; a (9x2)(2x9) product 0.062 against 0.008; the whole step 5.9 us a trial in the library forms
+    # against 3.0.
+    "xla-cpu": dict.fromkeys(PRIMITIVES, "elementwise"),
+    # XLA GPU: not measured (no GPU here). The library forms, because what makes the elementwise forms win on
+    # the CPU does not hold there: GPU sin/cos are vectorised, and cuSOLVER/cuBLAS factor and multiply whole
+    # batches in one call; the unrolled forms also compile 5-9 s (docs/performance.md). Measure with
+    # scripts/bench_kernels.py and ROBUSTRACK_PRIMITIVES before changing this.
+    "xla-gpu": _LIBRARY,
+    # Anything else (TPU, other array-API libraries): the standard's functions, the portable choice.
+    "other": _LIBRARY,
+}
+
+_active: dict[str, dict[str, bool]] | None = None  # platform -> primitive -> elementwise?
+
+
+def configure(spec: str | None = None) -> dict[str, dict[str, str]]:
+    """Apply the platform table with the override ``spec`` (None: ``$ROBUSTRACK_PRIMITIVES``); return the result.
+
+    ``spec`` is a comma-separated list of ``[PLATFORM:][PRIMITIVE=]FORM``
+    entries, applied in order; without a platform an entry applies to every
+    platform, without a primitive to every primitive. E.g. ``library`` (the
+    library forms everywhere), ``xla-gpu:elementwise``,
+    ``xla-cpu:cholesky=library``. Raises ``ValueError`` naming a bad entry.
+    The choice is read when a program is traced (JAX) or run (numpy), so it
+    is set before the run; worker processes read the environment variable.
+    """
+    global _active
+    import os
+
+    text = os.environ.get("ROBUSTRACK_PRIMITIVES", "") if spec is None else spec
+    table = {p: dict(f) for p, f in PLATFORM_FORMS.items()}
+    for entry in (e.strip() for e in text.split(",") if e.strip()):
+        where, _, what = entry.rpartition(":")
+        name, _, form = what.rpartition("=")
+        platforms = [where] if where else list(table)
+        names = [name] if name else list(PRIMITIVES)
+        if form not in FORMS or any(p not in table for p in platforms) or any(n not in PRIMITIVES for n in names):
+            raise ValueError(
+                f"ROBUSTRACK_PRIMITIVES: {entry!r} is not [PLATFORM:][PRIMITIVE=]FORM with PLATFORM one of "
+                f"{', '.join(table)}, PRIMITIVE one of {', '.join(PRIMITIVES)}, FORM one of {', '.join(FORMS)}"
+            )
+        for p in platforms:
+            for n in names:
+                table[p][n] = form
+    _active = {p: {n: f == "elementwise" for n, f in row.items()} for p, row in table.items()}
+    return table
+
+
+def forms() -> dict[str, dict[str, str]]:
+    """The forms in effect, per platform and primitive (the table with the override applied)."""
+    active = _active if _active is not None else _configured()
+    return {p: {n: FORMS[int(e)] for n, e in row.items()} for p, row in active.items()}
+
+
+def _configured() -> dict[str, dict[str, bool]]:
+    configure()
+    assert _active is not None
+    return _active
+
+
+def platform(xp: Any) -> str:
+    """The platform key of :data:`PLATFORM_FORMS` for the array namespace ``xp``.
+
+    JAX arrays count as the default backend's platform (the JAX driver runs
+    on ``jax.devices()``, the default backend's devices).
+    """
+    if xp is np:
+        return "numpy"
+    inner = xp._xp if type(xp) is TrialsLastNamespace else xp
+    if inner is np or array_api_compat.is_numpy_namespace(inner):
+        return "numpy"
+    if array_api_compat.is_jax_namespace(inner):
+        import jax  # already imported: its arrays are here
+
+        backend = jax.default_backend()
+        return "xla-cpu" if backend == "cpu" else "xla-gpu" if backend in ("gpu", "cuda", "rocm") else "other"
+    return "other"
+
+
+def _elementwise(name: str, xp: Any) -> bool:
+    """Whether primitive ``name`` takes its elementwise form for namespace ``xp``."""
+    active = _active if _active is not None else _configured()
+    return active[platform(xp)][name]
+
 
 def stack(arrays: Sequence[Array], axis: int = -1) -> Array:
     """``xp.stack(arrays, axis)`` of same-shape arrays.
@@ -85,10 +191,11 @@ def stack(arrays: Sequence[Array], axis: int = -1) -> Array:
 
 
 def sincos(x: Array) -> tuple[Array, Array]:
-    """``(sin x, cos x)`` elementwise [rad]: numpy's ufuncs on numpy, :func:`sincos_poly` elsewhere."""
-    if namespace(x) is np:
-        return np.sin(x), np.cos(x)
-    return sincos_poly(x)
+    """``(sin x, cos x)`` elementwise [rad]: the namespace's ``sin``/``cos`` or :func:`sincos_poly`."""
+    xp = namespace(x)
+    if _elementwise("sincos", xp):
+        return sincos_poly(x)
+    return xp.sin(x), xp.cos(x)
 
 
 def sincos_poly(x: Array) -> tuple[Array, Array]:
@@ -119,10 +226,11 @@ def sincos_poly(x: Array) -> tuple[Array, Array]:
 
 
 def matmul(a: Array, b: Array) -> Array:
-    """``a @ b`` over the last two axes, batch axes broadcast: ``np.matmul`` on numpy, unrolled elsewhere."""
-    if namespace(a, b) is np:
-        return np.matmul(a, b)
-    return matmul_unrolled(a, b)
+    """``a @ b`` over the last two axes, batch axes broadcast: ``xp.matmul`` or :func:`matmul_unrolled`."""
+    xp = namespace(a, b)
+    if _elementwise("matmul", xp):
+        return matmul_unrolled(a, b)
+    return xp.matmul(a, b)
 
 
 def matmul_unrolled(a: Array, b: Array) -> Array:
@@ -134,10 +242,10 @@ def matmul_unrolled(a: Array, b: Array) -> Array:
 def weighted_cov(dev: Array, w: Array) -> Array:
     """``sum_i w_i dev_i dev_i^T`` (..., m, m), exactly symmetric; deviations ``dev`` (..., N, m), weights (N,)."""
     xp = namespace(dev)
-    if xp is np:
-        cov = np.matmul(np.swapaxes(dev * w[:, None], -1, -2), dev)
-        return 0.5 * (cov + np.swapaxes(cov, -1, -2))
-    return weighted_cov_unrolled(dev, w)
+    if _elementwise("weighted_cov", xp):
+        return weighted_cov_unrolled(dev, w)
+    cov = xp.matmul(xp.matrix_transpose(dev * w[:, None]), dev)
+    return 0.5 * (cov + xp.matrix_transpose(cov))
 
 
 def weighted_cov_unrolled(dev: Array, w: Array) -> Array:
@@ -152,13 +260,13 @@ def weighted_cov_unrolled(dev: Array, w: Array) -> Array:
 def cholesky_lower(P: Array) -> Array:
     """Lower Cholesky factor of ``P`` (..., n, n); NaN where ``P`` is not positive definite.
 
-    numpy's batched LAPACK on numpy (which raises instead: callers catch it),
-    :func:`cholesky_unrolled` elsewhere.
+    ``xp.linalg.cholesky`` (numpy's batched LAPACK raises instead: callers
+    catch it) or :func:`cholesky_unrolled`.
     """
     xp = namespace(P)
-    if xp is np:
-        return np.linalg.cholesky(P)
-    return cholesky_unrolled(P)
+    if _elementwise("cholesky", xp):
+        return cholesky_unrolled(P)
+    return xp.linalg.cholesky(P)
 
 
 def cholesky_unrolled(P: Array) -> Array:

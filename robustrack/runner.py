@@ -187,6 +187,8 @@ def _report(
         "compile_s": result.extras.get("compile_s", 0.0),
         # XLA flags the JAX backend wanted but did not set (unknown to the installed jaxlib, or XLA already up).
         "xla_flags_skipped": result.extras.get("xla_flags_skipped", []),
+        # The form each primitive took (robustrack.primitives.PLATFORM_FORMS, ROBUSTRACK_PRIMITIVES).
+        "primitives": result.extras.get("primitives", {}),
     }
     return {
         "scenario": source,

@@ -38,7 +38,7 @@ from typing import Any, Protocol
 
 import numpy as np
 
-from robustrack import closed_loop, executor, interrupt
+from robustrack import closed_loop, executor, interrupt, primitives
 from robustrack.config import CHUNK_STEPS, Scenario
 
 __all__ = ["Failure", "RunResult", "Sink", "batch_key", "run", "run_batch", "sample_truth", "seed_rngs", "trial_rngs"]
@@ -287,7 +287,12 @@ def run_batch(
         failure=np.concatenate([e[0] for e in ends]),
         failure_step=np.concatenate([e[1] for e in ends]),
         wall_time_s=time.perf_counter() - t_start,
-        extras={"backend": "numpy", "compile_s": 0.0, "device": f"cpu x {workers} process{'es' * (workers > 1)}"},
+        extras={
+            "backend": "numpy",
+            "compile_s": 0.0,
+            "device": f"cpu x {workers} process{'es' * (workers > 1)}",
+            "primitives": primitives.forms()["numpy"],
+        },
         records_run=records_run,
     )
 

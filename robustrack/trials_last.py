@@ -135,9 +135,26 @@ for _name, _op in [("neg", operator.neg), ("pos", operator.pos), ("abs", operato
 TrialsLast.__hash__ = None  # type: ignore[assignment]
 
 
+def _matrices(v: Any, xp: Any) -> Any:
+    """Logical matrices (..., r, c) as physical (..., T or 1, r, c): the trial axis a batch axis of a library call."""
+    if isinstance(v, TrialsLast):
+        return xp.moveaxis(v.data, -1, -3)
+    return xp.asarray(v)[..., None, :, :]
+
+
+def _from_matrices(v: Any, xp: Any) -> TrialsLast:
+    return TrialsLast(xp.moveaxis(v, -3, -1))
+
+
 class _Linalg:
     def __init__(self, xp: Any) -> None:
         self._xp = xp
+
+    def cholesky(self, x: Any) -> Any:
+        """The library's batched factorisation (the platform table's 'library' form: robustrack.primitives)."""
+        if not isinstance(x, TrialsLast):
+            return self._xp.linalg.cholesky(x)
+        return _from_matrices(self._xp.linalg.cholesky(_matrices(x, self._xp)), self._xp)
 
     def diagonal(self, x: Any) -> Any:
         if not isinstance(x, TrialsLast):
@@ -222,6 +239,14 @@ class Namespace:
         if not isinstance(x, TrialsLast):
             return self._xp.matrix_transpose(x)
         return TrialsLast(self._xp.swapaxes(x.data, -2, -3))
+
+    def matmul(self, x1: Any, x2: Any) -> Any:
+        """``x1 @ x2`` of matrices (..., m, k) and (..., k, n) as one library call, the trials a batch axis."""
+        if self._trials([x1, x2]) is None:
+            return self._xp.matmul(x1, x2)
+        if x1.ndim < 2 or x2.ndim < 2:
+            raise TypeError("TrialsLast's matmul takes matrices (..., m, k), not vectors")
+        return _from_matrices(self._xp.matmul(_matrices(x1, self._xp), _matrices(x2, self._xp)), self._xp)
 
     def _reduce(self, name: str, x: Any, axis: int | tuple[int, ...] | None) -> Any:
         f = getattr(self._xp, name)

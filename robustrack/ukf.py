@@ -25,6 +25,7 @@ import numpy as np
 
 from robustrack._xp import namespace
 from robustrack.primitives import cholesky_lower, matmul, solve_lower, stack, weighted_cov
+from robustrack.trials_last import TrialsLast, wrap
 
 Array = Any
 
@@ -90,7 +91,10 @@ def cholesky(P: Array) -> tuple[Array, Array]:
     xp = namespace(P)
     try:
         L = cholesky_lower(P)
-    except np.linalg.LinAlgError:
+    except np.linalg.LinAlgError:  # numpy only
+        if type(P) is TrialsLast:  # trials stored last on numpy (tests): the same on its batch-first view
+            L, ok = _cholesky_rowwise(np.moveaxis(P.data, -1, 0))
+            return wrap(L, np), wrap(ok, np)
         return _cholesky_rowwise(np.asarray(P))
     ok = xp.all(xp.isfinite(L), axis=(-2, -1))
     eye = xp.eye(P.shape[-1], dtype=P.dtype)

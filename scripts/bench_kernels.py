@@ -8,8 +8,10 @@ Each piece runs inside a compiled loop of ``--steps`` iterations over
 core), as in ``robustrack.backend_jax``; the best of five runs is printed. It
 prints what docs/performance.md quotes: float64 sin/cos against
 ``primitives.sincos_poly``, LAPACK against the unrolled Cholesky, a matrix
-product against the unrolled weighted covariance, and the whole closed-loop
-step (both sensors, records kept) without the host side.
+product against the unrolled weighted covariance and the unrolled product,
+and the whole closed-loop step (both sensors, records kept) without the host
+side, in the platform's forms and in the library forms
+(``robustrack.primitives.PLATFORM_FORMS``).
 """
 
 from __future__ import annotations
@@ -105,6 +107,26 @@ def main() -> None:
         ),
     ]
 
+    # The products of the measurement update, K (9x2) times K^T (2x9), per trial.
+    K = shard(rng.normal(size=(9, 2, B)))
+
+    def product(k: Any, f: Callable[[Any, Any], Any]) -> Any:
+        kk = TrialsLast(k)
+        return k + 1e-3 * f(kk, kk.__array_namespace__().matrix_transpose(kk)).data[:, :2]
+
+    rows += [
+        (
+            "product (9x2)(2x9), jnp.matmul",
+            best_of(looped(lambda k: product(k, lambda a, b: a.__array_namespace__().matmul(a, b))), K) * per_trial,
+            "us per trial",
+        ),
+        (
+            "product (9x2)(2x9), primitives.matmul_unrolled",
+            best_of(looped(lambda k: product(k, primitives.matmul_unrolled)), K) * per_trial,
+            "us per trial",
+        ),
+    ]
+
     # The whole step, compiled as the driver does, records kept, no host side.
     sc = Scenario().with_overrides(simulation={"trials": B})
     params = closed_loop.LoopParams.from_scenario(sc)
@@ -128,8 +150,15 @@ def main() -> None:
         return jax.lax.scan(body, c, xs)
 
     rows.append(("closed-loop step (both sensors, records kept)", best_of(chunk, carry) * per_trial, "us per trial"))
+    # The same step with the library forms (what robustrack.primitives.PLATFORM_FORMS gives an XLA GPU), traced
+    # anew: the forms are read when the step is traced.
+    primitives.configure("xla-cpu:library")
+    library_s = best_of(lambda c: chunk(c), carry)
+    primitives.configure()
+    rows.append(("closed-loop step, library forms (the XLA GPU default)", library_s * per_trial, "us per trial"))
 
     print(f"JAX {jax.__version__}, {len(devs)} {devs[0].platform} devices, {B} trials stored last, {S} steps")
+    print(f"primitives on {primitives.platform(jnp)}: {primitives.forms()[primitives.platform(jnp)]}")
     for name, value, unit in rows:
         print(f"  {name:58s} {value:8.3f} {unit}")
 

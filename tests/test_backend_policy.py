@@ -10,11 +10,18 @@ import os
 import subprocess
 import sys
 import textwrap
+from collections import Counter
+from collections.abc import Iterator
 from pathlib import Path
 
+import numpy as np
 import pytest
+from conftest import Collect
 
-from robustrack import xla_flags
+from robustrack import primitives, simulate, xla_flags
+from robustrack import trials_last as tl
+from robustrack._xp import namespace
+from robustrack.config import Scenario
 
 ROOT = Path(__file__).resolve().parents[1]
 MADE_UP = "xla_robustrack_made_up_flag_for_tests"
@@ -48,8 +55,9 @@ print("imported", len(names), "modules")
 
 
 def _python(code: str, env: dict[str, str] | None = None) -> subprocess.CompletedProcess[str]:
-    full_env = {**os.environ, "PYTHONPATH": str(ROOT), "JAX_PLATFORMS": "cpu", **(env or {})}
-    full_env.pop("JAX_ENABLE_X64", None)
+    # Not this process's XLA_FLAGS: an in-process JAX test has set them.
+    inherited = {k: v for k, v in os.environ.items() if k not in ("XLA_FLAGS", "JAX_ENABLE_X64")}
+    full_env = {**inherited, "PYTHONPATH": str(ROOT), "JAX_PLATFORMS": "cpu", **(env or {})}
     return subprocess.run(
         [sys.executable, "-c", textwrap.dedent(code)], env=full_env, capture_output=True, text=True, timeout=600
     )
@@ -129,8 +137,7 @@ print("ok")
 def test_setup_skips_an_unknown_flag_and_sets_known_ones(tmp_path: Path, before: str) -> None:
     pytest.importorskip("jax")
     env = {"ROBUSTRACK_JAX_HOST_DEVICES": "3", "ROBUSTRACK_JAX_CACHE": str(tmp_path)}
-    env.pop("XLA_FLAGS", None)
-    res = _python(SETUP_WITH_MADE_UP_FLAG.replace("{before}", before), env={**env, "XLA_FLAGS": ""})
+    res = _python(SETUP_WITH_MADE_UP_FLAG.replace("{before}", before), env=env)
     assert res.returncode == 0, res.stderr[-2000:]
     assert (tmp_path / "robustrack_xla_flags.json").exists()
 
@@ -146,6 +153,87 @@ def test_a_run_reports_a_skipped_flag(tmp_path: Path) -> None:
     sc = Scenario().with_overrides(simulation={{"duration_s": 0.05, "trials": 1}})
     print(json.dumps(runner.execute(sc, None, backend="jax")["run"]["xla_flags_skipped"]))
     """
-    res = _python(code, env={"ROBUSTRACK_JAX_CACHE": str(tmp_path), "XLA_FLAGS": ""})
+    res = _python(code, env={"ROBUSTRACK_JAX_CACHE": str(tmp_path)})
     assert res.returncode == 0, res.stderr[-2000:]
     assert json.loads(res.stdout.strip().splitlines()[-1]) == [f"{MADE_UP} (unknown to the installed jaxlib)"]
+
+
+@pytest.fixture
+def restore_forms() -> Iterator[None]:
+    yield
+    primitives.configure("")
+
+
+def test_platform_table_and_its_override(restore_forms: None, monkeypatch: pytest.MonkeyPatch) -> None:
+    library, elementwise = (
+        dict.fromkeys(primitives.PRIMITIVES, "library"),
+        dict.fromkeys(primitives.PRIMITIVES, "elementwise"),
+    )
+    default = primitives.configure("")
+    assert default == {"numpy": library, "xla-cpu": elementwise, "xla-gpu": library, "other": library}
+    assert primitives.platform(np) == "numpy"
+    assert primitives.platform(namespace(tl.wrap(np.zeros((3, 2)), np))) == "numpy"  # trials last on numpy
+    assert all(f == library for f in primitives.configure("library").values())
+    got = primitives.configure("xla-gpu:elementwise, xla-cpu:cholesky=library, sincos=library")
+    assert got["xla-gpu"] == {**elementwise, "sincos": "library"}
+    assert got["xla-cpu"] == {**elementwise, "cholesky": "library", "sincos": "library"}
+    assert got["numpy"] == library
+    monkeypatch.setenv("ROBUSTRACK_PRIMITIVES", "numpy:matmul=elementwise")
+    assert primitives.configure()["numpy"] == {**library, "matmul": "elementwise"}
+    assert primitives.forms() == primitives.configure()
+    for bad in ("gpu:library", "cholesky=fast", "qr=library", "xla-cpu:"):
+        with pytest.raises(ValueError, match="ROBUSTRACK_PRIMITIVES"):
+            primitives.configure(bad)
+
+
+def _steps() -> dict[str, np.ndarray]:
+    sc = Scenario().with_overrides(simulation={"trials": 3, "duration_s": 1.0})
+    sink = Collect()
+    simulate.run(sc, [sink])
+    return {k: sink[k] for k in ("x_hat", "P_diag", "u", "q", "nees")}
+
+
+def test_dispatch_follows_the_table(restore_forms: None, monkeypatch: pytest.MonkeyPatch) -> None:
+    """On numpy the library forms run by default, the elementwise ones when the override asks, with equal results."""
+    calls: Counter[str] = Counter()
+    for name in ("sincos_poly", "cholesky_unrolled", "matmul_unrolled", "weighted_cov_unrolled"):
+        original = getattr(primitives, name)
+        monkeypatch.setattr(primitives, name, lambda *a, _f=original, _n=name: calls.update([_n]) or _f(*a))
+    primitives.configure("")
+    ref = _steps()
+    assert not calls
+    primitives.configure("numpy:elementwise")
+    got = _steps()
+    assert set(calls) == {"sincos_poly", "cholesky_unrolled", "matmul_unrolled", "weighted_cov_unrolled"}
+    for k in ref:
+        np.testing.assert_allclose(got[k], ref[k], rtol=1e-9, atol=1e-12, err_msg=k)
+    calls.clear()
+    primitives.configure("numpy:sincos=elementwise")
+    _steps()
+    assert set(calls) == {"sincos_poly"}
+
+
+def test_library_forms_on_jax_equal_numpy(restore_forms: None) -> None:
+    """The forms an XLA GPU takes, run on XLA CPU: equal to numpy; a change of forms is a new compiled program."""
+    pytest.importorskip("jax")
+    sc = Scenario().with_overrides(simulation={"trials": 3, "duration_s": 1.0})
+    ref = _records(sc, "numpy")
+    primitives.configure("")
+    elementwise, r1 = _records(sc, "jax")
+    primitives.configure("xla-cpu:library")
+    library, r2 = _records(sc, "jax")
+    primitives.configure("")
+    again, r3 = _records(sc, "jax")
+    assert r1["primitives"] == r3["primitives"] == dict.fromkeys(primitives.PRIMITIVES, "elementwise")
+    assert r2["primitives"] == dict.fromkeys(primitives.PRIMITIVES, "library")
+    for name in ("x_hat", "P_diag", "u", "q"):
+        np.testing.assert_allclose(library[name], ref[0][name], rtol=0, atol=1e-10, err_msg=name)
+        np.testing.assert_array_equal(again[name], elementwise[name])
+    # Rounding tells the two programs apart (a compiled program reused across forms would give equal bits).
+    assert any(not np.array_equal(library[n], elementwise[n]) for n in ("x_hat", "P_diag", "u"))
+
+
+def _records(sc: Scenario, backend: str) -> tuple[Collect, dict[str, object]]:
+    sink = Collect()
+    result = simulate.run(sc, [sink], backend=backend)
+    return sink, result.extras

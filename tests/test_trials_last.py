@@ -2,10 +2,12 @@
 
 from __future__ import annotations
 
+from collections.abc import Iterator
+
 import numpy as np
 import pytest
 
-from robustrack import closed_loop, simulate
+from robustrack import closed_loop, primitives, simulate
 from robustrack import trials_last as tl
 from robustrack._xp import namespace
 from robustrack.config import Scenario
@@ -49,9 +51,17 @@ def test_array_operations_match_batch_first() -> None:
     np.testing.assert_array_equal(_as_batch_first(xp.broadcast_to(a[..., :1], (4, 5)), T), np.repeat(A[..., :1], 5, -1))
 
 
+@pytest.fixture(params=["elementwise", "library"])
+def forms(request: pytest.FixtureRequest) -> Iterator[str]:
+    """The primitives' forms of XLA CPU (elementwise) and of XLA GPU (library), here on numpy arrays."""
+    primitives.configure(f"numpy:{request.param}")
+    yield request.param
+    primitives.configure()
+
+
 @pytest.mark.filterwarnings("ignore:invalid value encountered in sqrt")  # the corrupted covariance
 @pytest.mark.parametrize("kind", ["ukf", "srukf"])
-def test_closed_loop_step_equals_batch_first_run(kind: str) -> None:
+def test_closed_loop_step_equals_batch_first_run(kind: str, forms: str) -> None:
     sc = Scenario().with_overrides(
         simulation={"trials": 4, "duration_s": 0.5}, sensors={"joint": {"rate_hz": 50.0}}, filter={"kind": kind}
     )
@@ -71,7 +81,7 @@ def test_closed_loop_step_equals_batch_first_run(kind: str) -> None:
         for name, want in rec_ref.items():
             got = tl.unwrap(rec_last[name], T, np)
             got = got[..., 0] if name in closed_loop.SHARED_RECORDS else np.moveaxis(got, -1, 0)
-            # The trials-last run takes the elementwise primitives (Cholesky, sincos): rounding differs.
+            # Both runs take the same forms; the layouts sum in different orders, so rounding differs.
             np.testing.assert_allclose(got, want, rtol=1e-9, atol=1e-12, err_msg=f"{name} at step {k}")
     np.testing.assert_array_equal(_as_batch_first(last["failure"], T), ref["failure"])
     assert ref["failure"][2] == closed_loop.COVARIANCE_NOT_PD and ref["failure_step"][2] == 25
