@@ -56,6 +56,7 @@ __all__ = [
     "coriolis_matrix",
     "forward_dynamics",
     "forward_kinematics",
+    "input_gain_matrix",
     "inverse_dynamics",
     "jacobian",
     "jdot_w",
@@ -399,6 +400,24 @@ def jdot_w(q: Array, w: Array, lengths: Array, task: Task = "position") -> Array
     return stack([ax, ay, 0.0 * ax], axis=-1)
 
 
+def input_gain_matrix(
+    q: Array, beta: Array, lengths: Array, beta_hat: Array, lengths_hat: Array, task: Task = "position"
+) -> Array:
+    """Uncertain input matrix ``I~ = J M^-1 M^ J^^-1`` (..., n_out, n_out) of the error dynamics (eq. 11).
+
+    ``J, M`` at the true ``(beta, lengths)``, ``J^, M^`` at the estimated ones, all at
+    joints ``q`` (..., n); the task Jacobian must be square (n = 2 "position", n = 3
+    "pose"). n = 2 is ``control.input_gain_matrix``; exact estimates give ``I~ = I``.
+    """
+    xp = namespace(q, beta, beta_hat)
+    J = jacobian(q, lengths, task)
+    J_hat = jacobian(q, lengths_hat, task)
+    MinvMh = xp.linalg.solve(mass_matrix(q, beta, lengths), mass_matrix(q, beta_hat, lengths_hat))
+    # X J^^-1 = (J^^-T X^T)^T: a solve instead of an inverse.
+    right = xp.matrix_transpose(xp.linalg.solve(xp.matrix_transpose(J_hat), xp.matrix_transpose(MinvMh)))
+    return xp.matmul(J, right)
+
+
 # ----------------------------------------------------------------------------- the model as data
 
 
@@ -441,6 +460,18 @@ class PlanarChain:
         from robustrack.config import Scenario
 
         return cls.from_scenario(Scenario())
+
+    @classmethod
+    def three_link(cls) -> PlanarChain:
+        """A nominal 3-link arm (docs/gain.md): masses 1.0, 0.8, 0.5 kg, lengths 0.5, 0.4, 0.25 m.
+
+        Centres of mass at half length, slender-rod inertias ``m l^2 / 12``; base
+        parameters ``[a1, b2, a2, b3, a3] = [0.54142, 0.18, 0.13308, 0.025, 0.010417]`` kg m^2.
+        """
+        m, length = (1.0, 0.8, 0.5), (0.5, 0.4, 0.25)
+        return cls(
+            m, length, tuple(x / 2 for x in length), tuple(mk * x * x / 12 for mk, x in zip(m, length, strict=True))
+        )
 
     @property
     def n(self) -> int:
