@@ -38,16 +38,17 @@ PAPER_K: tuple[tuple[float, ...], ...] = (
 )
 
 
-def error_dynamics_matrices() -> tuple[np.ndarray, np.ndarray]:
-    """``A`` (6, 6) and nominal ``B0`` (6, 2) of ``dx_e/dt = A x_e + B U`` (eq. 12).
+def error_dynamics_matrices(n_out: int = 2) -> tuple[np.ndarray, np.ndarray]:
+    """``A`` (3 n_out, 3 n_out) and nominal ``B0`` (3 n_out, n_out) of ``dx_e/dt = A x_e + B U`` (eq. 12).
 
-    ``A = [[0,0,0],[I,0,0],[0,I,0]]`` in 2x2 blocks and ``B0 = [I; 0; 0]``.
+    ``A = [[0,0,0],[I,0,0],[0,I,0]]`` and ``B0 = [I; 0; 0]`` in n_out x n_out blocks
+    (``A = A1 (x) I``, ``B0 = b1 (x) I`` with the per-output chain of integrators
+    ``A1``, ``b1``); n_out = 2 (default) is the paper's end-effector (x, y).
     """
-    eye = np.eye(2)
-    zero = np.zeros((2, 2))
-    A = np.block([[zero, zero, zero], [eye, zero, zero], [zero, eye, zero]])
-    B0 = np.vstack([eye, zero, zero])
-    return A, B0
+    A1 = np.array([[0.0, 0.0, 0.0], [1.0, 0.0, 0.0], [0.0, 1.0, 0.0]])
+    b1 = np.array([[1.0], [0.0], [0.0]])
+    eye = np.eye(n_out)
+    return np.kron(A1, eye), np.kron(b1, eye)
 
 
 def error_state(

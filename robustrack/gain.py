@@ -24,6 +24,7 @@ from __future__ import annotations
 import math
 import time
 import warnings
+from collections.abc import Sequence
 from dataclasses import dataclass, field
 from typing import Any, Literal
 
@@ -31,10 +32,12 @@ import cvxpy as cp
 import numpy as np
 from scipy.spatial import ConvexHull, QhullError
 
-from robustrack import control, interrupt
+from robustrack import chain, control, interrupt
+from robustrack.chain import PlanarChain
 from robustrack.config import Scenario
 
 __all__ = [
+    "THREE_LINK_JOINT_RANGES",
     "CoverError",
     "LMIError",
     "NormBoundedCover",
@@ -42,10 +45,12 @@ __all__ = [
     "UncertaintySamples",
     "certify",
     "design",
+    "design_for_chain",
     "fit_cover",
     "hull_vertices",
     "pole_cloud",
     "pole_stats",
+    "sample_chain_uncertainty",
     "sample_uncertainty",
     "synthesise",
 ]
@@ -66,13 +71,14 @@ class LMIError(RuntimeError):
 
 @dataclass(frozen=True)
 class UncertaintySamples:
-    """``I~`` samples (N, 2, 2) with the draws behind them."""
+    """``I~`` samples (N, n_out, n_out) with the draws behind them."""
 
-    I_tilde: np.ndarray  # (N, 2, 2)
-    q: np.ndarray  # (N, 2) joint angles [rad]
-    params_hat: np.ndarray  # (N, 5) estimated [a, b, d, L1, L2]
+    I_tilde: np.ndarray  # (N, n_out, n_out)
+    q: np.ndarray  # (N, n) joint angles [rad]
+    params_hat: np.ndarray  # (N, 3n - 1) estimated [beta, lengths]; n = 2: [a, b, d, L1, L2]
     seed: int
-    elbow_range: tuple[float, float]
+    elbow_range: tuple[float, float]  # joint 2's range [rad]
+    joint_ranges: tuple[tuple[float, float], ...] = ()  # joints 2..n [rad]
 
 
 def elbow_range(scenario: Scenario) -> tuple[float, float]:
@@ -106,13 +112,79 @@ def sample_uncertainty(
     return UncertaintySamples(I_tilde=It, q=q, params_hat=p_hat, seed=seed, elbow_range=(lo, hi))
 
 
+#: Qhull is used up to this many matrix entries (2x2); beyond (3x3: 9-D, where 1,000 samples take
+#: 40 s and the hull has hundreds of vertices) the LMIs are imposed by an active set over the samples.
+HULL_MAX_DIM = 4
+#: Active set: samples added per round (the most violated first), and the most rounds.
+ACTIVE_BATCH = 40
+ACTIVE_ROUNDS = 40
+
+
+def uses_hull(n_out: int) -> bool:
+    """Whether the polytope of ``I~`` is taken as the samples' convex hull (n_out = 2) or an active set."""
+    return n_out * n_out <= HULL_MAX_DIM
+
+
+def sample_chain_uncertainty(
+    arm: PlanarChain,
+    task: chain.Task,
+    joint_ranges: Sequence[tuple[float, float]],
+    n: int = 10_000,
+    seed: int = 0,
+    pct: float = 0.1,
+    hat_center: np.ndarray | None = None,
+    hat_half: np.ndarray | None = None,
+    true_params: np.ndarray | None = None,
+    random_q1: bool = False,
+) -> UncertaintySamples:
+    """N samples of ``I~ = J(q; L) M(q; beta)^-1 M(q; beta^) J(q; L^)^-1`` for an n-link chain.
+
+    Parameters are ``p = [beta (2n - 1), lengths (n)]``; the truth is ``true_params``
+    (default ``arm``'s), the estimates uniform in ``hat_center +- hat_half`` (default
+    the truth +- ``pct`` of it). Joints 2..n uniform in ``joint_ranges`` [rad], q1 = 0
+    or, with ``random_q1``, uniform in [0, 2 pi). The draws are in the order of
+    :func:`sample_uncertainty` (estimates (N, 3n - 1), then joints 2..n, then q1), so
+    n = 2 with the scenario's prior and elbow range draws the same numbers.
+    """
+    truth = np.concatenate([arm.base_parameters(), arm.lengths]) if true_params is None else np.asarray(true_params)
+    center = truth if hat_center is None else np.asarray(hat_center, dtype=float)
+    half = pct * np.abs(truth) if hat_half is None else np.asarray(hat_half, dtype=float)
+    ranges = np.asarray(joint_ranges, dtype=float).reshape(arm.n - 1, 2)
+    rng = np.random.default_rng(seed)
+    p_hat = center + half * rng.uniform(-1.0, 1.0, size=(n, truth.size))
+    q_rest = rng.uniform(ranges[:, 0], ranges[:, 1], size=(n, arm.n - 1))
+    q1 = rng.uniform(0.0, 2 * np.pi, size=n) if random_q1 else np.zeros(n)
+    q = np.concatenate([q1[:, None], q_rest], axis=-1)
+    nb = 2 * arm.n - 1
+    It = chain.input_gain_matrix(q, truth[:nb], truth[nb:], p_hat[:, :nb], p_hat[:, nb:], task)
+    spans = tuple((float(lo), float(hi)) for lo, hi in ranges)
+    return UncertaintySamples(I_tilde=It, q=q, params_hat=p_hat, seed=seed, elbow_range=spans[0], joint_ranges=spans)
+
+
 def hull_vertices(I_tilde: np.ndarray) -> np.ndarray:
-    """Samples (V, 2, 2) at the vertices of the samples' convex hull in the 4-D space of 2x2 matrices."""
-    flat = I_tilde.reshape(-1, 4)
+    """Samples (V, n, n) at the vertices of the samples' convex hull in the n^2-D space of n x n matrices."""
+    flat = I_tilde.reshape(-1, I_tilde.shape[-1] ** 2)
     try:
         return I_tilde[ConvexHull(flat).vertices]
     except QhullError:  # samples in a lower-dimensional set (e.g. multiples of I): keep them all
         return I_tilde[np.unique(flat, axis=0, return_index=True)[1]]
+
+
+def _initial_active(I_tilde: np.ndarray) -> np.ndarray:
+    """Indices of the samples extreme in some matrix entry: the active set's first round."""
+    flat = I_tilde.reshape(I_tilde.shape[0], -1)
+    return np.unique(np.concatenate([flat.argmin(axis=0), flat.argmax(axis=0)]))
+
+
+def _grow(active: np.ndarray, violation: np.ndarray, tol: float) -> np.ndarray | None:
+    """``active`` plus the ACTIVE_BATCH most violated other samples (``violation > tol``), or None when none is."""
+    v = violation.copy()
+    v[active] = -np.inf
+    bad = np.flatnonzero(v > tol)
+    if bad.size == 0:
+        return None
+    worst = bad[np.argsort(v[bad])[::-1][:ACTIVE_BATCH]]
+    return np.union1d(active, worst)
 
 
 @dataclass(frozen=True)
@@ -130,9 +202,22 @@ class NormBoundedCover:
     def excludes_singular(self) -> bool:
         return self.singular_margin > 1.0
 
+    @property
+    def n_out(self) -> int:
+        """Output dimension (2 for the paper's (x, y))."""
+        return self.B0.shape[0]
+
+    def D_state(self) -> np.ndarray:
+        """D of the 3 n_out error dynamics, (3 n_out, n_out): uncertainty enters the e'' rows only."""
+        return np.vstack([self.D, np.zeros((2 * self.n_out, self.n_out))])
+
+    def B0_state(self) -> np.ndarray:
+        """B0 of the 3 n_out error dynamics, (3 n_out, n_out)."""
+        return np.vstack([self.B0, np.zeros((2 * self.n_out, self.n_out))])
+
     def D6(self) -> np.ndarray:
-        """D of the 6-state error dynamics, (6, 2): uncertainty enters the e'' rows only."""
-        return np.vstack([self.D, np.zeros((4, 2))])
+        """D of the paper's 6-state error dynamics, (6, 2) (:meth:`D_state` for n_out = 2)."""
+        return self.D_state()
 
     def as_dict(self) -> dict[str, Any]:
         return {
@@ -149,6 +234,25 @@ class NormBoundedCover:
 CoverMethod = Literal["sdp", "additive", "multiplicative"]
 
 
+def _sdp_cover(V: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """``(B0, D)`` minimising trace(D D^T) with ``(V_i - B0)(V_i - B0)^T <= D D^T`` for every V_i (V, n, n)."""
+    n = V.shape[-1]
+    eye = np.eye(n)
+    X = cp.Variable((n, n), symmetric=True, name="X")
+    B0v = cp.Variable((n, n), name="B0")
+    cons = [cp.bmat([[X, Vi - B0v], [(Vi - B0v).T, eye]]) >> 0 for Vi in V]
+    prob = cp.Problem(cp.Minimize(cp.trace(X)), cons)
+    # An inaccurate optimum is good enough: D is scaled afterwards until the cover bounds every sample.
+    _solve(
+        prob,
+        "the cover fit (trace X subject to (I~_v - B0)(I~_v - B0)^T <= X at the hull vertices)",
+        accept_inaccurate=True,
+    )
+    Xs = 0.5 * (X.value + X.value.T)
+    D = np.linalg.cholesky(Xs + max(0.0, -float(np.linalg.eigvalsh(Xs).min())) * eye + 1e-12 * eye)
+    return np.asarray(B0v.value), D
+
+
 def _cover_stats(I_tilde: np.ndarray, B0: np.ndarray, D: np.ndarray, E: np.ndarray) -> tuple[float, float]:
     F = np.linalg.solve(D, I_tilde - B0) @ np.linalg.inv(E)
     coverage = float(np.linalg.norm(F, 2, axis=(-2, -1)).max())
@@ -156,20 +260,30 @@ def _cover_stats(I_tilde: np.ndarray, B0: np.ndarray, D: np.ndarray, E: np.ndarr
     return coverage, margin
 
 
+def _state_B(I_tilde: np.ndarray) -> np.ndarray:
+    """``B_i = [I~_i; 0; 0]`` (..., 3 n_out, n_out) of the error dynamics."""
+    n = I_tilde.shape[-1]
+    return np.concatenate([I_tilde, np.zeros((*I_tilde.shape[:-2], 2 * n, n))], axis=-2)
+
+
 def fit_cover(I_tilde: np.ndarray, method: CoverMethod = "sdp", check: bool = True) -> NormBoundedCover:
-    """Fit a norm-bounded cover of the samples ``I_tilde`` (N, 2, 2).
+    """Fit a norm-bounded cover of the samples ``I_tilde`` (N, n, n), n = n_out.
 
     * ``sdp`` (default): ``E = I`` and ``(B0, X = D D^T)`` minimising trace X
       subject to ``(I~_v - B0)(I~_v - B0)^T <= X`` at every hull vertex v (a
-      Schur-complement LMI; convexity makes the vertices enough). D is then
-      scaled so that the cover bounds every sample.
+      Schur-complement LMI; convexity makes the vertices enough). For n > 2
+      (no practical hull in n^2 > 4 dimensions) the constraint is imposed on an
+      active set of samples, grown by the unbounded ones until none is left
+      (at most ACTIVE_ROUNDS rounds). D is then scaled so that the cover bounds
+      every sample.
     * ``additive``: ``B0 = I``, ``D = rho I``, ``E = I``, rho = max ||I~ - I||.
     * ``multiplicative``: ``B0 = c I``, ``D = rho c I``, ``E = I`` with c the
       scalar minimising rho = max ||I~ / c - I||.
 
     With ``check``, a cover that contains a singular B raises :class:`CoverError`.
     """
-    eye = np.eye(2)
+    n = I_tilde.shape[-1]
+    eye = np.eye(n)
     if method == "additive":
         rho = float(np.linalg.norm(I_tilde - eye, 2, axis=(-2, -1)).max())
         B0, D, E = eye, rho * eye, eye
@@ -180,20 +294,17 @@ def fit_cover(I_tilde: np.ndarray, method: CoverMethod = "sdp", check: bool = Tr
         rho = float(np.min(rhos))
         B0, D, E = c * eye, rho * c * eye, eye
     elif method == "sdp":
-        V = hull_vertices(I_tilde)
-        X = cp.Variable((2, 2), symmetric=True, name="X")
-        B0v = cp.Variable((2, 2), name="B0")
-        cons = [cp.bmat([[X, Vi - B0v], [(Vi - B0v).T, eye]]) >> 0 for Vi in V]
-        prob = cp.Problem(cp.Minimize(cp.trace(X)), cons)
-        # An inaccurate optimum is good enough: D is scaled below until the cover bounds every sample.
-        _solve(
-            prob,
-            "the cover fit (trace X subject to (I~_v - B0)(I~_v - B0)^T <= X at the hull vertices)",
-            accept_inaccurate=True,
-        )
-        B0 = np.asarray(B0v.value)
-        Xs = 0.5 * (X.value + X.value.T)
-        D = np.linalg.cholesky(Xs + max(0.0, -float(np.linalg.eigvalsh(Xs).min())) * np.eye(2) + 1e-12 * np.eye(2))
+        if uses_hull(n):
+            B0, D = _sdp_cover(hull_vertices(I_tilde))
+        else:  # active set: the cover of a subset, grown by the samples it does not bound
+            active = _initial_active(I_tilde)
+            for _ in range(ACTIVE_ROUNDS):
+                B0, D = _sdp_cover(I_tilde[active])
+                r = np.linalg.norm(np.linalg.solve(D, I_tilde - B0), 2, axis=(-2, -1))
+                grown = _grow(active, r, 1.0 + 1e-6)
+                if grown is None:
+                    break
+                active = grown
         E = eye
         coverage, _ = _cover_stats(I_tilde, B0, D, E)
         D = D * max(1.0, coverage) * (1.0 + 1e-6)  # bound every sample despite solver tolerance
@@ -276,12 +387,13 @@ def _region_constraints(
     cover: NormBoundedCover,
     vertices: np.ndarray | None,
 ) -> list[cp.Constraint]:
-    A, _ = control.error_dynamics_matrices()
+    n = cover.n_out
+    A, _ = control.error_dynamics_matrices(n)
     k = L.shape[0]
 
     def lmi(Bv: np.ndarray) -> cp.Expression:
         AS = A @ S + Bv @ W
-        return np.kron(L, np.eye(6)) @ cp.kron(np.eye(k), S) + cp.kron(M, AS) + cp.kron(M.T, AS.T)
+        return np.kron(L, np.eye(3 * n)) @ cp.kron(np.eye(k), S) + cp.kron(M, AS) + cp.kron(M.T, AS.T)
 
     def sym(X: cp.Expression) -> cp.Expression:
         return 0.5 * (X + X.T)
@@ -289,44 +401,51 @@ def _region_constraints(
     if vertices is not None:  # polytopic: every hull vertex with the common S
         out = []
         for Vi in vertices:
-            X = lmi(np.vstack([Vi, np.zeros((4, 2))]))
-            out.append(sym(X) << -STRICT * np.eye(6 * k))
+            X = lmi(_state_B(Vi))
+            out.append(sym(X) << -STRICT * np.eye(3 * n * k))
         return out
-    B0 = np.vstack([cover.B0, np.zeros((4, 2))])
-    D = cover.D6()
+    B0 = cover.B0_state()
+    D = cover.D_state()
     eps = cp.Variable(nonneg=True)
     MD = np.kron(M, D)
     EW = cp.kron(np.eye(k), cover.E @ W)
-    big = cp.bmat([[lmi(B0) + eps * (MD @ MD.T), EW.T], [EW, -eps * np.eye(2 * k)]])
-    return [sym(big) << -STRICT * np.eye(8 * k)]
+    big = cp.bmat([[lmi(B0) + eps * (MD @ MD.T), EW.T], [EW, -eps * np.eye(n * k)]])
+    return [sym(big) << -STRICT * np.eye(4 * n * k)]
 
 
-def synthesise(
-    cover: NormBoundedCover, options: SynthesisOptions, vertices: np.ndarray | None = None
-) -> SynthesisResult:
-    """Solve LMI (15) (and the optional pole regions) for K = W S^-1.
+def _region_violation(L: np.ndarray, M: np.ndarray, S: np.ndarray, W: np.ndarray, I_tilde: np.ndarray) -> np.ndarray:
+    """Largest eigenvalue (N,) of the region's LMI at each sample for numeric (S, W): < 0 where it holds."""
+    n = I_tilde.shape[-1]
+    A, _ = control.error_dynamics_matrices(n)
+    AS = A @ S + _state_B(I_tilde) @ W  # (N, 3n, 3n)
+    ASt = np.swapaxes(AS, -1, -2)
+    k = L.shape[0]
+    rows = [[L[p, q] * S + M[p, q] * AS + M[q, p] * ASt for q in range(k)] for p in range(k)]
+    X = np.concatenate([np.concatenate(r, axis=-1) for r in rows], axis=-2)
+    return np.linalg.eigvalsh(0.5 * (X + np.swapaxes(X, -1, -2)))[..., -1]
 
-    ``vertices`` (V, 2, 2) are needed with ``options.polytopic``. Raises
-    :class:`LMIError` when the problem is infeasible or the solve inaccurate.
-    """
-    eye2 = np.eye(2)
+
+def _solve_lmi(
+    cover: NormBoundedCover, options: SynthesisOptions, vertices: np.ndarray | None
+) -> tuple[SynthesisResult, np.ndarray, np.ndarray]:
+    """One solve of LMI (15) and the regions; the result with its numeric S (3n, 3n) and W (n, 3n)."""
+    n = cover.n_out
+    eye = np.eye(n)
     if options.structure == "isotropic":
         S3 = cp.Variable((3, 3), symmetric=True, name="S")
         w = cp.Variable((1, 3), name="W")
-        S = cp.kron(S3, eye2)
-        W = cp.kron(w, eye2)
+        S = cp.kron(S3, eye)
+        W = cp.kron(w, eye)
     else:
-        S = cp.Variable((6, 6), symmetric=True, name="S")
-        W = cp.Variable((2, 6), name="W")
-    cons: list[cp.Constraint] = [S >> np.eye(6)]  # LMI (15) is homogeneous: fix the scale of S
-    if options.polytopic and vertices is None:
-        raise ValueError("the polytopic formulation needs the hull vertices")
+        S = cp.Variable((3 * n, 3 * n), symmetric=True, name="S")
+        W = cp.Variable((n, 3 * n), name="W")
+    cons: list[cp.Constraint] = [S >> np.eye(3 * n)]  # LMI (15) is homogeneous: fix the scale of S
     regions = _regions(options.decay, options.max_pole_magnitude, options.min_damping)
     for _, L, M in regions:
         cons += _region_constraints(L, M, S, W, cover, vertices if options.polytopic else None)
     if options.objective == "min-gain":
         kappa = cp.Variable(name="kappa")
-        cons.append(cp.bmat([[kappa * eye2, W], [W.T, S]]) >> 0)  # K S K^T <= kappa I, S >= I: ||K||^2 <= kappa
+        cons.append(cp.bmat([[kappa * eye, W], [W.T, S]]) >> 0)  # K S K^T <= kappa I, S >= I: ||K||^2 <= kappa
         objective = cp.Minimize(kappa)
     else:
         objective = cp.Minimize(0)
@@ -352,11 +471,54 @@ def synthesise(
     Sv = np.asarray(S.value)
     Wv = np.asarray(W.value)
     K = np.linalg.solve(Sv.T, Wv.T).T  # W S^-1
-    return SynthesisResult(K=K, options=options, status=prob.status, solve_time_s=seconds, n_constraints=len(cons))
+    res = SynthesisResult(K=K, options=options, status=prob.status, solve_time_s=seconds, n_constraints=len(cons))
+    return res, Sv, Wv
+
+
+def synthesise(
+    cover: NormBoundedCover,
+    options: SynthesisOptions,
+    vertices: np.ndarray | None = None,
+    samples: np.ndarray | None = None,
+) -> SynthesisResult:
+    """Solve LMI (15) (and the optional pole regions) for K = W S^-1, K (n_out, 3 n_out).
+
+    With ``options.polytopic`` the LMIs hold with one S at ``vertices`` (V, n, n),
+    the samples' hull vertices; or, given ``samples`` (N, n, n) instead, at an
+    active set of samples grown by the violated ones until every sample's LMI
+    holds (for n > 2, where the hull is impractical; ``extras`` holds the set's
+    size and the rounds). Raises :class:`LMIError` when the problem is
+    infeasible or the solve inaccurate.
+    """
+    if not options.polytopic or vertices is not None:
+        return _solve_lmi(cover, options, vertices)[0]
+    if samples is None:
+        raise ValueError("the polytopic formulation needs the hull vertices (or the samples)")
+    regions = _regions(options.decay, options.max_pole_magnitude, options.min_damping)
+    active = _initial_active(samples)
+    seconds = 0.0
+    rounds = 0
+    while True:
+        rounds += 1
+        res, S, W = _solve_lmi(cover, options, samples[active])
+        seconds += res.solve_time_s
+        violation = np.max([_region_violation(L, M, S, W, samples) for _, L, M in regions], axis=0)
+        grown = _grow(active, violation, -0.5 * STRICT)
+        if grown is None:
+            break
+        if rounds == ACTIVE_ROUNDS:
+            raise LMIError(
+                f"LMI (15), polytopic over an active set: {len(active)} samples after {ACTIVE_ROUNDS} rounds and "
+                f"{int(np.sum(violation > -0.5 * STRICT))} samples still violate it. Next: lower --decay."
+            )
+        active = grown
+    res.solve_time_s = seconds
+    res.extras = {"active_samples": len(active), "rounds": rounds}
+    return res
 
 
 def certify(K: np.ndarray, cover: NormBoundedCover, bisect: bool = True) -> dict[str, Any]:
-    """LMI (15) certificate of a given K over the norm-bounded cover, with its margin.
+    """LMI (15) certificate of a given K (n_out, 3 n_out) over the norm-bounded cover, with its margin.
 
     With ``W = K S`` the LMI is linear in (S, eps): maximise t with
     ``LMI <= -t I`` and ``trace S = 1``; t > 0 certifies that ``A + B K`` is
@@ -364,19 +526,20 @@ def certify(K: np.ndarray, cover: NormBoundedCover, bisect: bool = True) -> dict
     rate alpha for which ``A + alpha I + B K`` is certified (14 more solves).
     """
     K = np.asarray(K, dtype=float)
-    A, _ = control.error_dynamics_matrices()
-    D = cover.D6()
-    B0 = np.vstack([cover.B0, np.zeros((4, 2))])
+    n = cover.n_out
+    A, _ = control.error_dynamics_matrices(n)
+    D = cover.D_state()
+    B0 = cover.B0_state()
 
     def margin(alpha: float) -> float:
-        S = cp.Variable((6, 6), symmetric=True, name="S")
+        S = cp.Variable((3 * n, 3 * n), symmetric=True, name="S")
         t = cp.Variable(name="t")
         eps = cp.Variable(nonneg=True, name="eps")
         W = K @ S
-        X = (A + alpha * np.eye(6)) @ S + B0 @ W
+        X = (A + alpha * np.eye(3 * n)) @ S + B0 @ W
         EW = cover.E @ W
-        big = cp.bmat([[X + X.T + eps * (D @ D.T), EW.T], [EW, -eps * np.eye(2)]])
-        cons = [S >> 0, cp.trace(S) == 1, eps <= 1e3, 0.5 * (big + big.T) << -t * np.eye(8)]
+        big = cp.bmat([[X + X.T + eps * (D @ D.T), EW.T], [EW, -eps * np.eye(n)]])
+        cons = [S >> 0, cp.trace(S) == 1, eps <= 1e3, 0.5 * (big + big.T) << -t * np.eye(4 * n)]
         prob = cp.Problem(cp.Maximize(t), cons)
         _solve(prob, "the LMI (15) certificate of K")
         return float(t.value)
@@ -401,22 +564,22 @@ def certify(K: np.ndarray, cover: NormBoundedCover, bisect: bool = True) -> dict
 
 
 def pole_cloud(K: np.ndarray, I_tilde: np.ndarray) -> np.ndarray:
-    """Eigenvalues (N, 6) of ``A + B_i K`` with ``B_i = [I~_i; 0; 0]`` for every sample."""
-    A, _ = control.error_dynamics_matrices()
-    B = np.concatenate([I_tilde, np.zeros((*I_tilde.shape[:-2], 4, 2))], axis=-2)
-    return np.linalg.eigvals(A + B @ np.asarray(K))
+    """Eigenvalues (N, 3 n_out) of ``A + B_i K`` with ``B_i = [I~_i; 0; 0]`` for every sample (N, n_out, n_out)."""
+    A, _ = control.error_dynamics_matrices(I_tilde.shape[-1])
+    return np.linalg.eigvals(A + _state_B(I_tilde) @ np.asarray(K))
 
 
 def is_block_isotropic(K: np.ndarray, tol: float = 1e-9) -> bool:
-    """Whether each 2x2 block of K is a multiple of I (then the loop is the same at every q1)."""
+    """Whether each n_out x n_out block of K is a multiple of I (then the loop is the same at every q1)."""
     K = np.asarray(K)
-    blocks = [K[:, 2 * j : 2 * j + 2] for j in range(3)]
-    return all(abs(b[0, 1]) < tol and abs(b[1, 0]) < tol and abs(b[0, 0] - b[1, 1]) < tol for b in blocks)
+    n = K.shape[0]
+    blocks = [K[:, n * j : n * j + n] for j in range(3)]
+    return all(np.abs(b - b[0, 0] * np.eye(n)).max() < tol for b in blocks)
 
 
 def pole_stats(poles: np.ndarray, K: np.ndarray) -> dict[str, Any]:
     """Slowest and fastest pole (real parts), minimum damping, nominal poles (B = I)."""
-    A, B0 = control.error_dynamics_matrices()
+    A, B0 = control.error_dynamics_matrices(np.shape(K)[0])
     nominal = np.linalg.eigvals(A + B0 @ np.asarray(K))
     nominal = nominal[np.argsort(nominal.real)]
     magnitude = np.abs(poles)
@@ -434,11 +597,68 @@ def pole_stats(poles: np.ndarray, K: np.ndarray) -> dict[str, Any]:
 
 
 def random_q1_samples(samples: UncertaintySamples, seed: int) -> np.ndarray:
-    """``I~`` at random shoulder angles: ``I~(q1) = R(q1) I~(0) R(q1)^T`` since J(q1, q2) = R(q1) J(0, q2)."""
+    """``I~`` at random shoulder angles: ``I~(q1) = R(q1) I~(0) R(q1)^T`` since J(q1, ...) = R(q1) J(0, ...).
+
+    R rotates (x, y) and leaves an orientation output phi alone (task "pose").
+    """
     q1 = np.random.default_rng(seed).uniform(0.0, 2 * np.pi, size=samples.I_tilde.shape[0])
     c, s = np.cos(q1), np.sin(q1)
-    R = np.stack([np.stack([c, -s], axis=-1), np.stack([s, c], axis=-1)], axis=-2)
+    R = np.broadcast_to(np.eye(samples.I_tilde.shape[-1]), samples.I_tilde.shape).copy()
+    R[:, 0, 0], R[:, 0, 1], R[:, 1, 0], R[:, 1, 1] = c, -s, s, c
     return R @ samples.I_tilde @ np.swapaxes(R, -1, -2)
+
+
+def _design_from_samples(
+    samples: UncertaintySamples,
+    options: SynthesisOptions,
+    given_K: np.ndarray | None,
+    cover_method: CoverMethod,
+    full_design: bool,
+    t0: float,
+    extra: dict[str, Any],
+) -> tuple[dict[str, Any], np.ndarray]:
+    """The cover, the synthesis (or the given K), its certificate and pole cloud: :func:`design`'s report."""
+    cover = fit_cover(samples.I_tilde, cover_method)
+    hull = uses_hull(cover.n_out)
+    vertices = hull_vertices(samples.I_tilde) if hull else None
+    extras: dict[str, Any] = {}
+    if given_K is None:
+        res = synthesise(cover, options, vertices, samples.I_tilde)
+        K = res.K
+        extras = res.extras
+        method: dict[str, Any] = {"kind": "synthesised", **options.as_dict(), "solve_time_s": res.solve_time_s}
+    else:
+        K = np.asarray(given_K, dtype=float)
+        method = {"kind": "given"}
+    synth_s = time.perf_counter() - t0
+    certificate = certify(K, cover)
+    poles = pole_cloud(K, samples.I_tilde)
+    stats = pole_stats(poles, K)
+    eig = np.linalg.eigvals(samples.I_tilde)
+    report: dict[str, Any] = {
+        "K": K.tolist(),
+        "method": method,
+        "cover": cover.as_dict(),
+        "hull_vertices": len(vertices) if vertices is not None else None,
+        "certificate": certificate,
+        "poles": stats,
+        "block_isotropic": is_block_isotropic(K),
+        "samples": {
+            "n": samples.I_tilde.shape[0],
+            "seed": samples.seed,
+            "random_q1": full_design,
+            "elbow_range_rad": list(samples.elbow_range),
+            "I_tilde_eig_range": [float(eig.real.min()), float(eig.real.max())],
+        },
+        **extra,
+        "time_s": {"sampling_and_synthesis": synth_s, "total": time.perf_counter() - t0},
+    }
+    if extras:
+        report["method"]["active_set"] = extras
+    if not report["block_isotropic"]:
+        report["poles_random_q1"] = pole_stats(pole_cloud(K, random_q1_samples(samples, samples.seed + 1)), K)
+    report["time_s"]["total"] = time.perf_counter() - t0
+    return report, poles
 
 
 def design(
@@ -460,44 +680,50 @@ def design(
     # A full K behaves differently at every q1 (I~(q1) = R I~(0) R^T): design it over random q1.
     full_design = given_K is None and options.structure == "full"
     samples = sample_uncertainty(scenario, n, seed, random_q1=full_design)
-    cover = fit_cover(samples.I_tilde, cover_method)
-    vertices = hull_vertices(samples.I_tilde)
-    if given_K is None:
-        res = synthesise(cover, options, vertices)
-        K = res.K
-        method: dict[str, Any] = {"kind": "synthesised", **options.as_dict(), "solve_time_s": res.solve_time_s}
-    else:
-        K = np.asarray(given_K, dtype=float)
-        method = {"kind": "given"}
-    synth_s = time.perf_counter() - t0
-    certificate = certify(K, cover)
-    poles = pole_cloud(K, samples.I_tilde)
-    stats = pole_stats(poles, K)
-    report: dict[str, Any] = {
-        "K": K.tolist(),
-        "method": method,
-        "cover": cover.as_dict(),
-        "hull_vertices": len(vertices),
-        "certificate": certificate,
-        "poles": stats,
-        "block_isotropic": is_block_isotropic(K),
-        "samples": {
-            "n": n,
-            "seed": seed,
-            "random_q1": full_design,
-            "elbow_range_rad": list(samples.elbow_range),
-            "I_tilde_eig_range": [
-                float(np.linalg.eigvals(samples.I_tilde).real.min()),
-                float(np.linalg.eigvals(samples.I_tilde).real.max()),
-            ],
-        },
-        "paper": PAPER_POLES,
-        "time_s": {"sampling_and_synthesis": synth_s, "total": time.perf_counter() - t0},
+    return _design_from_samples(samples, options, given_K, cover_method, full_design, t0, {"paper": PAPER_POLES})
+
+
+#: Joints 2 and 3 of :meth:`PlanarChain.three_link` [rad]: sin q2 >= 0.5 keeps the pose Jacobian
+#: (det J = l1 l2 sin q2) well-conditioned; q3 spans a wrist range of +- 1 rad.
+THREE_LINK_JOINT_RANGES: tuple[tuple[float, float], ...] = ((0.6, 2.4), (-1.0, 1.0))
+
+
+def design_for_chain(
+    arm: PlanarChain,
+    task: chain.Task = "pose",
+    pct: float = 0.1,
+    joint_ranges: Sequence[tuple[float, float]] | None = None,
+    n: int = 10_000,
+    seed: int = 0,
+    options: SynthesisOptions | None = None,
+    given_K: np.ndarray | None = None,
+    cover_method: CoverMethod = "sdp",
+) -> tuple[dict[str, Any], np.ndarray]:
+    """:func:`design` for an n-link chain: K (n_out, 3 n_out), its report and pole cloud (N, 3 n_out).
+
+    Samples of :func:`sample_chain_uncertainty` (estimates +- ``pct`` of ``arm``'s base
+    parameters and lengths, joints 2..n in ``joint_ranges``, default
+    :data:`THREE_LINK_JOINT_RANGES` for 3 links). Raises CoverError or LMIError.
+    """
+    options = options or SynthesisOptions()
+    if joint_ranges is None:
+        if arm.n != 3:
+            raise ValueError("joint_ranges are needed for an arm that is not 3-link")
+        joint_ranges = THREE_LINK_JOINT_RANGES
+    t0 = time.perf_counter()
+    full_design = given_K is None and options.structure == "full"
+    samples = sample_chain_uncertainty(arm, task, joint_ranges, n, seed, pct, random_q1=full_design)
+    arm_report = {
+        "masses_kg": list(arm.masses),
+        "lengths_m": list(arm.lengths),
+        "com_m": list(arm.com),
+        "inertias_kgm2": list(arm.inertias),
+        "base_parameters": arm.base_parameters().tolist(),
+        "task": task,
+        "pct": pct,
+        "joint_ranges_rad": [list(r) for r in samples.joint_ranges],
     }
-    if not report["block_isotropic"]:
-        report["poles_random_q1"] = pole_stats(pole_cloud(K, random_q1_samples(samples, seed + 1)), K)
-    report["time_s"]["total"] = time.perf_counter() - t0
-    return report, poles
+    return _design_from_samples(samples, options, given_K, cover_method, full_design, t0, {"arm": arm_report})
 
 
 def uncertified_reason(report: dict[str, Any]) -> str | None:
