@@ -44,10 +44,12 @@ __all__ = [
     "SynthesisOptions",
     "UncertaintySamples",
     "certify",
+    "certify_polytopic",
     "design",
     "design_for_chain",
     "fit_cover",
     "hull_vertices",
+    "output_similarity",
     "pole_cloud",
     "pole_stats",
     "sample_chain_uncertainty",
@@ -426,7 +428,7 @@ def _region_violation(L: np.ndarray, M: np.ndarray, S: np.ndarray, W: np.ndarray
 
 
 def _solve_lmi(
-    cover: NormBoundedCover, options: SynthesisOptions, vertices: np.ndarray | None
+    cover: NormBoundedCover, options: SynthesisOptions, vertices: np.ndarray | None, accept_inaccurate: bool = False
 ) -> tuple[SynthesisResult, np.ndarray, np.ndarray]:
     """One solve of LMI (15) and the regions; the result with its numeric S (3n, 3n) and W (n, 3n)."""
     n = cover.n_out
@@ -451,8 +453,9 @@ def _solve_lmi(
         objective = cp.Minimize(0)
     prob = cp.Problem(objective, cons)
     names = ", ".join(name for name, _, _ in regions)
+    points = "samples (active set)" if accept_inaccurate else "hull vertices"
     form = (
-        f"polytopic over {len(vertices)} hull vertices"
+        f"polytopic over {len(vertices)} {points}"
         if options.polytopic and vertices is not None
         else (f"norm-bounded ({cover.method} cover)")
     )
@@ -467,7 +470,7 @@ def _solve_lmi(
             "strongly non-normal (singular values about 0.44 to 2.3), so one S for every sample rarely exists; "
             "check the damping of the pole cloud instead."
         )
-    seconds = _solve(prob, f"LMI (15) with {names}, {form}", hint)
+    seconds = _solve(prob, f"LMI (15) with {names}, {form}", hint, accept_inaccurate)
     Sv = np.asarray(S.value)
     Wv = np.asarray(W.value)
     K = np.linalg.solve(Sv.T, Wv.T).T  # W S^-1
@@ -500,9 +503,15 @@ def synthesise(
     rounds = 0
     while True:
         rounds += 1
-        res, S, W = _solve_lmi(cover, options, samples[active])
+        # An inaccurate optimum is accepted when every sample's LMI holds with it (checked here).
+        res, S, W = _solve_lmi(cover, options, samples[active], accept_inaccurate=True)
         seconds += res.solve_time_s
         violation = np.max([_region_violation(L, M, S, W, samples) for _, L, M in regions], axis=0)
+        if np.any(violation[active] > -0.5 * STRICT):
+            raise LMIError(
+                f"LMI (15), polytopic over an active set of {len(active)} samples: the solver's status "
+                f"'{res.status}' and its S, W miss the LMI at some of them. Next: lower --decay."
+            )
         grown = _grow(active, violation, -0.5 * STRICT)
         if grown is None:
             break
@@ -556,6 +565,111 @@ def certify(K: np.ndarray, cover: NormBoundedCover, bisect: bool = True) -> dict
             mid = 0.5 * (lo + hi)
             try:
                 ok = margin(mid) > STRICT
+            except LMIError:
+                ok = False
+            lo, hi = (mid, hi) if ok else (lo, mid)
+        result["max_certified_decay"] = lo
+    return result
+
+
+def _positive_real_scaling(I_tilde: np.ndarray, delta: float) -> np.ndarray | None:
+    """Q (n, n), I <= Q <= kappa I with kappa least, and ``I~_i Q + Q I~_i^T >= 2 delta Q`` at every sample, or None."""
+    n = I_tilde.shape[-1]
+    active = _initial_active(I_tilde)
+    for _ in range(ACTIVE_ROUNDS):
+        Q = cp.Variable((n, n), symmetric=True, name="Q")
+        kappa = cp.Variable(name="kappa")
+        cons = [Q >> np.eye(n), Q << kappa * np.eye(n)]
+        cons += [0.5 * ((V @ Q + Q @ V.T) + (V @ Q + Q @ V.T).T) >> 2 * delta * Q for V in I_tilde[active]]
+        prob = cp.Problem(cp.Minimize(kappa), cons)
+        try:
+            _solve(prob, "the output scaling", accept_inaccurate=True)  # checked at every sample below
+        except LMIError:
+            return None
+        Qv = 0.5 * (Q.value + Q.value.T)
+        T, Ti = _similarity(Qv)
+        X = T @ I_tilde @ Ti
+        lam = 0.5 * np.linalg.eigvalsh(X + np.swapaxes(X, -1, -2))[:, 0]
+        if np.any(lam[active] < delta - 1e-7):  # an inaccurate solve that misses its own constraints
+            return None
+        grown = _grow(active, delta - lam, 1e-7)
+        if grown is None:
+            return Qv
+        active = grown
+    return None
+
+
+def _similarity(Q: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """``T = Q^-1/2`` and its inverse (symmetric square roots by eigendecomposition)."""
+    w, V = np.linalg.eigh(Q)
+    return (V / np.sqrt(w)) @ V.T, (V * np.sqrt(w)) @ V.T
+
+
+def output_similarity(I_tilde: np.ndarray, fraction: float = 0.8, steps: int = 10) -> tuple[np.ndarray, float]:
+    """An output change ``z' = T z`` (T (n, n)) after which every ``T I~_i T^-1`` has a positive symmetric part.
+
+    For a K of identical blocks (``K = k (x) I``) the loop ``A + B_i K`` is similar to its
+    transform by ``I (x) T``: same poles, and a certificate over the transformed samples
+    holds for the original ones. ``T = Q^-1/2`` with Q from the LMIs
+    ``I~_i Q + Q I~_i^T >= 2 delta Q``: delta is bisected to its largest feasible value
+    delta* (the transformed symmetric parts are then >= delta*), and Q is taken at
+    ``fraction * delta*`` with the least condition number. Returns ``(T, delta)``; T = I
+    when even delta -> 0 is infeasible (no such T exists).
+    """
+    lo, hi = 0.0, 1.0
+    for _ in range(steps):
+        mid = 0.5 * (lo + hi)
+        lo, hi = (mid, hi) if _positive_real_scaling(I_tilde, mid) is not None else (lo, mid)
+    Q = _positive_real_scaling(I_tilde, fraction * lo) if lo > 0 else None
+    if Q is None:
+        return np.eye(I_tilde.shape[-1]), 0.0
+    return _similarity(Q)[0], fraction * lo
+
+
+def certify_polytopic(K: np.ndarray, I_tilde: np.ndarray, decay: float = 0.0, bisect: bool = True) -> dict[str, Any]:
+    """Polytopic LMI certificate of K over the convex hull of the samples (N, n, n).
+
+    With ``W = K S``: maximise t with ``(A + alpha I + B_i K) S + S (...)^T <= -t I`` at an
+    active set of samples grown until every sample satisfies it, ``trace S = 1``; t > 0
+    certifies one quadratic Lyapunov function for every B in the hull (so also for
+    time-varying B there). With ``bisect``, also the largest such alpha (10 more solves).
+    """
+    K = np.asarray(K, dtype=float)
+    n = I_tilde.shape[-1]
+    A, _ = control.error_dynamics_matrices(n)
+
+    def margin(alpha: float) -> tuple[float, int]:
+        active = _initial_active(I_tilde)
+        for _ in range(ACTIVE_ROUNDS):
+            S = cp.Variable((3 * n, 3 * n), symmetric=True, name="S")
+            t = cp.Variable(name="t")
+            cons = [S >> 0, cp.trace(S) == 1]
+            for Bi in _state_B(I_tilde[active]):
+                X = (A + alpha * np.eye(3 * n) + Bi @ K) @ S
+                cons.append(0.5 * ((X + X.T) + (X + X.T).T) << -t * np.eye(3 * n))
+            prob = cp.Problem(cp.Maximize(t), cons)
+            _solve(prob, "the polytopic LMI certificate of K")
+            Sv = np.asarray(S.value)
+            X = (A + alpha * np.eye(3 * n) + _state_B(I_tilde) @ K) @ Sv
+            worst = np.linalg.eigvalsh(X + np.swapaxes(X, -1, -2))[:, -1]
+            grown = _grow(active, worst, -float(t.value) + 1e-9)
+            if grown is None:
+                return float(t.value), len(active)
+            active = grown
+        return -np.inf, len(active)
+
+    form = "LMI (15), polytopic over the samples' hull (active set)"
+    try:
+        m0, size = margin(decay)
+    except LMIError as exc:
+        return {"formulation": form, "feasible": False, "margin": None, "note": str(exc)}
+    result: dict[str, Any] = {"formulation": form, "feasible": m0 > STRICT, "margin": m0, "active_samples": size}
+    if result["feasible"] and bisect:
+        lo, hi = decay, 5.0
+        for _ in range(10):
+            mid = 0.5 * (lo + hi)
+            try:
+                ok = margin(mid)[0] > STRICT
             except LMIError:
                 ok = False
             lo, hi = (mid, hi) if ok else (lo, mid)
@@ -683,9 +797,11 @@ def design(
     return _design_from_samples(samples, options, given_K, cover_method, full_design, t0, {"paper": PAPER_POLES})
 
 
-#: Joints 2 and 3 of :meth:`PlanarChain.three_link` [rad]: sin q2 >= 0.5 keeps the pose Jacobian
+#: Joints 2 and 3 of :meth:`PlanarChain.three_link` [rad]: sin q2 >= 0.56 keeps the pose Jacobian
 #: (det J = l1 l2 sin q2) well-conditioned; q3 spans a wrist range of +- 1 rad.
 THREE_LINK_JOINT_RANGES: tuple[tuple[float, float], ...] = ((0.6, 2.4), (-1.0, 1.0))
+#: Default decay rate of a chain design [1/s] (0.25, the paper's, is infeasible for the 3-link arm at +- 10 %).
+CHAIN_DECAY = 0.1
 
 
 def design_for_chain(
@@ -699,13 +815,17 @@ def design_for_chain(
     given_K: np.ndarray | None = None,
     cover_method: CoverMethod = "sdp",
 ) -> tuple[dict[str, Any], np.ndarray]:
-    """:func:`design` for an n-link chain: K (n_out, 3 n_out), its report and pole cloud (N, 3 n_out).
+    """Synthesise (or check) K (n_out, 3 n_out) for an n-link chain; its report and pole cloud (N, 3 n_out).
 
     Samples of :func:`sample_chain_uncertainty` (estimates +- ``pct`` of ``arm``'s base
     parameters and lengths, joints 2..n in ``joint_ranges``, default
-    :data:`THREE_LINK_JOINT_RANGES` for 3 links). Raises CoverError or LMIError.
+    :data:`THREE_LINK_JOINT_RANGES` for 3 links). For a K of identical blocks the
+    design runs on the samples transformed by :func:`output_similarity` (same poles,
+    and the certificate carries over); the certificate is :func:`certify_polytopic`,
+    and the norm-bounded LMI (15) over the cover is reported as well. The pole cloud
+    is of the untransformed samples. Raises LMIError.
     """
-    options = options or SynthesisOptions()
+    options = options or SynthesisOptions(decay=CHAIN_DECAY)
     if joint_ranges is None:
         if arm.n != 3:
             raise ValueError("joint_ranges are needed for an arm that is not 3-link")
@@ -713,17 +833,63 @@ def design_for_chain(
     t0 = time.perf_counter()
     full_design = given_K is None and options.structure == "full"
     samples = sample_chain_uncertainty(arm, task, joint_ranges, n, seed, pct, random_q1=full_design)
-    arm_report = {
-        "masses_kg": list(arm.masses),
-        "lengths_m": list(arm.lengths),
-        "com_m": list(arm.com),
-        "inertias_kgm2": list(arm.inertias),
-        "base_parameters": arm.base_parameters().tolist(),
-        "task": task,
-        "pct": pct,
-        "joint_ranges_rad": [list(r) for r in samples.joint_ranges],
+    n_out = samples.I_tilde.shape[-1]
+    isotropic = is_block_isotropic(given_K) if given_K is not None else options.structure == "isotropic"
+    T, delta = output_similarity(samples.I_tilde) if isotropic else (np.eye(n_out), 0.0)
+    It = T @ samples.I_tilde @ np.linalg.inv(T)
+    cover = fit_cover(It, cover_method, check=False)
+    vertices = hull_vertices(It) if uses_hull(n_out) else None
+    if given_K is None:
+        res = synthesise(cover, options, vertices, It)
+        K = res.K
+        method: dict[str, Any] = {"kind": "synthesised", **options.as_dict(), "solve_time_s": res.solve_time_s}
+        if res.extras:
+            method["active_set"] = res.extras
+    else:
+        K = np.asarray(given_K, dtype=float)
+        method = {"kind": "given"}
+    synth_s = time.perf_counter() - t0
+    certificate = certify_polytopic(K, It)
+    norm_bounded = (
+        certify(K, cover, bisect=False)
+        if cover.excludes_singular
+        else {"feasible": False, "note": "the cover contains a singular B: no K can be certified by it"}
+    )
+    poles = pole_cloud(K, samples.I_tilde)
+    eig = np.linalg.eigvals(samples.I_tilde)
+    sv = np.linalg.svd(samples.I_tilde, compute_uv=False)
+    report: dict[str, Any] = {
+        "K": K.tolist(),
+        "method": method,
+        "output_similarity": {"T": T.tolist(), "delta": delta},
+        "cover": cover.as_dict(),
+        "certificate": certificate,
+        "norm_bounded_certificate": norm_bounded,
+        "poles": pole_stats(poles, K),
+        "block_isotropic": is_block_isotropic(K),
+        "samples": {
+            "n": n,
+            "seed": seed,
+            "random_q1": full_design,
+            "I_tilde_eig_real_range": [float(eig.real.min()), float(eig.real.max())],
+            "I_tilde_eig_max_imag": float(np.abs(eig.imag).max()),
+            "I_tilde_singular_value_range": [float(sv.min()), float(sv.max())],
+        },
+        "arm": {
+            "masses_kg": list(arm.masses),
+            "lengths_m": list(arm.lengths),
+            "com_m": list(arm.com),
+            "inertias_kgm2": list(arm.inertias),
+            "base_parameters": arm.base_parameters().tolist(),
+            "task": task,
+            "pct": pct,
+            "joint_ranges_rad": [list(r) for r in samples.joint_ranges],
+        },
+        "time_s": {"sampling_and_synthesis": synth_s, "total": time.perf_counter() - t0},
     }
-    return _design_from_samples(samples, options, given_K, cover_method, full_design, t0, {"arm": arm_report})
+    if not report["block_isotropic"]:
+        report["poles_random_q1"] = pole_stats(pole_cloud(K, random_q1_samples(samples, seed + 1)), K)
+    return report, poles
 
 
 def uncertified_reason(report: dict[str, Any]) -> str | None:
