@@ -11,6 +11,7 @@ from scipy import signal
 from typer.testing import CliRunner
 
 from robustrack import control, gain
+from robustrack.chain import PlanarChain
 from robustrack.cli import app
 from robustrack.config import Scenario, load_scenario
 from robustrack.runner import execute
@@ -161,3 +162,174 @@ def test_full_gain_is_designed_over_random_shoulder_angles() -> None:
     report, _ = gain.design(Scenario(), n=3000, seed=2, options=gain.SynthesisOptions(structure="full"))
     assert not report["block_isotropic"] and report["samples"]["random_q1"]
     assert report["poles_random_q1"]["max_real"] < -0.25 + 1e-3
+
+
+# ----------------------------------------------------------------------------- any output dimension, n-link chains
+
+#: The default synthesis before the n-output generalisation (commit 13e3e53, 10,000 samples, seed 0).
+TODAY_DEFAULT = {"K": (-3.948227397204022, -1.9741139922471866, -0.3290190195409312), "margin": 0.014558246341212241}
+
+
+def _error_dynamics_by_hand(n: int) -> tuple[np.ndarray, np.ndarray]:
+    """A (3n, 3n) and B0 (3n, n) written out: e'' integrates the input, e' integrates e'', e integrates e'."""
+    A = np.zeros((3 * n, 3 * n))
+    B0 = np.zeros((3 * n, n))
+    for i in range(n):
+        A[n + i, i] = A[2 * n + i, n + i] = 1.0
+        B0[i, i] = 1.0
+    return A, B0
+
+
+@pytest.mark.parametrize("n", [1, 2, 3, 4])
+def test_error_dynamics_kron_structure(n: int) -> None:
+    A, B0 = control.error_dynamics_matrices(n)
+    A_ref, B_ref = _error_dynamics_by_hand(n)
+    np.testing.assert_array_equal(A, A_ref)
+    np.testing.assert_array_equal(B0, B_ref)
+
+
+def test_two_output_design_equals_todays() -> None:
+    """The generic n-output code at n_out = 2 gives the gain and certificate of the 2-output code it replaced."""
+    report, _ = gain.design(Scenario())
+    K = np.asarray(report["K"])
+    assert K.shape == (2, 6)
+    np.testing.assert_allclose(K[0, [0, 2, 4]], TODAY_DEFAULT["K"], rtol=1e-6)
+    np.testing.assert_allclose(K[1, [1, 3, 5]], TODAY_DEFAULT["K"], rtol=1e-6)
+    assert report["certificate"]["margin"] == pytest.approx(TODAY_DEFAULT["margin"], rel=1e-4)
+
+
+def test_active_set_equals_the_hull_for_two_outputs(samples: gain.UncertaintySamples, monkeypatch) -> None:
+    """The active-set route (used for n_out > 2) reaches the hull route's cover and gain to solver tolerance."""
+    hull_cover = gain.fit_cover(samples.I_tilde)
+    opts = gain.SynthesisOptions()
+    hull_K = gain.synthesise(hull_cover, opts, gain.hull_vertices(samples.I_tilde)).K
+    monkeypatch.setattr(gain, "HULL_MAX_DIM", 0)
+    assert not gain.uses_hull(2)
+    cover = gain.fit_cover(samples.I_tilde)
+    res = gain.synthesise(cover, opts, samples=samples.I_tilde)
+    np.testing.assert_allclose(cover.B0, hull_cover.B0, atol=1e-4)
+    np.testing.assert_allclose(cover.D @ cover.D.T, hull_cover.D @ hull_cover.D.T, atol=1e-4)
+    np.testing.assert_allclose(res.K, hull_K, rtol=1e-4, atol=1e-6)
+    assert res.extras["active_samples"] < len(gain.hull_vertices(samples.I_tilde))
+
+
+def _chain_like_scenario(sc: Scenario, n: int, seed: int) -> gain.UncertaintySamples:
+    return gain.sample_chain_uncertainty(
+        PlanarChain.from_scenario(sc),
+        "position",
+        [gain.elbow_range(sc)],
+        n,
+        seed,
+        hat_center=sc.prior_mean()[4:],
+        hat_half=sc.prior_std()[4:],
+        true_params=sc.true_params(),
+    )
+
+
+def test_chain_samples_equal_todays_for_two_links(samples: gain.UncertaintySamples) -> None:
+    """chain.py's I~ with the scenario's prior and elbow range: the same draws, samples to 1e-12, the same cover."""
+    sc = Scenario()
+    generic = _chain_like_scenario(sc, 3000, 1)
+    np.testing.assert_array_equal(generic.params_hat, samples.params_hat)
+    np.testing.assert_array_equal(generic.q, samples.q)
+    np.testing.assert_allclose(generic.I_tilde, samples.I_tilde, rtol=0, atol=1e-12)
+    # The arm's own base parameters (from masses, lengths, inertias) are the scenario's truth.
+    own = gain.sample_chain_uncertainty(
+        PlanarChain.from_scenario(sc),
+        "position",
+        [gain.elbow_range(sc)],
+        3000,
+        1,
+        hat_center=sc.prior_mean()[4:],
+        hat_half=sc.prior_std()[4:],
+    )
+    np.testing.assert_allclose(own.I_tilde, samples.I_tilde, rtol=0, atol=1e-12)
+    a, b = gain.fit_cover(generic.I_tilde), gain.fit_cover(samples.I_tilde)
+    np.testing.assert_allclose(a.B0, b.B0, atol=1e-6)
+    np.testing.assert_allclose(a.D, b.D, atol=1e-6)
+
+
+def _independent_I_tilde(arm: PlanarChain, s: gain.UncertaintySamples) -> np.ndarray:
+    """J M^-1 M^ J^^-1 by explicit inverses, from the sampled joints and estimates."""
+    from robustrack import chain
+
+    beta, L = arm.base_parameters(), np.asarray(arm.lengths)
+    J = chain.jacobian(s.q, L, "pose")
+    Jh = chain.jacobian(s.q, s.params_hat[:, 5:], "pose")
+    M = chain.mass_matrix(s.q, beta, L)
+    Mh = chain.mass_matrix(s.q, s.params_hat[:, :5], s.params_hat[:, 5:])
+    return J @ np.linalg.inv(M) @ Mh @ np.linalg.inv(Jh)
+
+
+@pytest.fixture(scope="module")
+def three_link() -> tuple[dict, np.ndarray]:
+    return gain.design_for_chain(PlanarChain.three_link(), "pose", 0.1, n=3000, seed=3)
+
+
+def test_three_link_gain_is_certified_and_every_sample_hurwitz(three_link: tuple[dict, np.ndarray]) -> None:
+    report, _ = three_link
+    K = np.asarray(report["K"])
+    assert K.shape == (3, 9) and report["block_isotropic"]
+    cert = report["certificate"]
+    assert cert["feasible"] and cert["margin"] > gain.STRICT
+    assert cert["max_certified_decay"] > 0.09
+    arm = PlanarChain.three_link()
+    s = gain.sample_chain_uncertainty(arm, "pose", gain.THREE_LINK_JOINT_RANGES, 3000, 3, 0.1)
+    It = _independent_I_tilde(arm, s)
+    assert np.abs(np.linalg.eigvals(It).imag).max() > 0.05  # complex eigenvalues: more than the 2-link case
+    A, _ = _error_dynamics_by_hand(3)
+    B = np.zeros((len(It), 9, 3))
+    B[:, :3, :] = It
+    poles = np.linalg.eigvals(A + B @ K)
+    assert poles.real.max() < -0.1 * (1 - 1e-3)  # the design's decay rate, at every sample
+    assert poles.real.max() == pytest.approx(report["poles"]["slowest"], rel=1e-9)
+
+
+def test_three_link_nominal_poles_are_the_per_axis_cubic(three_link: tuple[dict, np.ndarray]) -> None:
+    """With I~ = I (exact estimates) and K = k (x) I, each output's loop is s^3 - k2 s^2 - k1 s - k0."""
+    report, _ = three_link
+    K = np.asarray(report["K"])
+    arm = PlanarChain.three_link()
+    from robustrack import chain
+
+    beta, L = arm.base_parameters(), np.asarray(arm.lengths)
+    q = np.array([0.0, 1.5, 0.3])
+    It = chain.input_gain_matrix(q, beta, L, beta, L, "pose")
+    np.testing.assert_allclose(It, np.eye(3), atol=1e-12)
+    A, B0 = _error_dynamics_by_hand(3)
+    poles = np.linalg.eigvals(A + B0 @ It @ K)
+    k2, k1, k0 = K[0, 0], K[0, 3], K[0, 6]
+    roots = np.repeat(np.roots([1.0, -k2, -k1, -k0]), 3)
+    np.testing.assert_allclose(np.sort_complex(np.round(poles, 7)), np.sort_complex(np.round(roots, 7)), atol=1e-6)
+    nominal = np.array([complex(*p) for p in report["poles"]["nominal"]])
+    np.testing.assert_allclose(np.sort_complex(np.round(nominal, 7)), np.sort_complex(np.round(roots, 7)), atol=1e-6)
+
+
+def test_output_similarity_makes_every_symmetric_part_positive() -> None:
+    arm = PlanarChain.three_link()
+    s = gain.sample_chain_uncertainty(arm, "pose", gain.THREE_LINK_JOINT_RANGES, 2000, 4, 0.1)
+    X = s.I_tilde + np.swapaxes(s.I_tilde, -1, -2)
+    assert np.linalg.eigvalsh(X)[:, 0].min() < 0  # untransformed: some symmetric parts indefinite
+    T, delta = gain.output_similarity(s.I_tilde)
+    assert delta > 0
+    Y = T @ s.I_tilde @ np.linalg.inv(T)
+    assert 0.5 * np.linalg.eigvalsh(Y + np.swapaxes(Y, -1, -2))[:, 0].min() >= delta - 1e-6
+    # A K of identical blocks has the same poles on the transformed samples.
+    K = np.kron(PAPER_K[:1, ::2], np.eye(3))
+    np.testing.assert_allclose(
+        np.sort(gain.pole_cloud(K, Y[:50]).real, axis=-1),
+        np.sort(gain.pole_cloud(K, s.I_tilde[:50]).real, axis=-1),
+        atol=1e-8,
+    )
+
+
+def test_polytopic_certificate_rejects_a_destabilising_gain_and_accepts_the_papers(
+    samples: gain.UncertaintySamples,
+) -> None:
+    """Three outputs with I~ = lambda I down to 0.02: the paper's K (as k (x) I) is unstable there (lambda* = 0.047)."""
+    K3 = np.kron(PAPER_K[:1, ::2], np.eye(3))
+    lams = np.linspace(0.02, 1.0, 50)[:, None, None] * np.eye(3)
+    assert gain.pole_cloud(K3, lams).real.max() > 0
+    assert gain.certify_polytopic(K3, lams, bisect=False)["feasible"] is False
+    assert gain.certify_polytopic(K3, lams[10:], bisect=False)["feasible"] is True  # lambda >= 0.22
+    assert gain.certify_polytopic(PAPER_K, samples.I_tilde, bisect=False)["feasible"] is True
