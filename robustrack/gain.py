@@ -630,9 +630,11 @@ def certify_polytopic(K: np.ndarray, I_tilde: np.ndarray, decay: float = 0.0, bi
     """Polytopic LMI certificate of K over the convex hull of the samples (N, n, n).
 
     With ``W = K S``: maximise t with ``(A + alpha I + B_i K) S + S (...)^T <= -t I`` at an
-    active set of samples grown until every sample satisfies it, ``trace S = 1``; t > 0
-    certifies one quadratic Lyapunov function for every B in the hull (so also for
-    time-varying B there). With ``bisect``, also the largest such alpha (10 more solves).
+    active set of samples grown until every sample satisfies it, ``trace S = 1``. The
+    margin is checked with numpy on the solver's S (S > 0, and the largest eigenvalue
+    over all samples): > 0 certifies one quadratic Lyapunov function for every B in
+    the hull (the LMI is affine in B; so also for time-varying B there). With ``bisect``,
+    also the largest such alpha (10 more solves).
     """
     K = np.asarray(K, dtype=float)
     n = I_tilde.shape[-1]
@@ -648,13 +650,17 @@ def certify_polytopic(K: np.ndarray, I_tilde: np.ndarray, decay: float = 0.0, bi
                 X = (A + alpha * np.eye(3 * n) + Bi @ K) @ S
                 cons.append(0.5 * ((X + X.T) + (X + X.T).T) << -t * np.eye(3 * n))
             prob = cp.Problem(cp.Maximize(t), cons)
-            _solve(prob, "the polytopic LMI certificate of K")
-            Sv = np.asarray(S.value)
+            # Any S will do: the margin returned is the one checked here, whatever the solver's status.
+            _solve(prob, "the polytopic LMI certificate of K", accept_inaccurate=True)
+            Sv = 0.5 * (S.value + S.value.T)
+            Sv = Sv / np.trace(Sv)
+            if np.linalg.eigvalsh(Sv)[0] <= 0.0:
+                return -np.inf, len(active)
             X = (A + alpha * np.eye(3 * n) + _state_B(I_tilde) @ K) @ Sv
             worst = np.linalg.eigvalsh(X + np.swapaxes(X, -1, -2))[:, -1]
-            grown = _grow(active, worst, -float(t.value) + 1e-9)
+            grown = _grow(active, worst, max(-float(t.value), -float(worst[active].max())) + 1e-9)
             if grown is None:
-                return float(t.value), len(active)
+                return -float(worst.max()), len(active)
             active = grown
         return -np.inf, len(active)
 
