@@ -827,8 +827,9 @@ def design_for_chain(
     parameters and lengths, joints 2..n in ``joint_ranges``, default
     :data:`THREE_LINK_JOINT_RANGES` for 3 links). For a K of identical blocks the
     design runs on the samples transformed by :func:`output_similarity` (same poles,
-    and the certificate carries over); the certificate is :func:`certify_polytopic`,
-    and the norm-bounded LMI (15) over the cover is reported as well. The pole cloud
+    and the certificate carries over); the certificate is :func:`certify_polytopic`
+    on the original or the transformed samples, whichever solve gives the larger
+    margin, and the norm-bounded LMI (15) over the cover is reported as well. The pole cloud
     is of the untransformed samples. Raises LMIError.
     """
     options = options or SynthesisOptions(decay=CHAIN_DECAY)
@@ -855,7 +856,11 @@ def design_for_chain(
         K = np.asarray(given_K, dtype=float)
         method = {"kind": "given"}
     synth_s = time.perf_counter() - t0
-    certificate = certify_polytopic(K, It)
+    # Either set's certificate holds for the other when K has identical blocks; they differ only numerically.
+    candidates = {"original": samples.I_tilde, "transformed": It} if isotropic else {"original": samples.I_tilde}
+    margins = {k: certify_polytopic(K, v, bisect=False)["margin"] for k, v in candidates.items()}
+    best = max(margins, key=lambda k: -np.inf if margins[k] is None else margins[k])
+    certificate = {**certify_polytopic(K, candidates[best]), "samples": best}
     norm_bounded = (
         certify(K, cover, bisect=False)
         if cover.excludes_singular
