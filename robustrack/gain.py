@@ -13,6 +13,14 @@ The only module that imports cvxpy. Pieces, each a pure function:
   largest certified decay rate.
 * :func:`pole_cloud` and :func:`pole_stats`: eigenvalues of ``A + B_i K`` over
   every sample, as in the paper's Fig. 2.
+* :func:`sample_chain_uncertainty`, :func:`output_similarity`,
+  :func:`certify_polytopic` and :func:`design_for_chain`: the same for an n-link
+  chain (robustrack/chain.py), e.g. the 3-link arm with pose output.
+
+Everything works for any output dimension n_out: samples (N, n_out, n_out),
+error state (3 n_out,), ``A = A1 (x) I``, ``B0 = b1 (x) I``, K (n_out, 3 n_out);
+n_out = 2 is the paper's (x, y). Polytopes are convex hulls for n_out = 2 and
+active sets of samples beyond (docs/gain.md).
 
 Pole regions are Chilali-Gahinet LMI regions ``L (x) S + M (x) (A_cl S) +
 M^T (x) (A_cl S)^T < 0``; with the norm-bounded uncertainty each region gets
