@@ -136,7 +136,7 @@ def setup() -> Any:
 #: LoopParams fields that shape the program (branches, loop counts); every other field is a number or
 #: an array passed in at run time, so scenarios that differ only in numbers share one compilation.
 STATIC_FIELDS = {
-    closed_loop.LoopParams: ("substeps", "filter", "kind", "joint_on", "pos_on", "reuse_sigma", "full_cov"),
+    closed_loop.LoopParams: ("substeps", "filter", "kind", "layout", "sensors", "reuse_sigma", "full_cov"),
     closed_loop.TrialParams: (),
     reference.PathParams: (),
     ukf.UKFWeights: ("n", "wc0_negative"),
@@ -191,7 +191,7 @@ def device_description() -> str:
 def run_jax(
     scenario: Scenario,
     trial: closed_loop.TrialParams,
-    noise_chunks: Callable[[int], np.ndarray],
+    noise_chunks: Callable[[int], dict[str, np.ndarray]],
     sinks: Sequence[Any],
     progress: Callable[[int], None] | None,
     chunk_steps: int,
@@ -240,7 +240,7 @@ def run_jax(
         {k: shard(np.moveaxis(v, 0, -1)) for k, v in closed_loop.init_carry(params, blk).items()} for blk in blocks
     ]
     trial_blocks = [blk.map(lambda a: shard(np.moveaxis(a, 0, -1)), replicate) for blk in blocks]
-    per_trial_inputs = ("noise", "corrupt")
+    per_trial_inputs = ("corrupt", *(closed_loop.noise_key(s.name) for s in params.sensors))
 
     # Few trials: longer chunks, since each chunk costs the host a fixed few ms (records, sinks).
     # S does not depend on the run's length (the loop runs only the real steps): no recompilation.
@@ -290,8 +290,10 @@ def run_jax(
         nonlocal compiled, compile_s
         S_real = min(S, n_records - c0)
         k = np.arange(c0, c0 + S)
-        noise = np.zeros((S, 4, Tp))
-        noise[:S_real, :, :T] = np.moveaxis(noise_chunks(S_real), 1, -1)
+        noise = {}
+        for name, v in noise_chunks(S_real).items():  # per sensor (S_real, T, dim)
+            noise[closed_loop.noise_key(name)] = np.zeros((S, v.shape[-1], Tp))
+            noise[closed_loop.noise_key(name)][:S_real, :, :T] = np.moveaxis(v, 1, -1)
         corrupt = np.zeros((S, Tp), dtype=bool)
         for j in range(S_real):
             if c0 + j in corrupt_at:
@@ -304,7 +306,7 @@ def run_jax(
         block_xs = [
             {
                 **shared_xs,
-                "noise": shard(noise[..., i * B : (i + 1) * B]),
+                **{name: shard(v[..., i * B : (i + 1) * B]) for name, v in noise.items()},
                 "corrupt": shard(corrupt[:, i * B : (i + 1) * B]),
             }
             for i in range(n_blocks)

@@ -262,11 +262,20 @@ class PositionSensor(_Model):
     rate_hz: Pos = Field(100.0, description="sampling rate [Hz]; must divide the step rate 1/dt")
 
 
+class TachometerSensor(_Model):
+    """Joint-rate tachometers: ``[w1, w2] + v`` (not in the paper; off by default)."""
+
+    enabled: bool = Field(False, description="whether the joint-rate sensors are used")
+    std_rad_s: Std = Field(0.01, description="noise std of each joint rate [rad/s]")
+    rate_hz: Pos = Field(100.0, description="sampling rate [Hz]; must divide the step rate 1/dt")
+
+
 class Sensors(_Model):
-    """The sensor set. Both enabled is the paper's first study."""
+    """The sensor set. Joint and position enabled is the paper's first study."""
 
     joint: JointSensor = JointSensor()
     position: PositionSensor = PositionSensor()
+    tachometer: TachometerSensor = TachometerSensor()
 
 
 class Reference(_Model):
@@ -407,6 +416,11 @@ class FilterTuning(_Model):
         0.0, description="process-noise std per step on each joint rate [rad/s]"
     )
     param_noise_var: ParamNoise = Field(ParamNoise(), description="parameter random-walk variances per step")
+    estimated_params: tuple[Literal["a", "b", "d", "L1", "L2"], ...] = Field(
+        PARAM_NAMES,
+        description="model parameters the filter estimates, in state order after [q, w] (the paper: all five); "
+        "the others are held at their prior estimate",
+    )
     update_sigma_points: Literal["redraw", "propagated"] = Field(
         "redraw",
         description="sigma points of the position update: 'redraw' from the predicted mean and covariance "
@@ -534,7 +548,7 @@ class Scenario(_Model):
             *self._check_prior(),
             *self._check_uncertainty(),
         ]
-        if self.mode == "filter" and not (self.sensors.joint.enabled or self.sensors.position.enabled):
+        if self.mode == "filter" and not any(getattr(self.sensors, n).enabled for n in type(self.sensors).model_fields):
             problems.append("sensors: mode 'filter' needs at least one enabled sensor")
         if problems:
             raise ValueError("\n".join(problems))
@@ -581,7 +595,9 @@ class Scenario(_Model):
         return int(factor * per_trial + BASE_MEMORY + max(0, workers - 1) * WORKER_MEMORY)
 
     def _memory_numpy(self) -> int:
-        n = len(STATE_NAMES)
+        from robustrack.layout import StateLayout  # layout imports nothing of config at run time
+
+        n = StateLayout.from_scenario(self).n_state
         per_record = 10 + (2 * n + 7 + (n * n if self.simulation.log_full_covariance else 0)) * (self.mode == "filter")
         carry = 4 + n + n * n + (2 * n + 1) * n + 8
         per_trial = 8 * (3 * CHUNK_STEPS * per_record + 3 * carry + 64)
@@ -598,7 +614,8 @@ class Scenario(_Model):
                 f"simulation.duration_s: {sim.duration_s} s is not a whole number of steps of dt_s = {sim.dt_s} s"
             )
         step_rate = 1.0 / sim.dt_s
-        for name, sensor in (("joint", self.sensors.joint), ("position", self.sensors.position)):
+        for name in type(self.sensors).model_fields:
+            sensor = getattr(self.sensors, name)
             if self.mode == "perfect" or not sensor.enabled:
                 continue  # unused sensors need no valid rate
             ratio = step_rate / sensor.rate_hz
@@ -734,12 +751,15 @@ class Scenario(_Model):
         return np.asarray(self.plant.params(), dtype=float)
 
     def prior_mean(self) -> np.ndarray:
-        """Initial estimate of the 9 augmented states (9,), offsets resolved against the truth."""
+        """Initial estimate of [q, w] and of every model parameter (2n + n_model,), offsets resolved against the truth.
+
+        The paper's 9 states; the filter takes the entries of its layout (:meth:`StateLayout.from_full`).
+        """
         params = [p.mean(t) for p, t in zip(self.prior.param_priors(), self.plant.params(), strict=True)]
         return np.asarray([*self.prior.q_rad, *self.prior.w_rad_s, *params], dtype=float)
 
     def prior_std(self) -> np.ndarray:
-        """Initial standard deviations of the 9 augmented states (9,)."""
+        """Initial standard deviations of [q, w] and of every model parameter (2n + n_model,), as :meth:`prior_mean`."""
         stds = [p.std for p in self.prior.param_priors()]
         return np.asarray([*self.prior.q_std_rad, *self.prior.w_std_rad_s, *stds], dtype=float)
 

@@ -43,6 +43,7 @@ from scipy.spatial import ConvexHull, QhullError
 from robustrack import chain, control, interrupt
 from robustrack.chain import PlanarChain
 from robustrack.config import Scenario
+from robustrack.layout import StateLayout
 
 __all__ = [
     "THREE_LINK_JOINT_RANGES",
@@ -111,14 +112,18 @@ def sample_uncertainty(
     uniformly in [0, 2 pi) (needed for a K that is not block-isotropic); else q1 = 0.
     """
     rng = np.random.default_rng(seed)
-    mean, half = scenario.prior_mean()[4:], scenario.prior_std()[4:]
-    p_hat = mean + half * rng.uniform(-1.0, 1.0, size=(n, 5))
+    lay = StateLayout.from_scenario(scenario)
+    # Every model parameter's estimate varies (one the filter does not estimate sits at its prior mean, inside).
+    model = slice(lay.n_joint_state, None)
+    mean, half = scenario.prior_mean()[model], scenario.prior_std()[model]
+    p_hat = mean + half * rng.uniform(-1.0, 1.0, size=(n, lay.n_model))
     lo, hi = elbow_range(scenario)
     q2 = rng.uniform(lo, hi, size=n)
     q1 = rng.uniform(0.0, 2 * np.pi, size=n) if random_q1 else np.zeros(n)
     q = np.stack([q1, q2], axis=-1)
     p = scenario.true_params()
-    It = control.input_gain_matrix(q, p[:3], p[3:], p_hat[:, :3], p_hat[:, 3:])
+    dyn, lengths = lay.model_dynamics, lay.model_lengths
+    It = control.input_gain_matrix(q, p[dyn], p[lengths], p_hat[:, dyn], p_hat[:, lengths])
     return UncertaintySamples(I_tilde=It, q=q, params_hat=p_hat, seed=seed, elbow_range=(lo, hi))
 
 

@@ -19,6 +19,7 @@ import h5py
 import numpy as np
 
 from robustrack import __version__, interrupt, jsonout
+from robustrack.layout import StateLayout
 from robustrack.outpath import Claim, DiskFullError, claim, free_bytes, looks_like, printable, write_failure
 
 __all__ = [
@@ -28,8 +29,10 @@ __all__ = [
     "RunLog",
     "is_gain_file",
     "is_log",
+    "log_layout",
     "read_log",
     "read_pole_cloud",
+    "trailing_shape",
     "write_gain_file",
     "write_pole_cloud",
     "write_text_atomic",
@@ -38,25 +41,38 @@ __all__ = [
 #: Bump when the layout changes in a way older readers cannot follow.
 SCHEMA_VERSION = 1
 
-# Per-record series: name -> (group/dataset path, trailing shape, description with units).
-SERIES: dict[str, tuple[str, tuple[int, ...], str, bool]] = {
-    # name: (path, trailing shape, description, per-trial)
-    "q": ("truth/q", (2,), "true joint angles [rad]", True),
-    "w": ("truth/w", (2,), "true joint rates [rad/s]", True),
-    "z": ("truth/z", (2,), "true end-effector position [m]", True),
-    "z_ref": ("reference/z", (2,), "reference position [m]", False),
-    "dz_ref": ("reference/dz", (2,), "reference velocity [m/s]", False),
-    "ddz_ref": ("reference/ddz", (2,), "reference acceleration [m/s^2]", False),
-    "u": ("control/u", (2,), "applied joint torque [N m]", True),
-    "e_int": ("control/e_int", (2,), "integral of the estimated position error [m s]", True),
-    "x_hat": ("estimate/x", (9,), "estimate [q1, q2, w1, w2, a, b, d, L1, L2]", True),
-    "P_diag": ("estimate/P_diag", (9,), "diagonal of the estimate covariance", True),
-    "P": ("estimate/P", (9, 9), "full estimate covariance", True),
-    "nees": ("estimate/nees", (), "normalised estimation error squared of the 9 states [-]", True),
-    "z_hat": ("estimate/z", (2,), "estimated end-effector position g(q^; L1^, L2^) [m]", True),
-    "y_joint": ("measurements/joint", (2,), "joint-sensor measurement [rad], NaN where none", True),
-    "y_pos": ("measurements/position", (2,), "position-sensor measurement [m], NaN where none", True),
+# Per-record series: name -> (group/dataset path, trailing shape, description with units, per-trial). A
+# trailing shape's entries are sizes or the names of the layout's sizes (:func:`trailing_shape`): "n_joints",
+# "n_task", "n_state" (robustrack.layout.StateLayout).
+SERIES: dict[str, tuple[str, tuple[int | str, ...], str, bool]] = {
+    "q": ("truth/q", ("n_joints",), "true joint angles [rad]", True),
+    "w": ("truth/w", ("n_joints",), "true joint rates [rad/s]", True),
+    "z": ("truth/z", ("n_task",), "true end-effector position [m]", True),
+    "z_ref": ("reference/z", ("n_task",), "reference position [m]", False),
+    "dz_ref": ("reference/dz", ("n_task",), "reference velocity [m/s]", False),
+    "ddz_ref": ("reference/ddz", ("n_task",), "reference acceleration [m/s^2]", False),
+    "u": ("control/u", ("n_joints",), "applied joint torque [N m]", True),
+    "e_int": ("control/e_int", ("n_task",), "integral of the estimated position error [m s]", True),
+    "x_hat": ("estimate/x", ("n_state",), "estimate, states named by the root attribute state_names", True),
+    "P_diag": ("estimate/P_diag", ("n_state",), "diagonal of the estimate covariance", True),
+    "P": ("estimate/P", ("n_state", "n_state"), "full estimate covariance", True),
+    "nees": ("estimate/nees", (), "normalised estimation error squared of the estimated states [-]", True),
+    "z_hat": ("estimate/z", ("n_task",), "estimated end-effector position g(q^; L1^, L2^) [m]", True),
+    "y_joint": ("measurements/joint", ("n_joints",), "joint-sensor measurement [rad], NaN where none", True),
+    "y_pos": ("measurements/position", ("n_task",), "position-sensor measurement [m], NaN where none", True),
+    "y_rate": ("measurements/tachometer", ("n_joints",), "joint-rate measurement [rad/s], NaN where none", True),
 }
+
+
+def trailing_shape(name: str, layout: StateLayout) -> tuple[int, ...]:
+    """The trailing shape of series ``name`` in a run of state layout ``layout``."""
+    return tuple(d if isinstance(d, int) else int(getattr(layout, d)) for d in SERIES[name][1])
+
+
+def log_layout(attrs: dict[str, Any]) -> StateLayout:
+    """The state layout of a log: from its ``state_names`` attribute (the paper's 9 states in older logs)."""
+    names = attrs.get("state_names")
+    return StateLayout() if names is None else StateLayout.from_names(json.loads(names))
 
 
 class LogError(Exception):
@@ -164,12 +180,12 @@ class LogWriter:
         return self.file
 
     def _dataset(self, name: str, value: np.ndarray) -> h5py.Dataset:
-        path, trail, desc, per_trial = SERIES[name]
+        path, _, desc, per_trial = SERIES[name]
         f = self._open()
         if path in f:
             return f[path]
         lead = (self.n_logged, self.trials) if per_trial else (self.n_logged,)
-        shape = (*lead, *trail)
+        shape = (*lead, *value.shape[len(lead) :])  # the record's own trailing shape (from the run's layout)
         rows = max(1, min(self.n_logged, (1 << 18) // max(1, int(np.prod(shape[1:])))))
         chunks = (min(rows, 1024), *shape[1:])
         ds = f.create_dataset(
@@ -290,6 +306,11 @@ class RunLog:
     status: list[str]
 
     @property
+    def layout(self) -> StateLayout:
+        """The layout of the estimated states (:func:`log_layout`)."""
+        return log_layout(self.attrs)
+
+    @property
     def scenario_yaml(self) -> str:
         return str(self.attrs["scenario_yaml"])
 
@@ -350,14 +371,15 @@ def _read_complete(path: Path, f: h5py.File) -> RunLog:
     time = np.asarray(f["time"][()], dtype=float)
     true_params = np.asarray(f["trials/true_params"][()], dtype=float)
     R, T = series["q"].shape[:2]
+    layout = log_layout(attrs)
     # Shapes that belong together (a crafted or damaged file need not have them).
-    if time.shape != (R,) or true_params.shape != (T, 5) or len(status) != T:
+    if time.shape != (R,) or true_params.shape != (T, layout.n_model) or len(status) != T:
         raise ValueError(
             f"inconsistent shapes: time {time.shape}, q {series['q'].shape}, true_params "
             f"{true_params.shape}, {len(status)} statuses"
         )
-    for name, (_, trail, _, per_trial) in SERIES.items():
-        if name in series and series[name].shape != ((R, T) if per_trial else (R,)) + trail:
+    for name, (_, _, _, per_trial) in SERIES.items():
+        if name in series and series[name].shape != ((R, T) if per_trial else (R,)) + trailing_shape(name, layout):
             raise ValueError(f"{SERIES[name][0]} has shape {series[name].shape}")
     metrics = json.loads(attrs["metrics_json"])
     if not isinstance(metrics, dict):

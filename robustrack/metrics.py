@@ -15,6 +15,7 @@ import numpy as np
 from scipy import stats
 
 from robustrack.config import PARAM_NAMES
+from robustrack.layout import StateLayout
 
 __all__ = [
     "METRICS",
@@ -56,7 +57,7 @@ METRICS: dict[str, tuple[str, str]] = {
     "position_estimate_error_max_m": ("m", "largest end-effector position estimation error"),
     "position_estimate_error_final_m": ("m", "mean end-effector position estimation error over the last 10 %"),
     "within_3sigma_fraction": ("1", "fraction of records with every state error inside 3 sigma"),
-    "nees_mean": ("1", "mean normalised estimation error squared of the 9 states"),
+    "nees_mean": ("1", "mean normalised estimation error squared of the estimated states (the paper: 9)"),
 }
 #: Per-parameter metrics: name -> long name; one value per parameter of PARAM_NAMES.
 PARAM_METRICS = {
@@ -93,15 +94,27 @@ def nees_band(n_states: int, trials: int, level: float = 0.95) -> tuple[float, f
     return float(lo / trials), float(hi / trials)
 
 
-def true_states(q: np.ndarray, w: np.ndarray, true_params: np.ndarray) -> np.ndarray:
-    """The 9 true augmented states (R, T, 9) from logged q, w (R, T, 2) and the trials' parameters (T, 5)."""
-    return np.concatenate([q, w, np.broadcast_to(true_params, (*q.shape[:-1], 5))], axis=-1)
+def true_states(q: np.ndarray, w: np.ndarray, true_params: np.ndarray, layout: StateLayout | None = None) -> np.ndarray:
+    """The true estimated states (R, T, n_state) from logged q, w (R, T, n) and the trials' parameters (T, n_model)."""
+    layout = StateLayout() if layout is None else layout
+    model = np.broadcast_to(true_params, (*q.shape[:-1], true_params.shape[-1]))
+    return layout.augment(np.concatenate([q, w], axis=-1), model)
 
 
 class MetricsAccumulator:
     """Running reductions over records ``0 .. n_records - 1`` of ``trials`` trials."""
 
-    def __init__(self, n_records: int, trials: int, dt: float, filter_mode: bool, final_fraction: float = 0.1):
+    def __init__(
+        self,
+        n_records: int,
+        trials: int,
+        dt: float,
+        filter_mode: bool,
+        final_fraction: float = 0.1,
+        layout: StateLayout | None = None,
+    ):
+        self.layout = StateLayout() if layout is None else layout
+        n = self.layout.n_state
         self.n_records = n_records
         self.trials = trials
         self.dt = dt
@@ -125,14 +138,14 @@ class MetricsAccumulator:
         self.nees_count = np.zeros(T)
         self.nees_avg_in_band = 0
         self.nees_avg_steps = 0
-        self.band = nees_band(9, trials)
-        self.last_x_hat = np.full((T, 9), np.nan)
-        self.last_P_diag = np.full((T, 9), np.nan)
-        self.last_truth = np.full((T, 9), np.nan)
+        self.band = nees_band(n, trials)
+        self.last_x_hat = np.full((T, n), np.nan)
+        self.last_P_diag = np.full((T, n), np.nan)
+        self.last_truth = np.full((T, n), np.nan)
         self.true_params: np.ndarray | None = None
 
     def set_truth(self, true_params: np.ndarray) -> None:
-        """The trials' true parameters (T, 5), needed for the estimation errors."""
+        """The trials' true model parameters (T, n_model), needed for the estimation errors."""
         self.true_params = np.asarray(true_params)
 
     def __call__(self, start: int, chunk: dict[str, np.ndarray]) -> None:
@@ -160,7 +173,7 @@ class MetricsAccumulator:
         est = np.linalg.norm(chunk["z_hat"] - chunk["z"], axis=-1)
         self.est_max = np.maximum(self.est_max, est.max(axis=0))
         self.est_final_sum += est[final].sum(axis=0)
-        truth = true_states(chunk["q"], chunk["w"], self.true_params)
+        truth = true_states(chunk["q"], chunk["w"], self.true_params, self.layout)
         err = chunk["x_hat"] - truth
         sd = np.sqrt(chunk["P_diag"])
         self.inside_count += np.all(np.abs(err) <= 3.0 * sd, axis=-1).sum(axis=0)
@@ -209,9 +222,11 @@ class MetricsAccumulator:
                 err = self.last_x_hat[i] - self.last_truth[i]
                 m["position_estimate_error_max_m"] = val(self.est_max[i])
                 m["position_estimate_error_final_m"] = val(self.est_final_sum[i] / n_final, complete)
-                m["param_error_final"] = {n: val(err[4 + j]) for j, n in enumerate(PARAM_NAMES)}
+                # A parameter the filter does not estimate has neither (None).
+                at = {n: self.layout.index(n) for n in PARAM_NAMES if self.layout.estimated(n)}
+                m["param_error_final"] = {n: val(err[at[n]]) if n in at else None for n in PARAM_NAMES}
                 m["param_std_final"] = {
-                    n: val(math.sqrt(self.last_P_diag[i, 4 + j])) for j, n in enumerate(PARAM_NAMES)
+                    n: val(math.sqrt(self.last_P_diag[i, at[n]])) if n in at else None for n in PARAM_NAMES
                 }
                 m["within_3sigma_fraction"] = val(self.inside_count[i] / self.n_records, complete)
                 m["nees_mean"] = val(self.nees_sum[i] / self.nees_count[i] if self.nees_count[i] else math.nan)

@@ -61,8 +61,24 @@ def _grid(rows: int, cols: int, height: float) -> tuple[Figure, np.ndarray]:
     return fig, axes
 
 
-def _truth9(log: RunLog) -> np.ndarray:
-    return true_states(log.series["q"], log.series["w"], log.true_params)
+def _truth(log: RunLog) -> np.ndarray:
+    """The true estimated states (R, T, n_state) of the log's layout."""
+    return true_states(log.series["q"], log.series["w"], log.true_params, log.layout)
+
+
+def _param_columns(log: RunLog, name: str) -> np.ndarray:
+    """Series ``name`` (R, T, n_state) as one column per model parameter (R, T, n_model), NaN if not estimated."""
+    lay, arr = log.layout, log.series[name]
+    out = np.full((*arr.shape[:-1], lay.n_model), np.nan)
+    for j, p in enumerate(lay.model_params):
+        if lay.estimated(p):
+            out[..., j] = arr[..., lay.index(p)]
+    return out
+
+
+def _tex(name: str) -> str:
+    """A parameter's name as TeX: 'a' -> '$a$', 'L1' -> '$L_1$'."""
+    return f"${name[0]}_{name[1:]}$" if name[1:].isdigit() else f"${name}$"
 
 
 def fig_tracking(log: RunLog, trial: int = 0) -> Figure:
@@ -126,15 +142,17 @@ def _err_band(a: plt.Axes, t: np.ndarray, err: np.ndarray, sd: np.ndarray, colou
 def fig_joint_estimation(log: RunLog, trial: int = 0) -> Figure:
     """Figs. 5, 8, 11: joint angle and rate estimation errors with their +-3 sigma bounds."""
     s, t = log.series, log.time
-    err = s["x_hat"][:, trial] - _truth9(log)[:, trial]
+    lay = log.layout
+    err = s["x_hat"][:, trial] - _truth(log)[:, trial]
     sd = np.sqrt(s["P_diag"][:, trial])
+    n = lay.n_joints
     with plt.rc_context(STYLE):
-        fig, ax = _grid(2, 2, 4.6)
-        labels = ("$q_1$", "$q_2$", "$\\omega_1$", "$\\omega_2$")
-        units = ("rad", "rad", "rad/s", "rad/s")
-        for i in range(4):
-            a = ax[i // 2, i % 2]
-            _err_band(a, t, err[:, i], sd[:, i], COLOURS[i % 2], labels[i])
+        fig, ax = _grid(2, n, 4.6)
+        labels = [f"$q_{i}$" for i in range(1, n + 1)] + [f"$\\omega_{i}$" for i in range(1, n + 1)]
+        units = ["rad"] * n + ["rad/s"] * n
+        for i in range(lay.n_joint_state):
+            a = ax[i // n, i % n]
+            _err_band(a, t, err[:, i], sd[:, i], COLOURS[i % n % len(COLOURS)], labels[i])
             a.set(xlabel="time [s]", ylabel=f"error [{units[i]}]", title=f"{labels[i]} estimation error")
             a.legend(loc="upper right")
             a.set_ylim(-6 * np.nanmedian(sd[:, i]) - 1e-12, 6 * np.nanmedian(sd[:, i]) + 1e-12)
@@ -144,43 +162,47 @@ def fig_joint_estimation(log: RunLog, trial: int = 0) -> Figure:
 
 def fig_parameters(log: RunLog, trial: int = 0) -> Figure:
     """Figs. 6, 9, 12: estimates against truth, their stds, errors of a, b, d and of L1, L2 with 3 sigma."""
-    s, t = log.series, log.time
-    est = s["x_hat"][:, trial, 4:]
-    sd = np.sqrt(s["P_diag"][:, trial, 4:])
+    t, lay = log.time, log.layout
+    est = _param_columns(log, "x_hat")[:, trial]
+    sd = np.sqrt(_param_columns(log, "P_diag")[:, trial])
     truth = log.true_params[trial]
     err = est - truth
+    dyn = range(lay.model_dynamics.start, lay.model_dynamics.stop)
+    lengths = range(lay.model_lengths.start, lay.model_lengths.stop)
+
+    def colour(j: int) -> str:
+        return COLOURS[(j - dyn.start if j in dyn else j - lengths.start) % len(COLOURS)]
+
     with plt.rc_context(STYLE):
         fig, ax = _grid(2, 2, 5.0)
         a = ax[0, 0]
-        for j, name in enumerate(PARAM_NAMES):
-            colour = COLOURS[j] if j < 3 else COLOURS[j - 3]
-            ls = "-" if j < 3 else "-."
-            a.plot(t, est[:, j], color=colour, ls=ls, label=f"${name}$" if j < 3 else f"$L_{j - 2}$")
-            a.axhline(truth[j], color=colour, ls=":", lw=0.7)
+        for j, name in enumerate(lay.model_params):
+            ls = "-" if j in dyn else "-."
+            a.plot(t, est[:, j], color=colour(j), ls=ls, label=_tex(name))
+            a.axhline(truth[j], color=colour(j), ls=":", lw=0.7)
         a.set(xlabel="time [s]", ylabel="estimate [kg m$^2$ or m]", title="(a) estimates (dotted: true)")
         a.legend(loc="center right", ncol=2)
         b = ax[0, 1]
-        for j, name in enumerate(PARAM_NAMES):
-            colour = COLOURS[j] if j < 3 else COLOURS[j - 3]
-            b.semilogy(
-                t, sd[:, j], color=colour, ls="-" if j < 3 else "-.", label=f"${name}$" if j < 3 else f"$L_{j - 2}$"
-            )
+        for j, name in enumerate(lay.model_params):
+            b.semilogy(t, sd[:, j], color=colour(j), ls="-" if j in dyn else "-.", label=_tex(name))
         b.set(xlabel="time [s]", ylabel="std [kg m$^2$ or m]", title="(b) standard deviations")
         b.legend(loc="upper right", ncol=2)
         c = ax[1, 0]
-        for j in range(3):
-            _err_band(c, t, err[:, j], sd[:, j], COLOURS[j], f"${PARAM_NAMES[j]}$")
+        for j in dyn:
+            _err_band(c, t, err[:, j], sd[:, j], colour(j), _tex(lay.model_params[j]))
         c.set(xlabel="time [s]", ylabel="error [kg m$^2$]", title="(c) errors of a, b, d ($\\pm 3\\sigma$ dashed)")
         c.legend(loc="upper right", ncol=2, fontsize=6)
         d = ax[1, 1]
-        for j in (3, 4):
-            _err_band(d, t, err[:, j], sd[:, j], COLOURS[j - 3], f"$L_{j - 2}$")
+        for j in lengths:
+            _err_band(d, t, err[:, j], sd[:, j], colour(j), _tex(lay.model_params[j]))
         d.set(xlabel="time [s]", ylabel="error [m]", title="(d) errors of $L_1$, $L_2$ ($\\pm 3\\sigma$ dashed)")
         d.legend(loc="upper right", ncol=2, fontsize=6)
         for axis in (c, d):
-            lim = 4 * np.nanmax(sd[len(t) // 10 :, (0, 1, 2) if axis is c else (3, 4)])
-            lim = max(lim, 1.2 * np.nanmax(np.abs(err[len(t) // 10 :, (0, 1, 2) if axis is c else (3, 4)])))
-            axis.set_ylim(-lim, lim)
+            cols = list(dyn if axis is c else lengths)
+            lim = 4 * np.nanmax(sd[len(t) // 10 :, cols])
+            lim = max(lim, 1.2 * np.nanmax(np.abs(err[len(t) // 10 :, cols])))
+            if np.isfinite(lim):  # NaN: none of the group is estimated
+                axis.set_ylim(-lim, lim)
         fig.suptitle(f"{log.path.stem}: parameter estimates (trial {trial})")
     return fig
 
@@ -195,7 +217,10 @@ def fig_spread(log: RunLog) -> Figure:
     """Multi-trial spread: median and 5-95 % band of the position errors and the parameter errors."""
     s, t = log.series, log.time
     T = s["z"].shape[1]
-    err = s["x_hat"] - _truth9(log)
+    lay = log.layout
+    err = s["x_hat"] - _truth(log)
+    dyn = [p for p in lay.dynamics_params if lay.estimated(p)]
+    lengths = [p for p in lay.length_params if lay.estimated(p)]
     with plt.rc_context(STYLE):
         fig, ax = _grid(2, 2, 5.0)
         a = ax[0, 0]
@@ -205,20 +230,20 @@ def fig_spread(log: RunLog) -> Figure:
         a.set(xlabel="time [s]", ylabel="error [m]", title="(a) position tracking and estimation errors")
         a.legend(loc="upper right")
         b = ax[0, 1]
-        for j in range(3):
-            _spread(b, t, np.abs(err[..., 4 + j]), COLOURS[j], f"|{PARAM_NAMES[j]} err|")
+        for j, p in enumerate(dyn):
+            _spread(b, t, np.abs(err[..., lay.index(p)]), COLOURS[j % len(COLOURS)], f"|{p} err|")
         b.set_yscale("log")
         b.set(xlabel="time [s]", ylabel="|error| [kg m$^2$]", title="(b) errors of a, b, d")
         b.legend(loc="lower left", ncol=2, fontsize=6)
         c = ax[1, 0]
-        for j in (3, 4):
-            _spread(c, t, np.abs(err[..., 4 + j]), COLOURS[j - 3], f"|L{j - 2} err|")
+        for j, p in enumerate(lengths):
+            _spread(c, t, np.abs(err[..., lay.index(p)]), COLOURS[j % len(COLOURS)], f"|{p} err|")
         c.set_yscale("log")
         c.set(xlabel="time [s]", ylabel="|error| [m]", title="(c) errors of $L_1$, $L_2$")
         c.legend(loc="lower left", fontsize=6)
         d = ax[1, 1]
-        _spread(d, t, np.abs(err[..., 0]), BLUE, "|q1 err|")
-        _spread(d, t, np.abs(err[..., 1]), RED, "|q2 err|")
+        for i in range(lay.n_joints):
+            _spread(d, t, np.abs(err[..., i]), COLOURS[i % len(COLOURS)], f"|{lay.names[i]} err|")
         d.set_yscale("log")
         d.set(xlabel="time [s]", ylabel="|error| [rad]", title="(d) joint angle errors")
         d.legend(loc="lower left", fontsize=6)
@@ -227,15 +252,15 @@ def fig_spread(log: RunLog) -> Figure:
 
 
 def fig_nees(log: RunLog) -> Figure:
-    """Trial-averaged NEES of the 9-state estimate against its 95 % chi-square band."""
+    """Trial-averaged NEES of the estimate (the paper: 9 states) against its 95 % chi-square band."""
     nees = log.series["nees"]
-    T = nees.shape[1]
-    lo, hi = nees_band(9, T)
+    T, n = nees.shape[1], log.layout.n_state
+    lo, hi = nees_band(n, T)
     with plt.rc_context(STYLE):
         fig, ax = _grid(1, 1, 2.6)
         a = ax[0, 0]
         a.plot(log.time, np.nanmean(nees, axis=1), color=BLUE, label=f"mean NEES over {T} trial(s)")
-        a.axhline(9, color=GREY, ls=":", label="expected (9)")
+        a.axhline(n, color=GREY, ls=":", label=f"expected ({n})")
         a.axhspan(lo, hi, color=GREY, alpha=0.2, label=f"95 % band [{lo:.2f}, {hi:.2f}]")
         a.set_yscale("log")
         a.set(xlabel="time [s]", ylabel="NEES [-]", title=f"{log.path.stem}: filter consistency")
@@ -294,7 +319,7 @@ def fig_comparison(logs: Sequence[RunLog]) -> Figure:
     with plt.rc_context(STYLE):
         fig, ax = plt.subplots(3, 2, figsize=(7.0, 6.4), layout="constrained", sharex=True)
         panels = [("position tracking error |z_ref - z| [m]", None)] + [
-            (f"{n} error, 1 s RMS [{UNITS[n]}]", 4 + j) for j, n in enumerate(PARAM_NAMES)
+            (f"{n} error, 1 s RMS [{UNITS[n]}]", j) for j, n in enumerate(PARAM_NAMES)
         ]
         for (title, col), a in zip(panels, ax.ravel(), strict=True):
             for k, log in enumerate(logs):
@@ -305,7 +330,8 @@ def fig_comparison(logs: Sequence[RunLog]) -> Figure:
                     if "x_hat" not in s:
                         continue
                     window = max(1, round(1.0 / max(log.time[1] - log.time[0], 1e-9)))  # 1 s
-                    y = _rolling_rms(s["x_hat"][:, 0, col] - log.true_params[0, col - 4], window)
+                    est = _param_columns(log, "x_hat")[:, 0, col]
+                    y = _rolling_rms(est - log.true_params[0, col], window)
                 a.semilogy(
                     log.time,
                     np.maximum(y, 1e-12),

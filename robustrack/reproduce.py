@@ -14,6 +14,7 @@ import numpy as np
 
 from robustrack import control, gain, reference
 from robustrack.config import PARAM_NAMES, Scenario, ScenarioError, load_scenario
+from robustrack.layout import StateLayout
 from robustrack.log import write_gain_file, write_pole_cloud, write_text_atomic
 from robustrack.outpath import check, claim, looks_like
 from robustrack.plot import plot_files
@@ -392,7 +393,7 @@ def reproduce(
             done.append(out / f"{case}.h5")
         say("plot")
         figures = plot_files([*logs, out / "gain.yaml", out / "paper_gain.yaml"], out / "figures", written=done)
-        rows = claims(runs, paper, base.prior_std()[4:], duration, base)
+        rows = claims(runs, paper, base.prior_std()[StateLayout.from_scenario(base).n_joint_state :], duration, base)
         text = _report_md(rows, runs, figures, out, trials, duration, synth)
     write_text_atomic(report, text, is_report, "report")
     done.append(report)

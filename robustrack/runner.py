@@ -5,6 +5,7 @@ from __future__ import annotations
 import contextlib
 import dataclasses
 import importlib.util
+import json
 import platform
 import time
 from collections.abc import Callable
@@ -15,6 +16,7 @@ import numpy as np
 
 from robustrack import __version__, simulate
 from robustrack.config import Scenario, ScenarioError, available_memory_bytes
+from robustrack.layout import StateLayout
 from robustrack.log import LogWriter
 from robustrack.metrics import MetricsAccumulator, summarise, to_arrays
 from robustrack.outpath import OutputError, free_bytes
@@ -54,7 +56,7 @@ def choose_backend(scenario: Scenario, backend: str, workers: int | None = None)
 def log_size_estimate_bytes(scenario: Scenario) -> int:
     """Uncompressed size [bytes] of the run's HDF5 log (compression then takes it to 40-80 %)."""
     sim = scenario.simulation
-    n = 9
+    n = StateLayout.from_scenario(scenario).n_state
     per_trial = 10 + (2 * n + 8 + (n * n if sim.log_full_covariance else 0)) * (scenario.mode == "filter")
     logged = (sim.n_steps + sim.log_every) // sim.log_every
     item = 4 if sim.log_float32 else 8
@@ -117,7 +119,8 @@ def execute(
     _check_memory(scenario, backend, run_options.get("workers"), scenario_source)
     sim = scenario.simulation
     n_records = sim.n_steps + 1
-    acc = MetricsAccumulator(n_records, sim.trials, sim.dt_s, scenario.mode == "filter")
+    layout = StateLayout.from_scenario(scenario)
+    acc = MetricsAccumulator(n_records, sim.trials, sim.dt_s, scenario.mode == "filter", layout=layout)
     writer = None
     if out is not None:
         _check_disk(scenario, Path(out))
@@ -130,6 +133,7 @@ def execute(
             float32=sim.log_float32,
             attrs={
                 "scenario_yaml": scenario.to_yaml(),
+                "state_names": json.dumps(layout.names),
                 "scenario_source": scenario_source,
                 "robustrack_version": __version__,
                 "seed": sim.seed,
@@ -208,7 +212,7 @@ class MemberResult:
     metrics: dict[str, np.ndarray]
     failure: np.ndarray  # (T,) int8 codes, 0 ok
     failure_time_s: np.ndarray  # (T,) time of the failure [s], NaN if none
-    true_params: np.ndarray  # (T, 5)
+    true_params: np.ndarray  # (T, n_model)
 
 
 def metrics_batch(
@@ -225,7 +229,7 @@ def metrics_batch(
     n_records = sim.n_steps + 1
     truths = [simulate.sample_truth(m) for m in members]
     T = sum(m.simulation.trials for m in members)
-    acc = MetricsAccumulator(n_records, T, sim.dt_s, first.mode == "filter")
+    acc = MetricsAccumulator(n_records, T, sim.dt_s, first.mode == "filter", layout=StateLayout.from_scenario(first))
     acc.set_truth(np.concatenate(truths))
     t0 = time.perf_counter()
     result = simulate.run_batch(members, [acc, *sinks], backend=backend, workers=1, truths=truths)

@@ -2,8 +2,10 @@
 
 The maths of a step is :func:`robustrack.closed_loop.step`; this module
 drives it: on numpy, one Python loop over time steps with every array
-carrying the trial axis first (truth (T, 4), estimate (T, 9), covariance
-(T, 9, 9), sigma points (T, 19, 9)); on JAX, ``robustrack.backend_jax``.
+carrying the trial axis first (truth (T, 2n), estimate (T, n_state),
+covariance (T, n_state, n_state), sigma points (T, n_sigma, n_state): sizes of
+the scenario's :class:`~robustrack.layout.StateLayout`); on JAX,
+``robustrack.backend_jax``.
 Results leave the loop in chunks of records, handed to *sinks* (the HDF5
 writer, the metrics accumulator), so memory does not grow with the run's
 length and this module writes no files.
@@ -19,7 +21,10 @@ Step k (time t_k = k dt), for k = 0..N (N = duration / dt, so N + 1 records):
    record this only feeds a carry that is discarded).
 
 Trial k's noise comes from ``SeedSequence(seed + k)``, so trial k of a batch
-equals a one-trial run with seed ``seed + k``.
+equals a one-trial run with seed ``seed + k``: each sensor draws from its own
+stream, spawned from that seed by the sensor's name
+(:func:`robustrack.sensors.noise_seed`), so enabling a sensor changes no
+other sensor's noise.
 """
 
 from __future__ import annotations
@@ -38,10 +43,21 @@ from typing import Any, Protocol
 
 import numpy as np
 
-from robustrack import closed_loop, executor, interrupt, primitives
+from robustrack import closed_loop, executor, interrupt, primitives, sensors
 from robustrack.config import CHUNK_STEPS, Scenario
 
-__all__ = ["Failure", "RunResult", "Sink", "batch_key", "run", "run_batch", "sample_truth", "seed_rngs", "trial_rngs"]
+__all__ = [
+    "Failure",
+    "RunResult",
+    "Sink",
+    "batch_key",
+    "run",
+    "run_batch",
+    "sample_truth",
+    "seed_rngs",
+    "sensor_rngs",
+    "trial_rngs",
+]
 
 
 class Failure(IntEnum):
@@ -69,7 +85,7 @@ class RunResult:
 
     n_records: int
     trials: int
-    true_params: np.ndarray  # (T, 5) [a, b, d, L1, L2]
+    true_params: np.ndarray  # (T, n_model) the model parameters (the paper: [a, b, d, L1, L2])
     failure: np.ndarray  # (T,) Failure codes
     failure_step: np.ndarray  # (T,) step of the failure, -1 if none
     wall_time_s: float
@@ -102,7 +118,10 @@ def trial_rngs(seed: int, trials: int) -> tuple[list[np.random.Generator], list[
 
 
 def seed_rngs(seeds: Sequence[int]) -> tuple[list[np.random.Generator], list[np.random.Generator]]:
-    """(noise, truth) generators of trials with the given seeds: ``SeedSequence(seed).spawn(2)``."""
+    """(noise, truth) generators of trials with the given seeds: ``SeedSequence(seed).spawn(2)``.
+
+    The sensors draw from their own grandchildren of the noise child (:func:`sensor_rngs`), not from it.
+    """
     noise, truth = [], []
     for seed in seeds:
         n_ss, t_ss = np.random.SeedSequence(seed).spawn(2)
@@ -111,25 +130,36 @@ def seed_rngs(seeds: Sequence[int]) -> tuple[list[np.random.Generator], list[np.
     return noise, truth
 
 
+def sensor_rngs(seeds: Sequence[int], names: Sequence[str]) -> dict[str, list[np.random.Generator]]:
+    """Each sensor's noise generators, one per trial seed (:func:`robustrack.sensors.noise_seed`)."""
+    return {n: [np.random.default_rng(sensors.noise_seed(s, n)) for s in seeds] for n in names}
+
+
 def sample_truth(scenario: Scenario) -> np.ndarray:
-    """True ``[a, b, d, L1, L2]`` of each trial (T, 5), from each trial's own truth stream."""
+    """True model parameters of each trial (T, n_model), from each trial's own truth stream."""
     trials = scenario.simulation.trials
     if scenario.uncertainty is not None:  # fixed at uncertainty.at (or nominal), or drawn from the box
         from robustrack import uncertainty
 
         return uncertainty.true_params_at(scenario, uncertainty.points(scenario))
+    truth = scenario.true_params()
     if scenario.simulation.truth == "fixed":
-        return np.broadcast_to(scenario.true_params(), (trials, 5)).copy()
-    mean, std = scenario.prior_mean()[4:], scenario.prior_std()[4:]
+        return np.broadcast_to(truth, (trials, truth.shape[-1])).copy()
+    n = truth.shape[-1]
+    mean, std = scenario.prior_mean()[-n:], scenario.prior_std()[-n:]
     _, rngs = trial_rngs(scenario.simulation.seed, trials)
-    draws = np.stack([rng.standard_normal(5) for rng in rngs])
+    draws = np.stack([rng.standard_normal(n) for rng in rngs])
     # A draw more than 3 std away would not be "within the prior's uncertainty".
     return mean + std * np.clip(draws, -3.0, 3.0)
 
 
-def _draw_noise(rngs: list[np.random.Generator], steps: int) -> np.ndarray:
-    """Standard normals (steps, T, 4): joint (2) then position (2), drawn every step."""
-    return np.stack([rng.standard_normal((steps, 4)) for rng in rngs], axis=1)
+def _draw_noise(rngs: dict[str, list[np.random.Generator]], dims: dict[str, int], steps: int) -> dict[str, np.ndarray]:
+    """Standard normals (steps, T, dim) of each sensor, from its own streams, drawn every step."""
+    return {n: np.stack([rng.standard_normal((steps, dims[n])) for rng in rs], axis=1) for n, rs in rngs.items()}
+
+
+def _slice_noise(noise: dict[str, np.ndarray], sl: slice) -> dict[str, np.ndarray]:
+    return {n: v[:, sl] for n, v in noise.items()}
 
 
 def run(
@@ -155,7 +185,7 @@ def run(
     early, after the chunk in which the last trial failed
     (``RunResult.records_run``). ``force_covariance_failure`` {trial: step}
     corrupts that trial's covariance at that step (fault injection for
-    tests). ``truth`` (T, 5) is :func:`sample_truth` of the scenario when the
+    tests). ``truth`` (T, n_model) is :func:`sample_truth` of the scenario when the
     caller already drew it. Interruptible: :func:`robustrack.interrupt.checkpoint`
     every step.
     """
@@ -181,7 +211,7 @@ def batch_key(scenario: Scenario) -> str:
     d = scenario.model_dump(mode="json")
     for section in ("plant", "prior"):
         d.pop(section)
-    for sensor in ("joint", "position"):
+    for sensor in d["sensors"]:
         d["sensors"][sensor] = {"enabled": d["sensors"][sensor]["enabled"]}
     for field_ in ("seed", "trials", "truth"):
         d["simulation"].pop(field_)
@@ -218,7 +248,9 @@ def run_batch(
     if truths is None:
         truths = [sample_truth(m) for m in members]
     seeds = [m.simulation.seed + k for m in members for k in range(m.simulation.trials)]
-    noise_rngs, _ = seed_rngs(seeds)
+    params = closed_loop.LoopParams.from_scenario(first)
+    dims = {s.name: s.dim for s in params.sensors}
+    noise_rngs = sensor_rngs(seeds, list(dims))
     trial = closed_loop.TrialParams.concat(
         [closed_loop.TrialParams.from_scenario(m, t) for m, t in zip(members, truths, strict=True)]
     )
@@ -232,7 +264,7 @@ def run_batch(
         from robustrack.backend_jax import run_jax
 
         failure, failure_step, extras = run_jax(
-            first, trial, lambda S: _draw_noise(noise_rngs, S), sinks, progress, chunk_steps, corrupt_at
+            first, trial, lambda S: _draw_noise(noise_rngs, dims, S), sinks, progress, chunk_steps, corrupt_at
         )
         return RunResult(
             n_records,
@@ -247,7 +279,6 @@ def run_batch(
     if backend != "numpy":
         raise ValueError(f"unknown backend {backend!r}: use numpy or jax")
 
-    params = closed_loop.LoopParams.from_scenario(first)
     workers = auto_workers(T, n_records) if workers is None else max(1, min(workers, T))
     # Contiguous slices of trials, one per worker (one in all when in-process).
     bounds = np.linspace(0, T, workers + 1).round().astype(int)
@@ -260,16 +291,20 @@ def run_batch(
         pool = stack.enter_context(executor.process_pool(workers)) if workers > 1 else None
         # Pipelined: workers run chunk n + 1 while this process hands chunk n to the sinks.
         starts = list(range(0, n_records, chunk_steps))
-        noise = _draw_noise(noise_rngs, min(chunk_steps, n_records))
-        pending = [g.submit(pool, 0, noise[:, sl]) for g, sl in zip(groups, slices, strict=True)]
+        S0 = min(chunk_steps, n_records)
+        noise = _draw_noise(noise_rngs, dims, S0)
+        pending = [g.submit(pool, 0, _slice_noise(noise, sl), S0) for g, sl in zip(groups, slices, strict=True)]
         for n, c0 in enumerate(starts):
             parts = [g.collect(p) for g, p in zip(groups, pending, strict=True)]
             S = min(chunk_steps, n_records - c0)
             stop = all(g.all_failed() for g in groups)
             if n + 1 < len(starts) and not stop:
                 nxt = starts[n + 1]
-                noise = _draw_noise(noise_rngs, min(chunk_steps, n_records - nxt))
-                pending = [g.submit(pool, nxt, noise[:, sl]) for g, sl in zip(groups, slices, strict=True)]
+                S1 = min(chunk_steps, n_records - nxt)
+                noise = _draw_noise(noise_rngs, dims, S1)
+                pending = [
+                    g.submit(pool, nxt, _slice_noise(noise, sl), S1) for g, sl in zip(groups, slices, strict=True)
+                ]
             chunk = _join(parts)
             chunk["t"] = np.arange(c0, c0 + S) * sim.dt_s
             for sink in sinks:
@@ -317,17 +352,19 @@ def _advance(
     carry: dict[str, np.ndarray],
     corrupt_at: dict[int, np.ndarray],
     c0: int,
-    noise: np.ndarray,
+    noise: dict[str, np.ndarray],
+    steps: int,
 ) -> tuple[dict[str, np.ndarray], dict[str, np.ndarray]]:
-    """Run one block of trials over records c0 .. c0 + S - 1 (noise (S, T, 4)); return (carry, records)."""
+    """Run one block of trials over records c0 .. c0 + steps - 1 (each sensor's noise (steps, T, dim));
+    return (carry, records)."""
     no_corrupt = np.zeros(trial.trials, dtype=bool)
     buf: dict[str, list[np.ndarray]] = {}
-    for j in range(noise.shape[0]):
+    for j in range(steps):
         interrupt.checkpoint()
         k = c0 + j
         inp = {
             "k": k,
-            "noise": noise[j],
+            **{closed_loop.noise_key(n): v[j] for n, v in noise.items()},
             **closed_loop.schedule(k, N),
             "corrupt": corrupt_at.get(k, no_corrupt),
         }
@@ -345,13 +382,14 @@ def advance_blocks(
     corrupt_at: dict[int, np.ndarray],
     blocks: list[slice],
     c0: int,
-    noise: np.ndarray,
+    noise: dict[str, np.ndarray],
+    steps: int,
 ) -> tuple[list[dict[str, np.ndarray]], dict[str, np.ndarray]]:
     """One chunk of a slice of trials, block by block: the task a worker process runs (pure: carries in and out)."""
     parts, new = [], []
     for blk, carry in zip(blocks, carries, strict=True):
         corrupt = {k: v[blk] for k, v in corrupt_at.items()}
-        carry, rec = _advance(params, N, trial.select(blk), carry, corrupt, c0, noise[:, blk])
+        carry, rec = _advance(params, N, trial.select(blk), carry, corrupt, c0, _slice_noise(noise, blk), steps)
         new.append(carry)
         parts.append(rec)
     return new, _join(parts)
@@ -384,9 +422,10 @@ class _Trials:
         self.corrupt_at = corrupt_at
         self.carries = [closed_loop.init_carry(params, trial.select(b)) for b in self.blocks]
 
-    def submit(self, pool: Executor | None, c0: int, noise: np.ndarray) -> Any:
-        """Start the chunk from record c0 (noise (S, T_slice, 4)): on ``pool``, or now in this process."""
-        args = (*self.args, self.carries, self.corrupt_at, self.blocks, c0, noise)
+    def submit(self, pool: Executor | None, c0: int, noise: dict[str, np.ndarray], steps: int) -> Any:
+        """Start the chunk of ``steps`` records from c0 (noise (steps, T_slice, dim) per sensor): on ``pool``,
+        or now in this process."""
+        args = (*self.args, self.carries, self.corrupt_at, self.blocks, c0, noise, steps)
         if pool is None:
             return advance_blocks(*args)
         return executor.submit(pool, advance_blocks, *args)

@@ -37,6 +37,7 @@ __all__ = [
     "leading_update",
     "matrix_root",
     "predict",
+    "selected_update",
     "unscented_update",
 ]
 
@@ -168,27 +169,32 @@ def unscented_update(
     return x_new, S_new, ok & ok_update
 
 
-def leading_update(x: Array, S: Array, y: Array, R_root: Array) -> tuple[Array, Array, Array]:
-    """Square-root Kalman update for ``y = x[..., :m] + v`` (``H = [I 0]``), ``v ~ N(0, R_root R_root^T)``.
+def selected_update(x: Array, S: Array, y: Array, R_root: Array, sel: slice) -> tuple[Array, Array, Array]:
+    """Square-root Kalman update for ``y = x[..., sel] + v`` (H selects states), ``v ~ N(0, R_root R_root^T)``.
 
     The array form (Morf & Kailath 1975): the pre-array ``[[R_root, H S], [0, S]]``
     triangularised by one QR is ``[[S_y, 0], [U, S_new]]`` with ``U = K S_y``.
     No downdate: ``S_new`` comes out of orthogonal transformations, so it
     stays a real factor even when the sensor is 1e8 times more precise than
     the prior, where ``S S^T - U U^T`` cancels to rounding (docs/filter.md).
-    ``H S`` is the first m rows of S. Returns ``(x, S, ok)``.
+    ``H S`` is the rows ``sel`` of S. Returns ``(x, S, ok)``.
     """
     xp = namespace(x, S, y)
     m = y.shape[-1]
-    HS = S[..., :m, :]  # (..., m, n)
+    HS = S[..., sel, :]  # (..., m, n)
     R_rows = xp.matrix_transpose(xp.broadcast_to(R_root, (*HS.shape[:-2], m, m)))
-    top = xp.concat([R_rows, 0.0 * S[..., :m, :]], axis=-1)  # (..., m, m + n)
+    top = xp.concat([R_rows, 0.0 * HS], axis=-1)  # (..., m, m + n)
     bottom = xp.concat([xp.matrix_transpose(HS), xp.matrix_transpose(S)], axis=-1)  # (..., n, m + n)
     post = factor_rows(xp.concat([top, bottom], axis=-2))
     S_y, U = post[..., :m, :m], post[..., m:, :m]
-    x_new = x + matmul(U, solve_lower(S_y, y - x[..., :m])[..., None])[..., 0]
+    x_new = x + matmul(U, solve_lower(S_y, y - x[..., sel])[..., None])[..., 0]
     S_new = post[..., m:, m:]
     return x_new, S_new, xp.all(xp.isfinite(S_new), axis=(-2, -1))
+
+
+def leading_update(x: Array, S: Array, y: Array, R_root: Array) -> tuple[Array, Array, Array]:
+    """:func:`selected_update` of the first m states (``H = [I 0]``), m = ``y.shape[-1]``."""
+    return selected_update(x, S, y, R_root, slice(0, y.shape[-1]))
 
 
 def covariance(S: Array) -> Array:

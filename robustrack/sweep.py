@@ -630,6 +630,7 @@ class _block_logs:  # noqa: N801 - a context manager used like a function
         if self.log_dir is None:
             return ()
         from robustrack import __version__
+        from robustrack.layout import StateLayout
         from robustrack.log import LogWriter
 
         sinks, a = [], 0
@@ -644,6 +645,7 @@ class _block_logs:  # noqa: N801 - a context manager used like a function
                 float32=sim.log_float32,
                 attrs={
                     "scenario_yaml": sc.to_yaml(),
+                    "state_names": json.dumps(StateLayout.from_scenario(sc).names),
                     "scenario_source": f"sweep point {point}",
                     "robustrack_version": __version__,
                     "seed": sim.seed,

@@ -37,6 +37,7 @@ __all__ = [
     "nees",
     "nees_from_factor",
     "predict",
+    "selected_update",
     "sigma_points",
     "symmetrise",
     "ukf_weights",
@@ -208,21 +209,25 @@ def _right_divide(C: Array, S: Array) -> Array:
     )
 
 
-def leading_update(x: Array, P: Array, y: Array, R: Array) -> Array:
-    """Kalman update for ``y = x[..., :m] + v`` (``H = [I 0]``), Joseph form written for that H.
+def selected_update(x: Array, P: Array, y: Array, R: Array, sel: slice) -> tuple[Array, Array]:
+    """Kalman update for ``y = x[..., sel] + v`` (H selects the states ``sel``), Joseph form written for that H.
 
-    Equals :func:`linear_update` with ``H = [I_m 0]`` at a fraction of the cost:
-    ``P - K P_m. - (K P_m.)^T + K S K^T`` with ``P_m.`` the first m rows of P.
+    Equals :func:`linear_update` with that selection matrix H at a fraction of the cost:
+    ``P - K P_s. - (K P_s.)^T + K S K^T`` with ``P_s.`` the rows ``sel`` of P.
     """
     xp = namespace(x, P, y)
-    m = y.shape[-1]
-    Pxm = P[..., :, :m]
-    S = P[..., :m, :m] + R
+    Pxm = P[..., :, sel]
+    S = P[..., sel, sel] + R
     K = _right_divide(Pxm, S)
-    x_new = x + matmul(K, (y - x[..., :m])[..., None])[..., 0]
+    x_new = x + matmul(K, (y - x[..., sel])[..., None])[..., 0]
     A = matmul(K, xp.matrix_transpose(Pxm))
     P_new = P - A - xp.matrix_transpose(A) + matmul(matmul(K, S), xp.matrix_transpose(K))
     return x_new, symmetrise(P_new)
+
+
+def leading_update(x: Array, P: Array, y: Array, R: Array) -> tuple[Array, Array]:
+    """:func:`selected_update` of the first m states (``H = [I 0]``), m = ``y.shape[-1]``."""
+    return selected_update(x, P, y, R, slice(0, y.shape[-1]))
 
 
 def linear_update(x: Array, P: Array, H: Array, y: Array, R: Array) -> tuple[Array, Array]:

@@ -136,13 +136,16 @@ def main() -> None:
     xs = {
         "k": jnp.arange(S),
         "last": jnp.zeros(S, bool),
-        "noise": shard(rng.standard_normal((S, 4, B))),
+        **{closed_loop.noise_key(s.name): shard(rng.standard_normal((S, s.dim, B))) for s in params.sensors},
         "corrupt": shard(np.zeros((S, B), bool)),
     }
 
     def chunk(c: Any) -> Any:
         def body(cc: Any, x: Any) -> tuple[Any, Any]:
-            inp = {k: TrialsLast(v) if k in ("noise", "corrupt") else v for k, v in x.items()}
+            def per_trial(k: str) -> bool:
+                return k.startswith("noise_") or k == "corrupt"
+
+            inp = {k: TrialsLast(v) if per_trial(k) else v for k, v in x.items()}
             new, rec = closed_loop.step(params, trial.map(TrialsLast), {k: TrialsLast(v) for k, v in cc.items()}, inp)
             keep = {k: v if k in closed_loop.SHARED_RECORDS else unwrap(v, B, jnp) for k, v in rec.items()}
             return {k: unwrap(v, B, jnp) for k, v in new.items()}, keep

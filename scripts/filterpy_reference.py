@@ -18,23 +18,25 @@ from filterpy.kalman import MerweScaledSigmaPoints, UnscentedKalmanFilter
 
 from robustrack import arm, control, reference
 from robustrack.config import Scenario
-from robustrack.simulate import sample_truth, trial_rngs
+from robustrack.simulate import sample_truth, sensor_rngs
 
 
 def run_filterpy(sc: Scenario, trial: int = 0) -> dict[str, np.ndarray]:
     """Simulate trial ``trial`` of ``sc`` (mode filter); return its records (S, ...) as arrays."""
     sim, f = sc.simulation, sc.filter
     dt, N = sim.dt_s, sim.n_steps
-    noise_rng = trial_rngs(sim.seed + trial, 1)[0][0]
-    noise = noise_rng.standard_normal((N + 1, 4))
+    # Each sensor's own stream (robustrack.sensors.noise_seed), drawn every step as the loop does.
+    rngs = sensor_rngs([sim.seed + trial], ("joint", "position", "tachometer"))
+    noise = {name: r[0].standard_normal((N + 1, 2)) for name, r in rngs.items()}
     truth = sample_truth(sc.with_overrides(simulation={"trials": 1, "seed": sim.seed + trial}))[0]
     abd, L = truth[:3], truth[3:]
     x = np.asarray([*sc.plant.q0_rad, *sc.plant.w0_rad_s], dtype=float)
     K = np.asarray(sc.controller.K)
     path = sc.reference.path()
-    js, ps = sc.sensors.joint, sc.sensors.position
+    js, ps, ts = sc.sensors.joint, sc.sensors.position, sc.sensors.tachometer
     joint_every = round(1 / (dt * js.rate_hz)) if js.enabled else 0
     pos_every = round(1 / (dt * ps.rate_hz)) if ps.enabled else 0
+    rate_every = round(1 / (dt * ts.rate_hz)) if ts.enabled else 0
 
     def fx(s: np.ndarray, dt_: float, u: np.ndarray) -> np.ndarray:
         return np.concatenate([arm.rk4_step(s[:4], u, s[4:7], dt_, 1), s[4:]])
@@ -44,6 +46,9 @@ def run_filterpy(sc: Scenario, trial: int = 0) -> dict[str, np.ndarray]:
 
     def h_joint(s: np.ndarray) -> np.ndarray:
         return s[0:2]
+
+    def h_rate(s: np.ndarray) -> np.ndarray:
+        return s[2:4]
 
     points = MerweScaledSigmaPoints(9, alpha=f.alpha, beta=f.beta, kappa=f.kappa)
     ukf = UnscentedKalmanFilter(dim_x=9, dim_z=2, dt=dt, hx=h_pos, fx=fx, points=points)
@@ -61,11 +66,14 @@ def run_filterpy(sc: Scenario, trial: int = 0) -> dict[str, np.ndarray]:
         if pos_every and k % pos_every == 0:
             redraw = f.update_sigma_points == "redraw"
             ukf.sigmas_f = points.sigma_points(ukf.x, ukf.P) if redraw else propagated
-            ukf.update(z_true + ps.std_m * noise[k, 2:4], R=np.eye(2) * ps.std_m**2, hx=h_pos)
+            ukf.update(z_true + ps.std_m * noise["position"][k], R=np.eye(2) * ps.std_m**2, hx=h_pos)
         if joint_every and k % joint_every == 0:
             # robustrack's joint update is the exact linear one: filterpy's equals it on fresh sigma points.
             ukf.sigmas_f = points.sigma_points(ukf.x, ukf.P)
-            ukf.update(x[:2] + js.std_rad * noise[k, 0:2], R=np.eye(2) * js.std_rad**2, hx=h_joint)
+            ukf.update(x[:2] + js.std_rad * noise["joint"][k], R=np.eye(2) * js.std_rad**2, hx=h_joint)
+        if rate_every and k % rate_every == 0:
+            ukf.sigmas_f = points.sigma_points(ukf.x, ukf.P)
+            ukf.update(x[2:4] + ts.std_rad_s * noise["tachometer"][k], R=np.eye(2) * ts.std_rad_s**2, hx=h_rate)
         xh = ukf.x.copy()
         z_ref, dz_ref, ddz_ref = reference.reference(np.asarray(k * dt), path)
         z_hat = arm.forward_kinematics(xh[:2], xh[7:9])

@@ -85,7 +85,8 @@ def count_operations(params: Any, trial: Any, steps: int) -> dict[str, float]:
 
     carry = {k: v.view(_Counted) for k, v in closed_loop.init_carry(params, trial).items()}
     T = trial.trials
-    noise = np.random.default_rng(0).standard_normal((steps, T, 4))
+    rng = np.random.default_rng(0)
+    noise = {closed_loop.noise_key(s.name): rng.standard_normal((steps, T, s.dim)) for s in params.sensors}
     counted = trial.map(lambda a: a.view(_Counted))
     _Counted.tally.clear()
     try:
@@ -94,7 +95,7 @@ def count_operations(params: Any, trial: Any, steps: int) -> dict[str, float]:
         for k in range(steps):
             inp = {
                 "k": k,
-                "noise": noise[k].view(_Counted),
+                **{name: v[k].view(_Counted) for name, v in noise.items()},
                 **closed_loop.schedule(k, 10**9),
                 "corrupt": np.zeros(T, dtype=bool).view(_Counted),
             }
@@ -155,12 +156,13 @@ def _kind(op: str) -> str:
 def measured_step(params: Any, trial: Any, steps: int) -> float:
     """Seconds per step of the numpy driver's loop (best of three)."""
     carry = closed_loop.init_carry(params, trial)
-    noise = np.random.default_rng(0).standard_normal((steps, trial.trials, 4))
-    simulate._advance(params, 10**9, trial, carry, {}, 0, noise[:5])
+    rng = np.random.default_rng(0)
+    noise = {s.name: rng.standard_normal((steps, trial.trials, s.dim)) for s in params.sensors}
+    simulate._advance(params, 10**9, trial, carry, {}, 0, noise, 5)
     best = np.inf
     for _ in range(3):
         t0 = time.perf_counter()
-        simulate._advance(params, 10**9, trial, carry, {}, 0, noise)
+        simulate._advance(params, 10**9, trial, carry, {}, 0, noise, steps)
         best = min(best, time.perf_counter() - t0)
     return best / steps
 

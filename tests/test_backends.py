@@ -28,15 +28,18 @@ def test_numpy_trial_blocks_do_not_change_results() -> None:
         np.testing.assert_array_equal(a[name], b[name])
 
 
-@pytest.mark.parametrize("config", ["both", "position_only"])
+@pytest.mark.parametrize("config", ["both", "position_only", "tachometer"])
 def test_jax_backend_equals_numpy(config: str) -> None:
     pytest.importorskip("jax")
     sc = Scenario().with_overrides(simulation={"duration_s": 3.0, "trials": 3})
     if config == "position_only":
         sc = sc.with_overrides(sensors={"joint": {"enabled": False}})
+    if config == "tachometer":
+        sc = sc.with_overrides(sensors={"tachometer": {"enabled": True, "rate_hz": 50.0}})
     ref = _records(sc)
     jx = _records(sc, backend="jax", force_covariance_failure={})
-    for name in ("x_hat", "P_diag", "u", "q", "z_hat", "y_pos"):
+    measured = ("y_pos", "y_rate") if config == "tachometer" else ("y_pos",)
+    for name in ("x_hat", "P_diag", "u", "q", "z_hat", *measured):
         np.testing.assert_allclose(jx[name], ref[name], rtol=0, atol=1e-10, err_msg=name)
     np.testing.assert_allclose(jx["nees"], ref["nees"], rtol=1e-10)
 
@@ -62,6 +65,7 @@ FILTERPY_CASES = {
     "truth_sampled": {"simulation": {"truth": "sampled"}},
     "substeps_3": {"simulation": {"substeps": 3}},
     "propagated_sigma_points": {"filter": {"update_sigma_points": "propagated"}},
+    "tachometer": {"sensors": {"tachometer": {"enabled": True, "std_rad_s": 0.005, "rate_hz": 50.0}}},
 }
 
 

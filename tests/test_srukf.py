@@ -244,7 +244,8 @@ def test_compiled_step_calls_no_lapack(kind: str) -> None:
     noise, corrupt = jnp.zeros((4, T)), jnp.zeros(T, dtype=bool)
 
     def step(c: dict, tr: closed_loop.TrialParams) -> tuple[dict, dict]:
-        inp = {"k": jnp.asarray(3), "noise": tl.TrialsLast(noise), "last": False, "corrupt": tl.TrialsLast(corrupt)}
+        noises = {closed_loop.noise_key(s.name): tl.TrialsLast(noise[:2]) for s in params.sensors}
+        inp = {"k": jnp.asarray(3), **noises, "last": False, "corrupt": tl.TrialsLast(corrupt)}
         new, rec = closed_loop.step(params, tr.map(tl.TrialsLast), {k: tl.TrialsLast(v) for k, v in c.items()}, inp)
         return {k: tl.unwrap(v, T, jnp) for k, v in new.items()}, {k: tl.unwrap(v, T, jnp) for k, v in rec.items()}
 

@@ -74,9 +74,10 @@ def test_closed_loop_step_equals_batch_first_run(kind: str, forms: str) -> None:
     for k in range(40):
         noise = rng.standard_normal((T, 4))
         corrupt = np.arange(T) == 2 if k == 25 else np.zeros(T, dtype=bool)
-        inp = {"k": k, "noise": noise, "last": False, "corrupt": corrupt}
+        noises = {closed_loop.noise_key("joint"): noise[:, 0:2], closed_loop.noise_key("position"): noise[:, 2:4]}
+        inp = {"k": k, **noises, "last": False, "corrupt": corrupt}
         ref, rec_ref = closed_loop.step(params, trial, ref, inp)
-        inp_last = {**inp, "noise": tl.wrap(noise, np), "corrupt": tl.wrap(corrupt, np)}
+        inp_last = {**inp, **{n: tl.wrap(v, np) for n, v in noises.items()}, "corrupt": tl.wrap(corrupt, np)}
         last, rec_last = closed_loop.step(params, trial.map(lambda a: tl.wrap(a, np)), last, inp_last)
         for name, want in rec_ref.items():
             got = tl.unwrap(rec_last[name], T, np)

@@ -1,0 +1,138 @@
+"""Sensors as data: what each measures, how noisy, how often, and which filter update it takes.
+
+A :class:`Sensor` is a frozen record the loop (:func:`robustrack.closed_loop.step`)
+iterates over: a static Python loop, so each sensor is compiled in on JAX and
+a disabled one costs nothing. Its measurement function ``h(x, p, layout)``
+takes states ``x`` (..., n) whose first 2n entries are ``[q, w]`` (the true
+plant state or the filter's sigma points, :class:`~robustrack.layout.StateLayout`)
+and the model's parameter vector ``p`` (..., n_model), in the array namespace
+of its inputs. A *linear* sensor measures the states ``select`` (H picks them;
+the exact Kalman update, :func:`robustrack.ukf.selected_update`); any other
+takes the unscented update.
+
+Each sensor's noise is its own stream (:func:`noise_seed`), spawned from the
+trial's seed by the sensor's name, so enabling a sensor leaves every other
+sensor's draws bit for bit as they were.
+
+Adding a sensor: a builder ``f(scenario, layout) -> Sensor`` in :data:`BUILDERS`
+and its section under ``sensors`` in the scenario (robustrack.config). The
+joint-rate tachometer below is the example.
+"""
+
+from __future__ import annotations
+
+import zlib
+from collections.abc import Callable
+from dataclasses import dataclass
+from typing import TYPE_CHECKING, Any
+
+import numpy as np
+
+from robustrack import arm
+from robustrack.layout import StateLayout
+
+if TYPE_CHECKING:
+    from robustrack.config import Scenario
+
+__all__ = ["BUILDERS", "Sensor", "from_scenario", "noise_seed"]
+
+Array = Any
+
+
+@dataclass(frozen=True)
+class Sensor:
+    """One sensor of the loop.
+
+    ``std`` (dim,) the scenario's noise std per component (a trial may carry
+    its own: ``TrialParams.std``); ``every`` measures at steps k with
+    ``k % every == 0``; ``record`` the name of its measurement record (NaN
+    where it does not fire); ``select`` the measured states of a linear sensor.
+    """
+
+    name: str
+    record: str
+    h: Callable[[Array, Array, StateLayout], Array]
+    std: tuple[float, ...]
+    every: int
+    linear: bool
+    select: tuple[int, int] | None = None  # [start, stop) of the measured states (a tuple: hashable, for JAX)
+    unit: str = ""
+
+    @property
+    def dim(self) -> int:
+        return len(self.std)
+
+    @property
+    def states(self) -> slice:
+        """The states a linear sensor measures (H selects them)."""
+        if self.select is None:
+            raise ValueError(f"sensor {self.name!r} is not linear")
+        return slice(*self.select)
+
+
+def measure_q(x: Array, p: Array, layout: StateLayout) -> Array:
+    """Joint angles q (..., n)."""
+    return x[..., layout.q]
+
+
+def measure_w(x: Array, p: Array, layout: StateLayout) -> Array:
+    """Joint rates w (..., n)."""
+    return x[..., layout.w]
+
+
+def end_effector(x: Array, p: Array, layout: StateLayout) -> Array:
+    """End-effector position g(q; lengths) (..., 2), each row with its own link lengths."""
+    return arm.forward_kinematics(x[..., layout.q], p[..., layout.model_lengths])
+
+
+def _pair(s: slice) -> tuple[int, int]:
+    return (s.start, s.stop)
+
+
+def _every(sc: Scenario, rate_hz: float) -> int:
+    return max(1, round(1.0 / (sc.simulation.dt_s * rate_hz)))
+
+
+def joint_encoders(sc: Scenario, layout: StateLayout) -> Sensor:
+    s = sc.sensors.joint
+    std = (s.std_rad,) * layout.n_joints
+    return Sensor("joint", "y_joint", measure_q, std, _every(sc, s.rate_hz), True, _pair(layout.q), "rad")
+
+
+def position(sc: Scenario, layout: StateLayout) -> Sensor:
+    s = sc.sensors.position
+    std = (s.std_m,) * layout.n_task
+    return Sensor("position", "y_pos", end_effector, std, _every(sc, s.rate_hz), False, None, "m")
+
+
+def tachometer(sc: Scenario, layout: StateLayout) -> Sensor:
+    s = sc.sensors.tachometer
+    std = (s.std_rad_s,) * layout.n_joints
+    return Sensor("tachometer", "y_rate", measure_w, std, _every(sc, s.rate_hz), True, _pair(layout.w), "rad/s")
+
+
+#: Scenario section name -> builder, in the order the updates are applied each step (the paper's:
+#: position, then joints).
+BUILDERS: dict[str, Callable[[Scenario, StateLayout], Sensor]] = {
+    "position": position,
+    "joint": joint_encoders,
+    "tachometer": tachometer,
+}
+
+
+def from_scenario(sc: Scenario, layout: StateLayout | None = None) -> tuple[Sensor, ...]:
+    """The scenario's enabled sensors in update order (none in mode 'perfect')."""
+    if sc.mode != "filter":
+        return ()
+    layout = StateLayout.from_scenario(sc) if layout is None else layout
+    return tuple(build(sc, layout) for name, build in BUILDERS.items() if getattr(sc.sensors, name).enabled)
+
+
+def noise_seed(seed: int, name: str) -> np.random.SeedSequence:
+    """The noise stream of sensor ``name`` in the trial of ``seed``.
+
+    A grandchild of ``SeedSequence(seed)``: under its first child (the noise
+    child; the second draws the truth), keyed by the CRC-32 of the name, so it
+    depends on nothing but the seed and the name.
+    """
+    return np.random.SeedSequence(seed, spawn_key=(0, zlib.crc32(name.encode())))
