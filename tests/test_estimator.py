@@ -1,0 +1,75 @@
+"""The estimator interface: the UKF and the square-root UKF behind it give the same filter on the paper model."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from robustrack import arm, estimator, ukf
+from robustrack.config import Scenario
+from robustrack.layout import StateLayout
+from robustrack.sensors import end_effector
+
+
+def _step_both(kind_a: str, kind_b: str) -> list[tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]]:
+    """Mean and covariance of both estimators after each call of a predict, position and joint update cycle."""
+    lay = StateLayout()
+    w = ukf.ukf_weights(lay.n_state, 1.0, 2.0, 0.0)
+    a, b = estimator.from_kind(kind_a, w), estimator.from_kind(kind_b, w)
+    sc = Scenario()
+    rng = np.random.default_rng(2)
+    T = 3
+    x0 = np.broadcast_to(sc.prior_mean(), (T, lay.n_state)).copy()
+    P0 = np.broadcast_to(np.diag(sc.prior_std() ** 2), (T, lay.n_state, lay.n_state)).copy()
+    xa, Ca, _ = a.initialise(x0, P0)
+    xb, Cb, _ = b.initialise(x0, P0)
+    Q = np.diag([0.0, 0.0, 1e-8, 1e-8, *([1e-12] * 5)])
+    Q_root = np.sqrt(Q)
+    u = np.array([[0.5, -0.2]] * T)
+
+    def f(sig: np.ndarray) -> np.ndarray:
+        xj = arm.rk4_step(sig[..., lay.joint], u[..., None, :], sig[..., 4:7], 0.01, 1)
+        return np.concatenate([xj, sig[..., lay.p]], axis=-1)
+
+    def h(sig: np.ndarray) -> np.ndarray:
+        return end_effector(sig, sig[..., lay.p], lay)
+
+    out = []
+    for _ in range(5):
+        y_pos = h(x0[:, None, :])[:, 0] + 0.05 * rng.standard_normal((T, 2))
+        y_q = x0[:, lay.q] + 0.01 * rng.standard_normal((T, 2))
+        std_pos, std_q = np.full(2, 0.05), np.full(2, 0.01)
+        xa, Ca, ok_a = a.update_unscented(xa, Ca, h, y_pos, std_pos, None)
+        xb, Cb, ok_b = b.update_unscented(xb, Cb, h, y_pos, std_pos, None)
+        assert ok_a.all() and ok_b.all()
+        xa, Ca, _ = a.update_selected(xa, Ca, y_q, std_q, lay.q)
+        xb, Cb, _ = b.update_selected(xb, Cb, y_q, std_q, lay.q)
+        out.append((xa, a.covariance(Ca), xb, b.covariance(Cb)))
+        np.testing.assert_allclose(a.variances(Ca), np.diagonal(a.covariance(Ca), axis1=-2, axis2=-1), rtol=1e-12)
+        np.testing.assert_allclose(b.variances(Cb), np.diagonal(b.covariance(Cb), axis1=-2, axis2=-1), rtol=1e-12)
+        xa, Ca, _, _ = a.predict(xa, Ca, f, Q, Q_root)
+        xb, Cb, _, _ = b.predict(xb, Cb, f, Q, Q_root)
+    return out
+
+
+def test_ukf_and_square_root_ukf_agree_through_the_interface() -> None:
+    for xa, Pa, xb, Pb in _step_both("ukf", "srukf"):
+        np.testing.assert_allclose(xb, xa, rtol=0, atol=1e-13)  # measured 1.7e-16
+        np.testing.assert_allclose(Pb, Pa, rtol=1e-11, atol=1e-18)  # measured 2.7e-15 of max |P|
+
+
+@pytest.mark.parametrize("kind", sorted(estimator.KINDS))
+def test_the_nees_of_an_error_equals_its_closed_form(kind: str) -> None:
+    """NEES err^T P^-1 err from each estimator's own representation, against numpy's solve."""
+    rng = np.random.default_rng(0)
+    A = rng.normal(size=(4, 9, 9))
+    P = A @ np.swapaxes(A, -1, -2) + 9 * np.eye(9)
+    err = rng.normal(size=(4, 9))
+    est = estimator.from_kind(kind, ukf.ukf_weights(9, 1.0, 2.0, 0.0))
+    _, C, _ = est.initialise(np.zeros((4, 9)), P)
+    nees, finite, _ = est.nees_and_factor(err, C)
+    want = np.einsum("ti,ti->t", err, np.linalg.solve(P, err[..., None])[..., 0])
+    assert finite.all()
+    np.testing.assert_allclose(nees, want, rtol=1e-12)
+    _, finite_bad, _ = est.nees_and_factor(err, est.corrupt(C, np.array([True, False, False, False])[:, None, None]))
+    assert list(finite_bad) == [False, True, True, True]
