@@ -97,13 +97,17 @@ class UKF:
 
     def update_selected(self, x: Array, C: Array, y: Array, std: Array, sel: slice) -> tuple[Array, Array, Any]:
         # The Joseph form cannot fail; a loss of definiteness shows in the next Cholesky.
-        xu, Cu = ukf.selected_update(x, C, y, _diag(namespace(x, std), std * std), sel)
+        xu, Cu = ukf.selected_update(x, C, y, self.noise(x, std), sel)
         return xu, Cu, None
 
     def update_unscented(
         self, x: Array, C: Array, h: Callable[[Array], Array], y: Array, std: Array, sig: Array | None
     ) -> tuple[Array, Array, Array]:
-        return ukf.unscented_update(x, C, h, y, _diag(namespace(x, std), std * std), self.weights, sig=sig)
+        return ukf.unscented_update(x, C, h, y, self.noise(x, std), self.weights, sig=sig)
+
+    def noise(self, x: Array, std: Array) -> Array:
+        """A sensor's noise covariance ``diag(std^2)`` (..., m, m)."""
+        return _diag(namespace(x, std), std * std)
 
     def variances(self, C: Array) -> Array:
         return namespace(C).linalg.diagonal(C)
@@ -141,12 +145,16 @@ class SquareRootUKF:
         return srukf.predict(x, C, f, Q_root, self.weights)
 
     def update_selected(self, x: Array, C: Array, y: Array, std: Array, sel: slice) -> tuple[Array, Array, Any]:
-        return srukf.selected_update(x, C, y, _diag(namespace(x, std), std), sel)
+        return srukf.selected_update(x, C, y, self.noise(x, std), sel)
 
     def update_unscented(
         self, x: Array, C: Array, h: Callable[[Array], Array], y: Array, std: Array, sig: Array | None
     ) -> tuple[Array, Array, Array]:
-        return srukf.unscented_update(x, C, h, y, _diag(namespace(x, std), std), self.weights, sig=sig)
+        return srukf.unscented_update(x, C, h, y, self.noise(x, std), self.weights, sig=sig)
+
+    def noise(self, x: Array, std: Array) -> Array:
+        """A root of a sensor's noise covariance, ``diag(std)`` (..., m, m)."""
+        return _diag(namespace(x, std), std)
 
     def variances(self, C: Array) -> Array:
         # P = S S^T: its diagonal is S's row sums of squares.

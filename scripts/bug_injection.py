@@ -37,9 +37,9 @@ class Bug:
 BUGS = [
     # The four of issue 11.
     Bug(
-        "robustrack/closed_loop.py",
-        "scale = std if sr else std * std",
-        "scale = std",
+        "robustrack/estimator.py",
+        "return _diag(namespace(x, std), std * std)",
+        "return _diag(namespace(x, std), std)",
         "the sensors' R set to sigma instead of sigma^2 (covariance-form UKF)",
     ),
     Bug(
@@ -98,15 +98,15 @@ BUGS = [
         "reference speed without the product rule's second term",
     ),
     Bug(
-        "robustrack/closed_loop.py",
-        "return arm.forward_kinematics(sig[..., 0:2], sig[..., 7:9])",
-        "return arm.forward_kinematics(sig[..., 0:2], sig[..., 6:8])",
+        "robustrack/sensors.py",
+        "return arm.forward_kinematics(x[..., layout.q], p[..., layout.model_lengths])",
+        "return arm.forward_kinematics(x[..., layout.q], p[..., 2:4])",
         "position sensor model reads d, L1 instead of L1, L2",
     ),
     Bug(
         "robustrack/simulate.py",
-        "n_ss, t_ss = np.random.SeedSequence(seed).spawn(2)",
-        "n_ss, t_ss = np.random.SeedSequence(seeds[0]).spawn(2)",
+        "[np.random.default_rng(sensors.noise_seed(s, n)) for s in seeds]",
+        "[np.random.default_rng(sensors.noise_seed(seeds[0], n)) for s in seeds]",
         "every trial gets the same noise stream",
     ),
     Bug(
