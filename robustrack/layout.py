@@ -18,6 +18,7 @@ paper's 9 states ``[q1, q2, w1, w2, a, b, d, L1, L2]``, in that order.
 from __future__ import annotations
 
 from dataclasses import dataclass
+from functools import cached_property
 from typing import TYPE_CHECKING, Any
 
 import numpy as np
@@ -60,6 +61,9 @@ class StateLayout:
     dynamics_params: tuple[str, ...] = DYNAMICS_PARAMS
     length_params: tuple[str, ...] = LENGTH_PARAMS
 
+    # Slices, sizes and names are cached_property (computed once per layout: the step reads them every
+    # step); a frozen dataclass allows it, the cache living in the instance's __dict__, outside its fields.
+
     def __post_init__(self) -> None:
         unknown = [p for p in self.params if p not in self.model_params]
         if unknown or len(set(self.params)) != len(self.params):
@@ -83,58 +87,58 @@ class StateLayout:
 
     # --- sizes -------------------------------------------------------------
 
-    @property
+    @cached_property
     def n_joint_state(self) -> int:
         """Size of the plant's own state [q, w]: 2n."""
         return 2 * self.n_joints
 
-    @property
+    @cached_property
     def n_params(self) -> int:
         return len(self.params)
 
-    @property
+    @cached_property
     def n_model(self) -> int:
         """Size of the model's parameter vector (the true parameters of a trial)."""
         return len(self.model_params)
 
-    @property
+    @cached_property
     def n_state(self) -> int:
         """Size of the estimated state: 2n + the estimated parameters."""
         return self.n_joint_state + self.n_params
 
-    @property
+    @cached_property
     def n_sigma(self) -> int:
         """Sigma points of the unscented transform of the state: 2 n_state + 1."""
         return 2 * self.n_state + 1
 
-    @property
+    @cached_property
     def n_task(self) -> int:
         """Task-space outputs (end-effector x, y for the planar 2-link arm)."""
         return self.n_joints
 
     # --- slices of the state (they also apply to the plant's state [q, w]) ---
 
-    @property
+    @cached_property
     def q(self) -> slice:
         return slice(0, self.n_joints)
 
-    @property
+    @cached_property
     def w(self) -> slice:
         return slice(self.n_joints, self.n_joint_state)
 
-    @property
+    @cached_property
     def joint(self) -> slice:
         """[q, w]: the plant's state, the first 2n states."""
         return slice(0, self.n_joint_state)
 
-    @property
+    @cached_property
     def p(self) -> slice:
         """The estimated parameters."""
         return slice(self.n_joint_state, self.n_state)
 
     # --- names and lookups -------------------------------------------------
 
-    @property
+    @cached_property
     def names(self) -> tuple[str, ...]:
         """State names, e.g. ``('q1', 'q2', 'w1', 'w2', 'a', 'b', 'd', 'L1', 'L2')``."""
         n = range(1, self.n_joints + 1)
@@ -151,17 +155,17 @@ class StateLayout:
         """Positions in the model's parameter vector of the estimated parameters, in state order."""
         return [self.model_params.index(p) for p in self.params]
 
-    @property
+    @cached_property
     def model_dynamics(self) -> slice:
         """The dynamics' parameters in the model's parameter vector."""
         return _span([self.model_params.index(p) for p in self.dynamics_params])
 
-    @property
+    @cached_property
     def model_lengths(self) -> slice:
         """The link lengths in the model's parameter vector."""
         return _span([self.model_params.index(p) for p in self.length_params])
 
-    @property
+    @cached_property
     def estimates_all(self) -> bool:
         """Every model parameter is estimated, in model order (the paper's case: no nominal values needed)."""
         return self.params == self.model_params
