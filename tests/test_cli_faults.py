@@ -114,6 +114,21 @@ def _mp_processes() -> set[int]:
     return {int(line.split()[0]) for line in out.splitlines()[1:] if "from multiprocessing" in line}
 
 
+def _descendants(pid: int) -> set[int]:
+    """Pids of every process below ``pid`` (read before it dies: its children are then re-parented)."""
+    out = subprocess.run(["ps", "-eo", "pid,ppid"], capture_output=True, text=True).stdout
+    children: dict[int, list[int]] = {}
+    for line in out.splitlines()[1:]:
+        child, parent = (int(x) for x in line.split())
+        children.setdefault(parent, []).append(child)
+    found, todo = set(), [pid]
+    while todo:
+        for c in children.get(todo.pop(), []):
+            found.add(c)
+            todo.append(c)
+    return found
+
+
 def _gone(pids: set[int], timeout: float = 5.0) -> bool:
     t0 = time.monotonic()
     while pids & _mp_processes():
@@ -160,11 +175,11 @@ def test_signal_stops_the_run_promptly_and_keeps_the_old_log(case: str, old_log:
 
 
 def test_sigkill_of_a_run_with_workers_leaves_no_worker_behind(tmp_path: Path) -> None:
-    others = _mp_processes()
     proc = _start("run", "--trials", "64", "--workers", "2", "--duration", "100", "--out", str(tmp_path / "k.h5"))
     _wait_for((tmp_path / "k.h5.partial").exists)
     time.sleep(1.5)
-    ours = _mp_processes() - others
+    # This run's helpers only (other programs on the machine may start theirs meanwhile).
+    ours = _mp_processes() & _descendants(proc.pid)
     assert len(ours) >= 3  # the forkserver and two workers (and the resource tracker)
     proc.kill()
     proc.communicate()
