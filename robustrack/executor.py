@@ -32,6 +32,7 @@ import select
 import signal
 import threading
 import time
+import warnings
 from collections.abc import Callable, Iterator
 from concurrent.futures import Executor, Future, ProcessPoolExecutor, wait
 from typing import Any
@@ -209,15 +210,19 @@ def dask_executor(
             where = f"{cluster} jobs ({workers or 1}) through dask-jobqueue"
         else:
             n = workers or os.cpu_count() or 1
-            owned = LocalCluster(
-                n_workers=n,
-                threads_per_worker=1,
-                processes=True,
-                host="127.0.0.1",
-                dashboard_address=":8787" if dashboard else None,
-                env=env or {},
-                silence_logs=logging.CRITICAL,  # task errors are reported by robustrack (point_message)
-            )
+            # Another cluster on this machine holds Dask's default HTTP port: the scheduler takes a free one,
+            # and its warning ("Port 8787 is already in use") is no news to the user.
+            with warnings.catch_warnings():
+                warnings.filterwarnings("ignore", message="Port .* is already in use", category=UserWarning)
+                owned = LocalCluster(
+                    n_workers=n,
+                    threads_per_worker=1,
+                    processes=True,
+                    host="127.0.0.1",
+                    dashboard_address="127.0.0.1:8787" if dashboard else None,
+                    env=env or {},
+                    silence_logs=logging.CRITICAL,  # task errors are reported by robustrack (point_message)
+                )
             client = Client(owned)
             where = f"a local Dask cluster of {n} worker process{'es' * (n > 1)}" + (
                 f", dashboard {client.dashboard_link}" if dashboard else ""

@@ -160,12 +160,11 @@ def test_signal_stops_the_run_promptly_and_keeps_the_old_log(case: str, old_log:
     args, sig, code = SIGNAL_CASES[case]
     log = _copy(old_log, tmp_path)
     before = _md5(log)
-    others = _mp_processes()
     proc = _start("run", *args, "--duration", "100", "--out", str(log))
     partial = log.with_name(log.name + ".partial")
     _wait_for(partial.exists)
     time.sleep(1.0)  # into the simulation loop (workers started)
-    ours = _mp_processes() - others
+    ours = _mp_processes() & _descendants(proc.pid)
     rc, seconds, err = _interrupt(proc, sig)
     assert rc == code and seconds < 2.0, (rc, seconds, err)
     assert err.strip().splitlines()[-1].startswith("interrupted: no log written"), err
