@@ -119,6 +119,8 @@ def fig_lines(ds: Any, metric: str, x: str, hue: str | None = None) -> Figure:
     curves = _curves(ds, values, x, hue)
     with plt.rc_context(STYLE):
         fig, ax = _grid(1, 1, 2.8)
+        if hue is not None:
+            fig.set_figwidth(5.4)  # room for the legend beside the axes
         a = ax[0, 0]
         lows, highs = [], []
         for k, (g, ux, pooled) in enumerate(curves):
@@ -135,7 +137,7 @@ def fig_lines(ds: Any, metric: str, x: str, hue: str | None = None) -> Figure:
             if np.nanmin(lo_all) > 0 and np.nanmax(hi_all) / np.nanmin(lo_all) > 30:
                 a.set_yscale("log")
         if hue is not None:
-            a.legend(loc="best")
+            a.legend(loc="upper left", bbox_to_anchor=(1.01, 1.0), borderaxespad=0.0)  # never over the data
         a.set_title(f"median and 5-95 % band, {ds.sizes['trial']} trials per point")
         fig.suptitle(f"{ds.attrs.get('title', 'sweep')}: {metric}")
     return fig
@@ -146,13 +148,15 @@ def fig_failures(ds: Any, x: str, hue: str | None = None) -> Figure:
     failed = (np.asarray(ds["failure"].values) != 0).astype(float)
     with plt.rc_context(STYLE):
         fig, ax = _grid(1, 1, 2.6)
+        if hue is not None:
+            fig.set_figwidth(5.4)  # room for the legend beside the axes
         a = ax[0, 0]
         for k, (g, ux, pooled) in enumerate(_curves(ds, failed, x, hue)):
             a.plot(ux, [v.mean() for v in pooled], label=None if g is None else f"{hue} = {g}", **_style(k))
         a.set(xlabel=_label(ds, x), ylabel="failed trials [-]", ylim=(-0.02, 1.02))
         _x_axis(a, np.asarray(ds[x].values))
         if hue is not None:
-            a.legend(loc="best")
+            a.legend(loc="upper left", bbox_to_anchor=(1.01, 1.0), borderaxespad=0.0)  # never over the data
         fig.suptitle(f"{ds.attrs.get('title', 'sweep')}: failed trials")
     return fig
 
