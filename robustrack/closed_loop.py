@@ -50,6 +50,7 @@ from robustrack.sensors import Sensor
 __all__ = [
     "COVARIANCE_NOT_PD",
     "DIVERGED",
+    "FAILURE_LABELS",
     "JACOBIAN_SINGULAR",
     "SHARED_RECORDS",
     "LoopParams",
@@ -63,6 +64,13 @@ __all__ = [
 
 Array = Any
 COVARIANCE_NOT_PD, DIVERGED, JACOBIAN_SINGULAR = 1, 2, 3
+#: Every failure code and its name: the one definition the logs, stores and reports read.
+FAILURE_LABELS = {
+    0: "ok",
+    COVARIANCE_NOT_PD: "covariance_not_pd",
+    DIVERGED: "diverged",
+    JACOBIAN_SINGULAR: "jacobian_singular",
+}
 #: Records of a step that have no trial axis (the reference is the same for every trial).
 SHARED_RECORDS = ("z_ref", "dz_ref", "ddz_ref")
 

@@ -18,7 +18,7 @@ from typing import Any
 import h5py
 import numpy as np
 
-from robustrack import __version__, interrupt, jsonout
+from robustrack import __version__, closed_loop, interrupt, jsonout
 from robustrack.layout import StateLayout
 from robustrack.outpath import Claim, DiskFullError, claim, free_bytes, looks_like, printable, write_failure
 
@@ -262,8 +262,8 @@ class LogWriter:
         f["time"][:] = (np.arange(self.n_logged) * self.log_every) * self.dt  # as the chunks' k dt
         tg = f.create_group("trials")
         tg.create_dataset("true_params", data=true_params).attrs["description"] = "true [a, b, d, L1, L2]"
-        tg.create_dataset("failure", data=failure).attrs["description"] = (
-            "0 ok, 1 covariance_not_pd, 2 diverged, 3 jacobian_singular"
+        tg.create_dataset("failure", data=failure).attrs["description"] = ", ".join(
+            f"{code} {name}" for code, name in closed_loop.FAILURE_LABELS.items()
         )
         tg.create_dataset("failure_step", data=failure_step).attrs["description"] = "step of failure, -1 if none"
         tg.create_dataset("status", data=np.asarray(status, dtype=object), dtype=h5py.string_dtype())

@@ -70,7 +70,7 @@ class Failure(IntEnum):
 
     @property
     def label(self) -> str:
-        return self.name.lower()
+        return closed_loop.FAILURE_LABELS[int(self)]
 
 
 class Sink(Protocol):

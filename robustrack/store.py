@@ -30,7 +30,7 @@ from typing import Any
 
 import numpy as np
 
-from robustrack import __version__
+from robustrack import __version__, closed_loop
 from robustrack.config import PARAM_NAMES
 from robustrack.metrics import METRICS, PARAM_METRICS, PARAM_UNITS
 from robustrack.outpath import Claim, OutputError, lock
@@ -49,7 +49,7 @@ __all__ = [
 ]
 
 STORE_FORMAT = 1
-FAILURE_FLAGS = {-1: "not_run", 0: "ok", 1: "covariance_not_pd", 2: "diverged", 3: "jacobian_singular"}
+FAILURE_FLAGS = {-1: "not_run", **closed_loop.FAILURE_LABELS}
 POINT_FLAGS = {0: "pending", 1: "done", 2: "done_with_failed_trials", 3: "failed"}
 #: Bytes per chunk of a (point, trial) variable: a task's write reads and rewrites about this much per variable.
 CHUNK_BYTES = 64 << 10
