@@ -862,15 +862,23 @@ def _study_options(sc: Scenario, metrics: list[str], backend: str, scheduler: st
 
 
 @contextlib.contextmanager
-def _study_executor(scheduler: str | None, workers: int | None) -> Any:
-    """None (this process), or a Dask run: ``--scheduler``'s cluster or a local one of ``--workers`` processes."""
+def _study_executor(scheduler: str | None, workers: int | None, backend: str) -> Any:
+    """A study's run options: this process, or a Dask run (``--scheduler``'s cluster or a local one of
+    ``--workers`` processes) with its executor, threads and stop event."""
     if scheduler is None and workers is None:
-        yield None
+        yield {"backend": backend}
         return
     from robustrack.executor import dask_executor
 
     with dask_executor(scheduler, None, workers) as dask:
-        yield dask
+        yield {"backend": backend, "executor": dask.executor, "workers": dask.workers, "stop_event": dask.stop_event}
+
+
+#: Options sensitivity and worst-case share.
+StudySeeds = Annotated[int, typer.Option(min=1, max=4096, help="noise seeds per point, the same for every point")]
+StudyWorkers = Annotated[
+    int | None, typer.Option(min=1, max=4096, help="run on a local Dask cluster of this many processes")
+]
 
 
 def _check_out_dir(out: Path, files: list[str], stores: list[str]) -> None:
@@ -926,16 +934,14 @@ def sensitivity_command(
             "(n (k + 1) points) [default: 64 sobol, 10 morris]",
         ),
     ] = None,
-    seeds: Annotated[int, typer.Option(min=1, max=4096, help="noise seeds per point, the same for every point")] = 4,
+    seeds: StudySeeds = 4,
     json_out: Annotated[bool, typer.Option("--json", help="print the indices as JSON on stdout, nothing else")] = False,
     out: Annotated[Path | None, typer.Option(help="output directory [default: results/<scenario>_sensitivity]")] = None,
     duration: Annotated[float | None, typer.Option(help="override simulation.duration_s [s]")] = None,
     seed: Annotated[int | None, typer.Option(help="override simulation.seed (noise seeds and the design's)")] = None,
     backend: Annotated[str, typer.Option(help="numpy or jax")] = "numpy",
     scheduler: Annotated[str | None, typer.Option(help="address of a running Dask scheduler")] = None,
-    workers: Annotated[
-        int | None, typer.Option(min=1, max=4096, help="run on a local Dask cluster of this many processes")
-    ] = None,
+    workers: StudyWorkers = None,
 ) -> None:
     """Global sensitivity of closed-loop metrics to the uncertain parameters (Sobol or Morris, SALib).
 
@@ -966,10 +972,7 @@ def sensitivity_command(
     def work() -> dict[str, Any]:
         from robustrack import plot, plot_robust, robust, store
 
-        with _study_executor(scheduler, workers) as dask:
-            run = {"backend": backend}
-            if dask is not None:
-                run.update(executor=dask.executor, workers=dask.workers, stop_event=dask.stop_event)
+        with _study_executor(scheduler, workers, backend) as run:
             res = robust.sensitivity_study(sc, tuple(metrics), method, n, seeds, **run)
         report = robust.sensitivity_report(res)
         report["scenario"] = str(scenario)
@@ -1002,7 +1005,7 @@ def worst_case_command(
     metric: Annotated[
         str, typer.Option(help="per-trial metric of 'robustrack run --json' to maximise")
     ] = "tracking_error_max_after_10s_m",
-    seeds: Annotated[int, typer.Option(min=1, max=4096, help="noise seeds per point, the same for every point")] = 4,
+    seeds: StudySeeds = 4,
     budget: Annotated[
         int, typer.Option(min=4, max=1_000_000, help="points the search may evaluate (each with every seed)")
     ] = 200,
@@ -1012,9 +1015,7 @@ def worst_case_command(
     seed: Annotated[int | None, typer.Option(help="override simulation.seed (noise seeds and the search's)")] = None,
     backend: Annotated[str, typer.Option(help="numpy or jax")] = "numpy",
     scheduler: Annotated[str | None, typer.Option(help="address of a running Dask scheduler")] = None,
-    workers: Annotated[
-        int | None, typer.Option(min=1, max=4096, help="run on a local Dask cluster of this many processes")
-    ] = None,
+    workers: StudyWorkers = None,
     certificate: Annotated[
         bool, typer.Option(help="check whether synth-gain's LMI certificate of K covers the worst case")
     ] = True,
@@ -1054,10 +1055,7 @@ def worst_case_command(
     def work() -> dict[str, Any]:
         from robustrack import plot, plot_robust, robust, store
 
-        with _study_executor(scheduler, workers) as dask:
-            run = {"backend": backend}
-            if dask is not None:
-                run.update(executor=dask.executor, workers=dask.workers, stop_event=dask.stop_event)
+        with _study_executor(scheduler, workers, backend) as run:
             wc = robust.worst_case_search(sc, metric, seeds, budget, **run)
         report = robust.worst_case_report(wc)
         report["scenario"] = str(scenario)
