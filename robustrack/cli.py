@@ -351,32 +351,35 @@ def _gain_table(report: dict[str, Any]) -> Table:
 
     from robustrack import control
 
-    p, paper = report["poles"], report["paper"]
+    p, paper = report["poles"], report.get("paper")
+    has_paper = paper is not None  # the paper's numbers exist for its 2-link arm only
     cert = report["certificate"]
     table = Table(title=f"gain ({report['method']['kind']}): K = [K2 K1 K0]", box=box.SIMPLE_HEAD, pad_edge=False)
     table.add_column("quantity", overflow="fold")
     table.add_column("this K", justify="right", overflow="fold")
-    table.add_column("paper", justify="right", overflow="fold")
+    table.add_column("paper" if paper else "paper's K2, K1, K0", justify="right", overflow="fold")
     K = np.asarray(report["K"])
-    Kp = np.asarray(control.PAPER_K)
+    m = K.shape[0]
+    Kp = control.paper_gain(m)
     for b, name in enumerate(("K2", "K1", "K0")):
-        blk = K[:, 2 * b : 2 * b + 2]
+        blk = K[:, m * b : m * (b + 1)]
         table.add_row(
-            f"{name} (k11 k12 k21 k22)",
+            f"{name} (row by row)" if m != 2 else f"{name} (k11 k12 k21 k22)",
             " ".join(f"{v:.4f}" for v in blk.ravel()),
-            " ".join(f"{v:.4g}" for v in Kp[:, 2 * b : 2 * b + 2].ravel()),
+            " ".join(f"{v:.4g}" for v in Kp[:, m * b : m * (b + 1)].ravel()),
         )
     table.add_row(
         "LMI (15) certificate",
         f"{'feasible' if cert['feasible'] else 'NOT feasible'}, margin {fmt_number(cert['margin'])}",
-        "feasible",
+        "feasible" if has_paper else "",
     )
     if "max_certified_decay" in cert:
         table.add_row("max certified decay [1/s]", fmt_number(cert["max_certified_decay"]), "")
+    paper = paper or {"slowest": None, "fastest": None, "min_damping": None, "nominal": []}
     table.add_row("slowest pole [1/s]", fmt_number(p["slowest"]), fmt_number(paper["slowest"]))
     table.add_row("fastest pole [1/s]", fmt_number(p["fastest"]), fmt_number(paper["fastest"]))
     table.add_row("min damping [-]", fmt_number(p["min_damping"]), fmt_number(paper["min_damping"]))
-    table.add_row("samples stable", f"{100 * p['stable_fraction']:.2f} %", "100 %")
+    table.add_row("samples stable", f"{100 * p['stable_fraction']:.2f} %", "100 %" if has_paper else "")
     nominal = sorted({round(re, 4) for re, _ in p["nominal"]})
     table.add_row(
         "nominal poles (real parts)",
@@ -392,7 +395,7 @@ def _gain_table(report: dict[str, Any]) -> Table:
     table.add_row(
         "cover",
         f"{c['method']}: coverage {c['coverage']:.4f}, sigma_min ratio {c['singular_margin']:.3f}",
-        "not stated",
+        "not stated" if has_paper else "",
     )
     return table
 
@@ -449,7 +452,12 @@ def synth_gain(
     ] = None,
     samples: Annotated[int, typer.Option(help="Monte Carlo samples of the uncertain input matrix, 10 .. 1e6")] = 10_000,
     seed: Annotated[int, typer.Option(help="seed of the samples")] = 0,
-    decay: Annotated[float, typer.Option(help="decay rate alpha: A + B K + alpha I stable, 0 .. 10 [1/s]")] = 0.25,
+    decay: Annotated[
+        float | None,
+        typer.Option(
+            help="decay rate alpha: A + B K + alpha I stable, 0 .. 10 [1/s] [default: 0.25; 0.1 for an arm section]"
+        ),
+    ] = None,
     objective: Annotated[str, typer.Option(help="min-gain or feasibility")] = "min-gain",
     structure: Annotated[str, typer.Option(help="isotropic (2x2 blocks multiples of I) or full")] = "isotropic",
     polytopic: Annotated[
@@ -458,6 +466,13 @@ def synth_gain(
     max_pole: Annotated[float | None, typer.Option(help="pole-magnitude bound |s| < r [1/s]")] = None,
     min_damping: Annotated[float | None, typer.Option(help="damping-sector bound zeta, 0 < zeta < 1 [-]")] = None,
     check: Annotated[str | None, typer.Option(help="only certify a K: 'paper' or a gain FILE")] = None,
+    box_pct: Annotated[
+        float | None,
+        typer.Option(
+            help="estimates uniform in the true parameters +- this many percent, 0 < PCT < 100 [default: the "
+            "prior mean +- prior std]"
+        ),
+    ] = None,
     allow_uncertified: Annotated[
         bool,
         typer.Option(
@@ -480,7 +495,8 @@ def synth_gain(
 
       robustrack synth-gain --norm-bounded --decay 0.2 --out results/nb.yaml
     """
-    _check_gain_options(samples, seed, decay, max_pole, min_damping, objective, structure)
+    if decay is not None:
+        _check_gain_options(samples, seed, decay, max_pole, min_damping, objective, structure)
     if out is not None and out.suffix not in (".yaml", ".yml"):
         _fail(f"--out: {printable(out)}: a gain file is YAML; give a name ending in .yaml (the pole cloud goes beside)")
     written: list[Path] = []
@@ -496,9 +512,14 @@ def synth_gain(
         from robustrack.outpath import check as check_path
 
         sc = _load(scenario)
+        decay_s = decay if decay is not None else (gain.CHAIN_DECAY if sc.arm is not None else 0.25)
+        _check_gain_options(samples, seed, decay_s, max_pole, min_damping, objective, structure)
+        if box_pct is not None and not (math.isfinite(box_pct) and 0.0 < box_pct < 100.0):
+            _fail(f"--box-pct: {box_pct} must be a percentage strictly between 0 and 100")
+        n_task = 3 if sc.n_joints == 3 else 2
         given = None
         if check == "paper":
-            given = np.asarray(control.PAPER_K)
+            given = control.paper_gain(n_task)
         elif check is not None:
             try:
                 given = np.asarray(load_gain_file(Path(check))["K"])
@@ -511,14 +532,19 @@ def synth_gain(
         check_path(poles_path, is_log, "pole-cloud file")
         opts = gain.SynthesisOptions(
             objective=objective,  # type: ignore[arg-type]
-            decay=decay,
+            decay=decay_s,
             structure=structure,  # type: ignore[arg-type]
             polytopic=polytopic,
             max_pole_magnitude=max_pole,
             min_damping=min_damping,
         )
         try:
-            report, poles = gain.design(sc, samples, seed, opts, given_K=given)
+            if given is not None and given.shape != (n_task, 3 * n_task):
+                _fail(f"--check: K is {given.shape[0]}x{given.shape[1]}; this arm needs {n_task}x{3 * n_task}")
+            if sc.arm is None:
+                report, poles = gain.design(sc, samples, seed, opts, given_K=given, box_pct=box_pct)
+            else:
+                report, poles = gain.design_for_scenario_arm(sc, samples, seed, opts, given_K=given, box_pct=box_pct)
         except gain.CoverError as exc:
             _fail(f"uncertainty cover: {exc}", code=EXIT_FAILED)
         except gain.LMIError as exc:

@@ -38,8 +38,9 @@ from typing import Any
 
 import numpy as np
 
-from robustrack import arm, reference, srukf, ukf
 from robustrack import estimator as estimator_mod
+from robustrack import model as model_mod
+from robustrack import reference, srukf, ukf
 from robustrack import sensors as sensors_mod
 from robustrack._xp import namespace
 from robustrack.config import Scenario
@@ -87,6 +88,7 @@ class LoopParams:
     filter: bool  # mode 'filter' (else 'perfect')
     kind: str  # estimator: 'ukf' (covariance P in the carry) or 'srukf' (its factor S)
     layout: StateLayout
+    arm: model_mod.ArmModel  # the plant's and the filter's model (robustrack.model)
     sensors: tuple[Sensor, ...]  # the enabled sensors, in update order
     nominal: np.ndarray  # (n_model,) the filter's value of each model parameter it does not estimate (prior mean)
     Q: np.ndarray  # (n_state, n_state)
@@ -100,7 +102,7 @@ class LoopParams:
         f = sc.filter
         layout = StateLayout.from_scenario(sc)
         q_rate = f.rate_noise_std_rad_s**2
-        param_var = layout.select_params(np.asarray(f.param_noise_var.values(), dtype=float))
+        param_var = layout.select_params(sc.param_noise_var())
         Q = np.diag([*([0.0] * layout.n_joints), *([q_rate] * layout.n_joints), *param_var])
         return cls(
             dt=sc.simulation.dt_s,
@@ -111,6 +113,7 @@ class LoopParams:
             filter=sc.mode == "filter",
             kind=f.kind,
             layout=layout,
+            arm=model_mod.from_scenario(sc),
             sensors=sensors_mod.from_scenario(sc, layout),
             nominal=sc.prior_mean()[layout.n_joint_state :],
             Q=Q,
@@ -157,7 +160,7 @@ class TrialParams:
                 std[name] = np.multiply.outer(v, np.ones_like(std[name]))
         return cls(
             truth=np.asarray(truth, dtype=float),
-            x0=np.asarray([*sc.plant.q0_rad, *sc.plant.w0_rad_s], dtype=float),
+            x0=sc.initial_state(),
             x0_hat=layout.from_full(sc.prior_mean()),
             P0=np.diag(std0**2),
             bound=sc.filter.divergence_sigma * std0,
@@ -261,7 +264,7 @@ CONTROLLER_STATE = ("e_int",)
 
 def controller(params: LoopParams, K: Array | None = None) -> FeedbackLinearising:
     """The loop's controller (:mod:`robustrack.controller`), with gain ``K`` (default ``params.K``)."""
-    return FeedbackLinearising(params.K if K is None else K, params.sin_min, params.dt)
+    return FeedbackLinearising(params.K if K is None else K, params.sin_min, params.dt, params.arm)
 
 
 def estimator(params: LoopParams) -> estimator_mod.Estimator:
@@ -299,7 +302,7 @@ def _measure(
     layout, est = params.layout, estimator(params)
     for i, sensor in enumerate(params.sensors):
         std = trial.std[sensor.name]
-        y = sensor.h(x, truth, layout) + std * inp[noise_key(sensor.name)]
+        y = sensor.h(x, truth, layout, params.arm) + std * inp[noise_key(sensor.name)]
         fire = fires(k, trial.every[sensor.name])
         if sensor.linear:  # ok is None where the update cannot fail
             xu, Cu, ok = est.update_selected(x_hat, C, y, std, sensor.states)
@@ -317,8 +320,8 @@ def _measure(
 
 def _sigma_h(sensor: Sensor, params: LoopParams) -> Any:
     """``sensor``'s measurement of sigma points (..., n_sigma, n_state), each with its own parameters."""
-    layout, nominal = params.layout, params.nominal
-    return lambda sig: sensor.h(sig, layout.model_vector(sig, nominal), layout)
+    layout, nominal, arm = params.layout, params.nominal, params.arm
+    return lambda sig: sensor.h(sig, layout.model_vector(sig, nominal), layout, arm)
 
 
 def step(
@@ -331,13 +334,13 @@ def step(
     x = carry["x"]
     truth = trial.truth
     xp = namespace(x, truth)
-    layout = params.layout
+    layout, arm = params.layout, params.arm
     failure, failure_step = carry["failure"], carry["failure_step"]
     k = inp["k"]
     abd_true, L_true = truth[..., layout.model_dynamics], truth[..., layout.model_lengths]
     t = k * params.dt
     z_true = arm.forward_kinematics(x[..., layout.q], L_true)
-    z_ref, dz_ref, ddz_ref = reference.reference(xp.asarray(t, dtype=x.dtype), params.path)
+    z_ref, dz_ref, ddz_ref = reference.task_reference(xp.asarray(t, dtype=x.dtype), params.path, arm.task)
     rec: dict[str, Array] = {
         "q": x[..., layout.q],
         "w": x[..., layout.w],
@@ -378,7 +381,7 @@ def step(
     rec.update(u=u, **ctrl_state)  # the controller's state as this step used it
 
     new: dict[str, Array] = {
-        "x": arm.rk4_step(x, u, abd_true, params.dt, params.substeps),
+        "x": arm.rk4_step(x, u, abd_true, L_true, params.dt, params.substeps),
         **ctrl_next,
         "failure": failure,
         "failure_step": failure_step,
@@ -391,8 +394,9 @@ def step(
 
         def process(sig: Array) -> Array:
             # Each sigma point moves with its own dynamics parameters; the parameters are a random walk.
-            abd_sig = layout.model_vector(sig, params.nominal)[..., layout.model_dynamics]
-            xj = arm.rk4_step(sig[..., layout.joint], u[..., None, :], abd_sig, params.dt, 1)
+            p_sig = layout.model_vector(sig, params.nominal)
+            abd_sig, L_sig = p_sig[..., layout.model_dynamics], p_sig[..., layout.model_lengths]
+            xj = arm.rk4_step(sig[..., layout.joint], u[..., None, :], abd_sig, L_sig, params.dt, 1)
             return xp.concat([xj, sig[..., layout.p]], axis=-1)
 
         C_in = est.corrupt(C, inp["corrupt"][..., None, None])

@@ -270,12 +270,21 @@ class TachometerSensor(_Model):
     rate_hz: Pos = Field(100.0, description="sampling rate [Hz]; must divide the step rate 1/dt")
 
 
+class OrientationSensor(_Model):
+    """End-effector orientation ``theta = q1 + q2 + q3 + v`` of a 3-link arm (not in the paper; off by default)."""
+
+    enabled: bool = Field(False, description="whether the orientation sensor is used (a 3-link arm only)")
+    std_rad: Std = Field(0.01, description="noise std of theta [rad]")
+    rate_hz: Pos = Field(100.0, description="sampling rate [Hz]; must divide the step rate 1/dt")
+
+
 class Sensors(_Model):
     """The sensor set. Joint and position enabled is the paper's first study."""
 
     joint: JointSensor = JointSensor()
     position: PositionSensor = PositionSensor()
     tachometer: TachometerSensor = TachometerSensor()
+    orientation: OrientationSensor = OrientationSensor()
 
 
 class Reference(_Model):
@@ -289,6 +298,13 @@ class Reference(_Model):
     omega_dot_rad_s: AngleRate = Field(0.01, description="angular-rate amplitude [rad/s]")
     phi0_rad: Angle = Field(0.7854, description="initial polar angle [rad]")
     nu_rad_s: AngleRate = Field(0.01, description="frequency of the angular-rate modulation [rad/s]")
+    theta0_rad: Angle = Field(
+        0.0, description="pose task (a 3-link arm) only: mean end-effector orientation theta [rad]"
+    )
+    theta_amp_rad: Annotated[float, BeforeValidator(_not_bool), Field(ge=0.0, le=10.0)] = Field(
+        0.0, description="pose task only: orientation amplitude, theta = theta0 + theta_amp sin(theta_nu t) [rad]"
+    )
+    theta_nu_rad_s: AngleRate = Field(0.0, description="pose task only: orientation frequency theta_nu [rad/s]")
 
     def path(self) -> reference.PathParams:
         """As the plain dataclass the maths takes."""
@@ -299,18 +315,19 @@ class Reference(_Model):
             omega_dot=self.omega_dot_rad_s,
             phi0=self.phi0_rad,
             nu=self.nu_rad_s,
+            theta0=self.theta0_rad,
+            theta_amp=self.theta_amp_rad,
+            theta_nu=self.theta_nu_rad_s,
         )
-
-
-Row6 = tuple[Num, Num, Num, Num, Num, Num]
 
 
 class Controller(_Model):
     """Feedback-linearising controller ``u = M^ J^^-1 (z_ref'' - J^' w^ - K x_e) + f^``."""
 
-    K: tuple[Row6, Row6] = Field(
+    K: tuple[tuple[Num, ...], ...] = Field(
         control.PAPER_K,
-        description="gain [K2 K1 K0] (2x6; units 1/s, 1/s^2, 1/s^3 by block), default the paper's",
+        description="gain [K2 K1 K0] (n_task x 3 n_task: 2x6 for the paper's (x, y), 3x9 for a 3-link arm's "
+        "pose; units 1/s, 1/s^2, 1/s^3 by block), default the paper's (for 3 links its K2, K1, K0 per output)",
     )
     gain_file: Path | None = Field(
         None,
@@ -345,13 +362,15 @@ def _short(value: Any, limit: int = 60) -> str:
 
 
 def _matrix(value: Any, name: str) -> np.ndarray:
-    """``value`` as a 2x6 float matrix, or ValueError naming ``name``."""
+    """``value`` as an (m, 3m) float matrix, m = 2 or 3 (a gain [K2 K1 K0]), or ValueError naming ``name``."""
     try:
         K = np.asarray(value, dtype=float)
     except (TypeError, ValueError):
         K = None
-    if K is None or K.shape != (2, 6) or not np.all(np.isfinite(K)):
-        raise ValueError(f"{name} must be a 2x6 matrix of finite numbers, got {_short(value)}")
+    if K is None or K.shape not in ((2, 6), (3, 9)) or not np.all(np.isfinite(K)):
+        raise ValueError(
+            f"{name} must be a 2x6 matrix (3x9 for a 3-link arm's pose) of finite numbers, got {_short(value)}"
+        )
     return K
 
 
@@ -484,6 +503,87 @@ class Uncertainty(_Model):
     )
 
 
+class Link(_Model):
+    """One link of an ``arm``: joint k to joint k + 1 (robustrack.chain, docs/arm_model.md)."""
+
+    mass_kg: Pos = Field(description="mass [kg]")
+    length_m: Length = Field(description="length [m]")
+    com_m: Length = Field(description="joint k to the link's centre of mass, on the link's line [m]")
+    inertia_kgm2: Pos = Field(description="inertia about the centre of mass [kg m^2]")
+
+
+class ArmPrior(_Model):
+    """The filter's initial estimate and stds of an ``arm``'s joint states and of every model parameter."""
+
+    q_rad: tuple[Angle, ...] = Field(description="initial estimate of q, one per joint [rad]")
+    q_std_rad: tuple[Std, ...] = Field(description="initial std of q [rad]")
+    w_rad_s: tuple[AngleRate, ...] | None = Field(None, description="initial estimate of w [rad/s] [default: 0]")
+    w_std_rad_s: tuple[Std, ...] = Field(description="initial std of w [rad/s]")
+    params: dict[str, ParamPrior] = Field(
+        description="prior of every model parameter by name: the base parameters a1, b2, a2, ... [kg m^2] and "
+        "the lengths L1 .. Ln [m] (docs/arm_model.md)"
+    )
+
+
+class Arm(_Model):
+    """A planar arm of n links (robustrack.chain) in place of the paper's 2-link ``plant`` and ``prior``.
+
+    3 links track the pose (x, y, theta) of the end effector (a square Jacobian); 2 links the position,
+    through the generic chain (equal to the paper's closed forms to 1e-13). docs/three_link.md.
+    """
+
+    links: tuple[Link, ...] = Field(min_length=2, max_length=3, description="the links from the base outwards")
+    q0_rad: tuple[Angle, ...] = Field(description="true initial joint angles [rad]")
+    w0_rad_s: tuple[AngleRate, ...] | None = Field(None, description="true initial joint rates [rad/s] [default: 0]")
+    prior: ArmPrior
+    param_noise_var: dict[str, NonNeg] = Field(
+        {}, description="random-walk variance per step of a model parameter, by name [default: 1e-12 each]"
+    )
+    estimated_params: tuple[str, ...] | None = Field(
+        None, description="model parameters the filter estimates, in state order [default: all]"
+    )
+
+    @property
+    def n(self) -> int:
+        return len(self.links)
+
+    def names(self) -> tuple[str, ...]:
+        """The model's parameter names: base parameters, then lengths."""
+        from robustrack.chain import base_parameter_names
+
+        return (*base_parameter_names(self.n), *(f"L{k}" for k in range(1, self.n + 1)))
+
+    def chain(self) -> Any:
+        """The true arm as a :class:`robustrack.chain.PlanarChain`."""
+        from robustrack.chain import PlanarChain
+
+        L = self.links
+        return PlanarChain(
+            [k.mass_kg for k in L], [k.length_m for k in L], [k.com_m for k in L], [k.inertia_kgm2 for k in L]
+        )
+
+    @model_validator(mode="after")
+    def _sizes(self) -> Arm:
+        n, names, out = self.n, self.names(), []
+        vectors = {"q0_rad": self.q0_rad, "w0_rad_s": self.w0_rad_s}
+        vectors |= {f"prior.{k}": getattr(self.prior, k) for k in ("q_rad", "q_std_rad", "w_rad_s", "w_std_rad_s")}
+        out += [f"{k}: give {n} values, one per joint (got {len(v)})" for k, v in vectors.items() if v and len(v) != n]
+        missing = [x for x in names if x not in self.prior.params]
+        if missing:
+            out.append(f"prior.params: give the prior of {', '.join(missing)} (the parameters: {', '.join(names)})")
+        for where, given in (("prior.params", self.prior.params), ("param_noise_var", self.param_noise_var)):
+            out += [
+                f"{where}.{x}: not a parameter of a {n}-link arm ({', '.join(names)})" for x in given if x not in names
+            ]
+        est = self.estimated_params or ()
+        bad = [x for x in est if x not in names]
+        if bad or len(set(est)) != len(est):
+            out.append(f"estimated_params: must be distinct names of {', '.join(names)}; got {list(est)}")
+        if out:
+            raise ValueError("; ".join(out))
+        return self
+
+
 class Simulation(_Model):
     """Time grid, trials and logging."""
 
@@ -535,6 +635,24 @@ class Scenario(_Model):
     uncertainty: Uncertainty | None = Field(
         None, description="uncertain true parameters and their ranges (robustrack worst-case, sensitivity)"
     )
+    arm: Arm | None = Field(
+        None,
+        description="an n-link arm (2 or 3 links) in place of plant and prior (docs/three_link.md); absent: the "
+        "paper's 2-link plant",
+    )
+
+    @model_validator(mode="before")
+    @classmethod
+    def _arm_gain(cls, data: Any) -> Any:
+        """A 3-link arm without a gain takes the paper's K2, K1, K0 on each of its 3 outputs (3x9)."""
+        if not isinstance(data, dict) or not isinstance(data.get("arm"), dict):
+            return data
+        links = data["arm"].get("links")
+        ctrl = data.get("controller") or {}
+        three = isinstance(links, (list, tuple)) and len(links) == 3
+        if three and isinstance(ctrl, dict) and "K" not in ctrl and ctrl.get("gain_file") is None:
+            return {**data, "controller": {**ctrl, "K": control.paper_gain(3).tolist()}}
+        return data
 
     @model_validator(mode="after")
     def _physical_checks(self) -> Scenario:
@@ -542,6 +660,7 @@ class Scenario(_Model):
         if sizes:  # the other checks would allocate a grid of that size
             raise ValueError("\n".join(sizes))
         problems = [
+            *self._check_arm(),
             *self._check_grid(),
             *self._check_controller(),
             *self._check_path(),
@@ -626,9 +745,33 @@ class Scenario(_Model):
                 )
         return out
 
+    def _check_arm(self) -> list[str]:
+        if self.sensors.orientation.enabled and self.n_joints != 3 and self.mode == "filter":
+            return ["sensors.orientation: measures the pose task's orientation, which only a 3-link arm has"]
+        if self.arm is None:
+            return []
+        out = []
+        # Compared with the defaults, not by the fields set: a resolved scenario (to_yaml, overrides) sets them all.
+        for section, default in (("plant", Plant()), ("prior", Prior())):
+            if getattr(self, section) != default:
+                out.append(f"{section}: the arm section replaces plant and prior; give these numbers in arm")
+        f = self.filter
+        if f.param_noise_var != ParamNoise() or tuple(f.estimated_params) != PARAM_NAMES:
+            out.append(
+                "filter: with an arm section give param_noise_var and estimated_params in arm (its parameter names)"
+            )
+        if self.uncertainty is not None:
+            out.append("uncertainty: worst-case and sensitivity studies take the paper's 2-link plant, not an arm yet")
+        return out
+
     def _check_controller(self) -> list[str]:
-        A, B0 = control.error_dynamics_matrices()
-        poles = np.linalg.eigvals(A + B0 @ np.asarray(self.controller.K))
+        K = np.asarray(self.controller.K, dtype=float)
+        n_task = 3 if self.arm is not None and self.arm.n == 3 else 2
+        if K.shape != (n_task, 3 * n_task):
+            arm = f"a {self.arm.n}-link arm" if self.arm is not None else "the 2-link plant"
+            return [f"controller.K: {arm} has {n_task} task outputs, so K is {n_task}x{3 * n_task}; got {K.shape}"]
+        A, B0 = control.error_dynamics_matrices(n_task)
+        poles = np.linalg.eigvals(A + B0 @ K)
         if np.max(poles.real) >= 0.0:
             return [
                 f"controller.K: not stabilising, the nominal error dynamics A + B0 K has a pole at "
@@ -649,22 +792,32 @@ class Scenario(_Model):
         sim = self.simulation
         # Every step, up to a grid of PATH_CHECK_POINTS (the path is smooth: a finer one finds nothing more).
         t = np.linspace(0.0, sim.duration_s, min(sim.n_steps + 1, PATH_CHECK_POINTS))
-        r = reference.radius(t, self.reference.path())
-        lo, hi = abs(self.plant.L1_m - self.plant.L2_m), self.plant.L1_m + self.plant.L2_m
+        path = self.reference.path()
+        # The plant's own lengths (uncertainty.at may be incomplete here: _check_uncertainty reports it).
+        L = np.asarray((self.plant.L1_m, self.plant.L2_m)) if self.arm is None else self.true_params()[-self.n_joints :]
+        r, what = reference.radius(t, path), "its radius"
+        if self.n_joints == 3:  # the wrist (joint 3) must reach: the end effector minus the last link along theta
+            z, _, _ = reference.reference(t, path)
+            theta, _, _ = reference.orientation(t, path)
+            r = np.hypot(z[:, 0] - L[2] * np.cos(theta), z[:, 1] - L[2] * np.sin(theta))
+            what = "the wrist's distance from the base (the pose with the last link along theta)"
+        lo, hi = abs(L[0] - L[1]), L[0] + L[1]
         bad = np.flatnonzero((r <= lo) | (r >= hi))
         if bad.size:
             i = int(bad[0])
             return [
                 f"reference: the path leaves the arm's reachable annulus ({lo:g} m, {hi:g} m) at "
-                f"t = {t[i]:.3f} s, where its radius is {r[i]:.4f} m"
+                f"t = {t[i]:.3f} s, where {what} is {r[i]:.4f} m"
             ]
         return []
 
     def _check_prior(self) -> list[str]:
         out = []
-        for name, truth, prior in zip(PARAM_NAMES, self.plant.params(), self.prior.param_priors(), strict=True):
-            if prior.mean(truth) <= 0.0:
-                out.append(f"prior.{name}: the initial estimate {prior.mean(truth):g} must be positive")
+        where = "arm.prior.params." if self.arm is not None else "prior."
+        mean = self.prior_mean()[2 * self.n_joints :]
+        for name, m in zip(self.model_param_names(), mean, strict=True):
+            if m <= 0.0:
+                out.append(f"{where}{name}: the initial estimate {m:g} must be positive")
         return out
 
     def _check_uncertainty(self) -> list[str]:
@@ -741,8 +894,42 @@ class Scenario(_Model):
             [p.bounds(float(v)) for p, v in zip(params, self.uncertain_nominal(), strict=True)], dtype=float
         ).reshape(-1, 2)
 
+    # --- the arm's sizes and names (robustrack.model, robustrack.layout) -----
+
+    @property
+    def n_joints(self) -> int:
+        return 2 if self.arm is None else self.arm.n
+
+    def model_param_names(self) -> tuple[str, ...]:
+        """The model's parameter vector: ``(a, b, d, L1, L2)`` for the paper's plant, an arm's base parameters
+        and lengths otherwise."""
+        return PARAM_NAMES if self.arm is None else self.arm.names()
+
+    def estimated_params(self) -> tuple[str, ...]:
+        """The parameters the filter estimates, in state order."""
+        if self.arm is None:
+            return tuple(self.filter.estimated_params)
+        return self.arm.estimated_params or self.arm.names()
+
+    def param_noise_var(self) -> np.ndarray:
+        """Random-walk variance per step of every model parameter (n_model,)."""
+        if self.arm is None:
+            return np.asarray(self.filter.param_noise_var.values(), dtype=float)
+        return np.asarray([self.arm.param_noise_var.get(n, 1e-12) for n in self.arm.names()], dtype=float)
+
+    def initial_state(self) -> np.ndarray:
+        """True initial plant state ``[q, w]`` (2n,) [rad, rad/s]."""
+        if self.arm is None:
+            return np.asarray([*self.plant.q0_rad, *self.plant.w0_rad_s], dtype=float)
+        w0 = self.arm.w0_rad_s or (0.0,) * self.arm.n
+        return np.asarray([*self.arm.q0_rad, *w0], dtype=float)
+
     def true_params(self) -> np.ndarray:
-        """True ``[a, b, d, L1, L2]`` (5,): the plant's, or at ``uncertainty.at`` when given."""
+        """True model parameters (n_model,) (the paper: ``[a, b, d, L1, L2]``): the plant's (an arm's base
+        parameters and lengths), or at ``uncertainty.at`` when given."""
+        if self.arm is not None:
+            ch = self.arm.chain()
+            return np.concatenate([ch.base_parameters(), np.asarray(ch.lengths)])
         if self.uncertainty is not None and self.uncertainty.at is not None:
             from robustrack import uncertainty as unc_mod
 
@@ -755,11 +942,19 @@ class Scenario(_Model):
 
         The paper's 9 states; the filter takes the entries of its layout (:meth:`StateLayout.from_full`).
         """
+        if self.arm is not None:
+            pr, truth = self.arm.prior, self.true_params()
+            params = [pr.params[n].mean(t) for n, t in zip(self.arm.names(), truth, strict=True)]
+            return np.asarray([*pr.q_rad, *(pr.w_rad_s or (0.0,) * self.arm.n), *params], dtype=float)
         params = [p.mean(t) for p, t in zip(self.prior.param_priors(), self.plant.params(), strict=True)]
         return np.asarray([*self.prior.q_rad, *self.prior.w_rad_s, *params], dtype=float)
 
     def prior_std(self) -> np.ndarray:
         """Initial standard deviations of [q, w] and of every model parameter (2n + n_model,), as :meth:`prior_mean`."""
+        if self.arm is not None:
+            pr = self.arm.prior
+            stds = [pr.params[n].std for n in self.arm.names()]
+            return np.asarray([*pr.q_std_rad, *pr.w_std_rad_s, *stds], dtype=float)
         stds = [p.std for p in self.prior.param_priors()]
         return np.asarray([*self.prior.q_std_rad, *self.prior.w_std_rad_s, *stds], dtype=float)
 
@@ -773,8 +968,9 @@ class Scenario(_Model):
     def to_yaml(self) -> str:
         """The fully resolved scenario as YAML (loads back to an equal scenario)."""
         data = self.model_dump(mode="json")
-        if data["uncertainty"] is None:  # absent, as in the files written before the section existed
-            data.pop("uncertainty")
+        for section in ("uncertainty", "arm"):
+            if data[section] is None:  # absent, as in the files written before the section existed
+                data.pop(section)
         return yaml.safe_dump(data, sort_keys=False)
 
 

@@ -17,9 +17,12 @@ from typing import Any
 
 import numpy as np
 
-from robustrack import arm, control
+from robustrack import control
+from robustrack.model import ArmModel, TwoLink
 
 __all__ = ["FeedbackLinearising"]
+
+_PAPER_ARM = TwoLink()
 
 Array = Any
 
@@ -29,12 +32,13 @@ class FeedbackLinearising:
     """``u = M^ J^^-1 (z_ref'' - J^' w^ - K x^_e) + f^`` with the integral error ``e`` as its state (eq. 12-14).
 
     ``K`` (n_task, 3 n_task), in the namespace of the step's arrays; ``sin_min`` the elbow-singularity guard;
-    ``dt`` [s] the step of the integral.
+    ``dt`` [s] the step of the integral; ``arm`` the model whose estimated dynamics and kinematics it inverts.
     """
 
     K: Array
     sin_min: float
     dt: float
+    arm: ArmModel = _PAPER_ARM
 
     def initial_state(self, trials: int, n_task: int, xp: Any = np) -> dict[str, Array]:
         """The integral error ``e_int`` (T, n_task) [m s], zero before step 0."""
@@ -53,7 +57,9 @@ class FeedbackLinearising:
     ) -> tuple[Array, Array, Array, dict[str, Array]]:
         """``(u (..., n), singular (...,), z_hat (..., n_task), next state)`` from the estimate and reference."""
         e_int = state["e_int"]
-        z_hat = arm.forward_kinematics(q_hat, lengths_hat)
-        x_e = control.error_state(z_ref, dz_ref, z_hat, q_hat, w_hat, lengths_hat, e_int)
-        u, singular = control.control_law(self.K, x_e, ddz_ref, q_hat, w_hat, abd_hat, lengths_hat, self.sin_min)
+        z_hat = self.arm.forward_kinematics(q_hat, lengths_hat)
+        x_e = control.error_state(z_ref, dz_ref, z_hat, q_hat, w_hat, lengths_hat, e_int, self.arm)
+        u, singular = control.control_law(
+            self.K, x_e, ddz_ref, q_hat, w_hat, abd_hat, lengths_hat, self.sin_min, self.arm
+        )
         return u, singular, z_hat, {"e_int": control.integrate_error(e_int, z_ref, z_hat, self.dt)}

@@ -103,19 +103,31 @@ def elbow_range(scenario: Scenario) -> tuple[float, float]:
     return q2(ref.r0_m + ref.r_amp_m), q2(ref.r0_m - ref.r_amp_m)
 
 
+def estimate_box(scenario: Scenario, box_pct: float | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """Centre and half-width (n_model,) of the estimates' box: the prior mean +- std, or the truth +- ``box_pct`` %."""
+    if box_pct is not None:
+        truth = scenario.true_params()
+        return truth, box_pct / 100.0 * np.abs(truth)
+    # Every model parameter's estimate varies (one the filter does not estimate sits at its prior mean, inside).
+    model = slice(StateLayout.from_scenario(scenario).n_joint_state, None)
+    return scenario.prior_mean()[model], scenario.prior_std()[model]
+
+
+def box_description(box_pct: float | None) -> str:
+    return "prior mean +- std" if box_pct is None else f"truth +- {box_pct:g} %"
+
+
 def sample_uncertainty(
-    scenario: Scenario, n: int = 10_000, seed: int = 0, random_q1: bool = False
+    scenario: Scenario, n: int = 10_000, seed: int = 0, random_q1: bool = False, box_pct: float | None = None
 ) -> UncertaintySamples:
-    """N samples of ``I~``: estimates uniform in prior mean +- prior std, elbow uniform in its working range.
+    """N samples of ``I~``: estimates uniform in :func:`estimate_box`, elbow uniform in its working range.
 
     The true parameters are the plant's. ``random_q1`` draws the shoulder angle
     uniformly in [0, 2 pi) (needed for a K that is not block-isotropic); else q1 = 0.
     """
     rng = np.random.default_rng(seed)
     lay = StateLayout.from_scenario(scenario)
-    # Every model parameter's estimate varies (one the filter does not estimate sits at its prior mean, inside).
-    model = slice(lay.n_joint_state, None)
-    mean, half = scenario.prior_mean()[model], scenario.prior_std()[model]
+    mean, half = estimate_box(scenario, box_pct)
     p_hat = mean + half * rng.uniform(-1.0, 1.0, size=(n, lay.n_model))
     lo, hi = elbow_range(scenario)
     q2 = rng.uniform(lo, hi, size=n)
@@ -801,6 +813,7 @@ def design(
     options: SynthesisOptions | None = None,
     given_K: np.ndarray | None = None,
     cover_method: CoverMethod = "sdp",
+    box_pct: float | None = None,
 ) -> tuple[dict[str, Any], np.ndarray]:
     """Synthesise (or, with ``given_K``, only check) a gain; return its report and pole cloud (N, 6).
 
@@ -812,8 +825,9 @@ def design(
     t0 = time.perf_counter()
     # A full K behaves differently at every q1 (I~(q1) = R I~(0) R^T): design it over random q1.
     full_design = given_K is None and options.structure == "full"
-    samples = sample_uncertainty(scenario, n, seed, random_q1=full_design)
-    return _design_from_samples(samples, options, given_K, cover_method, full_design, t0, {"paper": PAPER_POLES})
+    samples = sample_uncertainty(scenario, n, seed, random_q1=full_design, box_pct=box_pct)
+    extra = {"paper": PAPER_POLES, "estimates": box_description(box_pct)}
+    return _design_from_samples(samples, options, given_K, cover_method, full_design, t0, extra)
 
 
 #: Joints 2 and 3 of :meth:`PlanarChain.three_link` [rad]: sin q2 >= 0.56 keeps the pose Jacobian
@@ -833,6 +847,8 @@ def design_for_chain(
     options: SynthesisOptions | None = None,
     given_K: np.ndarray | None = None,
     cover_method: CoverMethod = "sdp",
+    hat_center: np.ndarray | None = None,
+    hat_half: np.ndarray | None = None,
 ) -> tuple[dict[str, Any], np.ndarray]:
     """Synthesise (or check) K (n_out, 3 n_out) for an n-link chain; its report and pole cloud (N, 3 n_out).
 
@@ -852,7 +868,9 @@ def design_for_chain(
         joint_ranges = THREE_LINK_JOINT_RANGES
     t0 = time.perf_counter()
     full_design = given_K is None and options.structure == "full"
-    samples = sample_chain_uncertainty(arm, task, joint_ranges, n, seed, pct, random_q1=full_design)
+    samples = sample_chain_uncertainty(
+        arm, task, joint_ranges, n, seed, pct, hat_center, hat_half, random_q1=full_design
+    )
     n_out = samples.I_tilde.shape[-1]
     isotropic = is_block_isotropic(given_K) if given_K is not None else options.structure == "isotropic"
     T, delta = output_similarity(samples.I_tilde) if isotropic else (np.eye(n_out), 0.0)
@@ -913,6 +931,63 @@ def design_for_chain(
     }
     if not report["block_isotropic"]:
         report["poles_random_q1"] = pole_stats(pole_cloud(K, random_q1_samples(samples, seed + 1)), K)
+    return report, poles
+
+
+def path_joint_ranges(scenario: Scenario, margin: float = 0.1) -> tuple[tuple[float, float], ...]:
+    """Ranges [rad] of joints 2..n over the scenario's path (inverse kinematics at the true lengths), +- ``margin``.
+
+    The elbow branch is the initial state's (the sign of q2). For 3 links (the pose) the wrist is the end
+    effector less the last link along theta, and q3 = theta - q1 - q2, wrapped to (-pi, pi].
+    """
+    from robustrack import reference
+
+    n, sim = scenario.n_joints, scenario.simulation
+    L = scenario.true_params()[-n:]
+    t = np.linspace(0.0, sim.duration_s, min(sim.n_steps + 1, 20_001))
+    path = scenario.reference.path()
+    z, _, _ = reference.reference(t, path)
+    theta = reference.orientation(t, path)[0]
+    wrist = z - (L[2] * np.stack([np.cos(theta), np.sin(theta)], axis=-1) if n == 3 else 0.0)
+    c2 = (np.sum(wrist**2, axis=-1) - L[0] ** 2 - L[1] ** 2) / (2 * L[0] * L[1])
+    q2 = np.sign(scenario.initial_state()[1] or 1.0) * np.arccos(np.clip(c2, -1.0, 1.0))
+    ranges = [(float(q2.min()) - margin, float(q2.max()) + margin)]
+    if n == 3:
+        q1 = np.arctan2(wrist[:, 1], wrist[:, 0]) - np.arctan2(L[1] * np.sin(q2), L[0] + L[1] * np.cos(q2))
+        q3 = np.angle(np.exp(1j * (theta - q1 - q2)))
+        ranges.append((max(-np.pi, float(q3.min()) - margin), min(np.pi, float(q3.max()) + margin)))
+    return tuple(ranges)
+
+
+def design_for_scenario_arm(
+    scenario: Scenario,
+    n: int = 10_000,
+    seed: int = 0,
+    options: SynthesisOptions | None = None,
+    given_K: np.ndarray | None = None,
+    box_pct: float | None = None,
+) -> tuple[dict[str, Any], np.ndarray]:
+    """:func:`design_for_chain` for a scenario's ``arm``: the estimates in :func:`estimate_box`, joints 2..n
+    over the path (:func:`path_joint_ranges`)."""
+    arm = scenario.arm
+    if arm is None:
+        raise ValueError("the scenario has no arm section: use design()")
+    center, half = estimate_box(scenario, box_pct)
+    ranges = path_joint_ranges(scenario)
+    task: chain.Task = "pose" if arm.n == 3 else "position"
+    report, poles = design_for_chain(
+        arm.chain(),
+        task,
+        joint_ranges=ranges,
+        n=n,
+        seed=seed,
+        options=options,
+        given_K=given_K,
+        hat_center=center,
+        hat_half=half,
+    )
+    report["estimates"] = box_description(box_pct)
+    report["arm"].pop("pct")
     return report, poles
 
 

@@ -73,14 +73,31 @@ class StateLayout:
 
     @classmethod
     def from_scenario(cls, sc: Scenario) -> StateLayout:
-        """The scenario's layout: its arm's joints (the 2-link plant) and the filter's estimated parameters."""
-        return cls(n_joints=len(sc.plant.q0_rad), params=tuple(sc.filter.estimated_params))
+        """The scenario's layout: its arm's joints and parameter names, and the filter's estimated parameters."""
+        from robustrack import model  # the model's names; model imports no layout
+
+        arm = model.from_scenario(sc)
+        return cls(
+            n_joints=arm.n,
+            params=tuple(sc.estimated_params()),
+            model_params=arm.param_names,
+            dynamics_params=arm.dynamics_names,
+            length_params=arm.length_names,
+        )
 
     @classmethod
     def from_names(cls, names: tuple[str, ...] | list[str]) -> StateLayout:
         """The layout whose :attr:`names` are ``names`` (as written in a log)."""
         n = sum(1 for s in names if s.startswith("q"))
-        layout = cls(n_joints=n, params=tuple(names[2 * n :]))
+        params = tuple(names[2 * n :])
+        if n == 2 and set(params) <= set(MODEL_PARAMS):
+            layout = cls(n_joints=n, params=params)
+        else:  # an n-link chain's names (robustrack.chain)
+            from robustrack.chain import base_parameter_names
+
+            lengths = tuple(f"L{k}" for k in range(1, n + 1))
+            dyn = base_parameter_names(n)
+            layout = cls(n, params, (*dyn, *lengths), dyn, lengths)
         if layout.names != tuple(names):
             raise ValueError(f"state names {list(names)} are not [q1..qn, w1..wn, parameters]")
         return layout

@@ -59,8 +59,9 @@ SERIES: dict[str, tuple[str, tuple[int | str, ...], str, bool]] = {
     "nees": ("estimate/nees", (), "normalised estimation error squared of the estimated states [-]", True),
     "z_hat": ("estimate/z", ("n_task",), "estimated end-effector position g(q^; L1^, L2^) [m]", True),
     "y_joint": ("measurements/joint", ("n_joints",), "joint-sensor measurement [rad], NaN where none", True),
-    "y_pos": ("measurements/position", ("n_task",), "position-sensor measurement [m], NaN where none", True),
+    "y_pos": ("measurements/position", (2,), "position-sensor measurement [m], NaN where none", True),
     "y_rate": ("measurements/tachometer", ("n_joints",), "joint-rate measurement [rad/s], NaN where none", True),
+    "y_theta": ("measurements/orientation", (1,), "orientation measurement [rad], NaN where none", True),
 }
 
 

@@ -14,7 +14,6 @@ from typing import Any
 import numpy as np
 from scipy import stats
 
-from robustrack.config import PARAM_NAMES
 from robustrack.layout import StateLayout
 
 __all__ = [
@@ -42,12 +41,13 @@ WORST: dict[str, str] = {
     "position_estimate_error_final_m": "max",
     "within_3sigma_fraction": "min",
     "nees_mean": "max",
+    "orientation_error_max_after_10s_rad": "max",
 }
 
 
 #: Units and long name of every per-trial metric (the keys of ``robustrack run --json``'s per_trial entries).
 METRICS: dict[str, tuple[str, str]] = {
-    "tracking_error_max_m": ("m", "largest distance between the reference and the end effector"),
+    "tracking_error_max_m": ("m", "largest distance between the reference and the end effector (position)"),
     "tracking_error_max_after_10s_m": ("m", "largest tracking error after the first 10 s"),
     "tracking_error_final_m": ("m", "mean tracking error over the last 10 % of the run"),
     "torque_max_Nm": ("N m", "largest absolute joint torque"),
@@ -58,13 +58,19 @@ METRICS: dict[str, tuple[str, str]] = {
     "position_estimate_error_final_m": ("m", "mean end-effector position estimation error over the last 10 %"),
     "within_3sigma_fraction": ("1", "fraction of records with every state error inside 3 sigma"),
     "nees_mean": ("1", "mean normalised estimation error squared of the estimated states (the paper: 9)"),
+    "orientation_error_max_after_10s_rad": ("rad", "pose task only: largest orientation error after the first 10 s"),
 }
-#: Per-parameter metrics: name -> long name; one value per parameter of PARAM_NAMES.
+#: Per-parameter metrics: name -> long name; one value per model parameter (the paper: PARAM_NAMES).
 PARAM_METRICS = {
     "param_error_final": "final estimation error of",
     "param_std_final": "final estimated standard deviation of",
 }
 PARAM_UNITS = {"a": "kg m^2", "b": "kg m^2", "d": "kg m^2", "L1": "m", "L2": "m"}
+
+
+def param_unit(name: str) -> str:
+    """Unit of model parameter ``name``: a link length (``L1`` ..) [m], else a base parameter [kg m^2]."""
+    return PARAM_UNITS.get(name, "m" if name.startswith("L") else "kg m^2")
 
 
 def to_arrays(per_trial: list[dict[str, Any]]) -> dict[str, np.ndarray]:
@@ -78,7 +84,7 @@ def to_arrays(per_trial: list[dict[str, Any]]) -> dict[str, np.ndarray]:
             out[name] = np.asarray([np.nan if m[name] is None else m[name] for m in per_trial], dtype=float)
     for name in PARAM_METRICS:
         if name in per_trial[0]:
-            for p in PARAM_NAMES:
+            for p in per_trial[0][name]:
                 v = [m[name][p] for m in per_trial]
                 out[f"{name}_{p}"] = np.asarray([np.nan if x is None else x for x in v], dtype=float)
     return out
@@ -112,7 +118,9 @@ class MetricsAccumulator:
         filter_mode: bool,
         final_fraction: float = 0.1,
         layout: StateLayout | None = None,
+        pose: bool = False,
     ):
+        """``pose``: the task output is (x, y, theta) (a 3-link arm), else (x, y)."""
         self.layout = StateLayout() if layout is None else layout
         n = self.layout.n_state
         self.n_records = n_records
@@ -124,6 +132,8 @@ class MetricsAccumulator:
         T = trials
         self.track_max = np.zeros(T)
         self.track_max_after = np.zeros(T)
+        self.pose = pose
+        self.theta_max_after = np.zeros(T)
         self.track_final_sum = np.zeros(T)
         self.torque_max = np.zeros(T)
         self.elbow_min = np.full(T, np.inf)
@@ -151,11 +161,15 @@ class MetricsAccumulator:
     def __call__(self, start: int, chunk: dict[str, np.ndarray]) -> None:
         S = chunk["t"].shape[0]
         idx = np.arange(start, start + S)
-        track = np.linalg.norm(chunk["z_ref"][:, None, :] - chunk["z"], axis=-1)  # (S, T)
+        # The tracking error is the position's (x, y) [m]; a pose's orientation is its own metric.
+        track = np.linalg.norm(chunk["z_ref"][:, None, :2] - chunk["z"][..., :2], axis=-1)  # (S, T)
         self.track_max = np.maximum(self.track_max, track.max(axis=0))
         after = idx >= self.after_start
         if after.any():
             self.track_max_after = np.maximum(self.track_max_after, track[after].max(axis=0))
+            if self.pose:
+                theta = np.abs(chunk["z_ref"][after, None, 2] - chunk["z"][after, :, 2])
+                self.theta_max_after = np.maximum(self.theta_max_after, theta.max(axis=0))
         final = idx >= self.final_start
         self.final_count += int(final.sum())
         self.track_final_sum += track[final].sum(axis=0)
@@ -170,7 +184,7 @@ class MetricsAccumulator:
             return
         if self.true_params is None:
             raise RuntimeError("MetricsAccumulator.set_truth() must be called before the first chunk")
-        est = np.linalg.norm(chunk["z_hat"] - chunk["z"], axis=-1)
+        est = np.linalg.norm(chunk["z_hat"][..., :2] - chunk["z"][..., :2], axis=-1)
         self.est_max = np.maximum(self.est_max, est.max(axis=0))
         self.est_final_sum += est[final].sum(axis=0)
         truth = true_states(chunk["q"], chunk["w"], self.true_params, self.layout)
@@ -218,15 +232,18 @@ class MetricsAccumulator:
                 "elbow_max_rad": val(self.elbow_max[i]),
                 "link1_turns": val((self.q1_last[i] - self.q1_first[i]) / (2 * math.pi)),
             }
+            if self.pose:
+                m["orientation_error_max_after_10s_rad"] = val(self.theta_max_after[i], has_after)
             if self.filter_mode:
                 err = self.last_x_hat[i] - self.last_truth[i]
                 m["position_estimate_error_max_m"] = val(self.est_max[i])
                 m["position_estimate_error_final_m"] = val(self.est_final_sum[i] / n_final, complete)
                 # A parameter the filter does not estimate has neither (None).
-                at = {n: self.layout.index(n) for n in PARAM_NAMES if self.layout.estimated(n)}
-                m["param_error_final"] = {n: val(err[at[n]]) if n in at else None for n in PARAM_NAMES}
+                names = self.layout.model_params
+                at = {n: self.layout.index(n) for n in names if self.layout.estimated(n)}
+                m["param_error_final"] = {n: val(err[at[n]]) if n in at else None for n in names}
                 m["param_std_final"] = {
-                    n: val(math.sqrt(self.last_P_diag[i, at[n]])) if n in at else None for n in PARAM_NAMES
+                    n: val(math.sqrt(self.last_P_diag[i, at[n]])) if n in at else None for n in names
                 }
                 m["within_3sigma_fraction"] = val(self.inside_count[i] / self.n_records, complete)
                 m["nees_mean"] = val(self.nees_sum[i] / self.nees_count[i] if self.nees_count[i] else math.nan)

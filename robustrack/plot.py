@@ -21,7 +21,6 @@ import numpy as np
 from matplotlib.figure import Figure
 
 from robustrack import __version__, interrupt
-from robustrack.config import PARAM_NAMES
 from robustrack.log import LogError, RunLog, read_log, read_pole_cloud
 from robustrack.metrics import nees_band, true_states
 from robustrack.outpath import DiskFullError, OutputError, check, claim, looks_like, printable, write_failure
@@ -93,14 +92,12 @@ def fig_tracking(log: RunLog, trial: int = 0) -> Figure:
             a.plot(s["z_hat"][:, trial, 0], s["z_hat"][:, trial, 1], color=RED, lw=0.6, alpha=0.8, label="estimated")
         a.set(xlabel="x [m]", ylabel="y [m]", title="(a) end-effector path", aspect="equal")
         a.legend(loc="best")
-        b = ax[0, 1]
-        b.plot(t, s["q"][:, trial, 0], color=BLUE, label="$q_1$")
-        b.plot(t, s["q"][:, trial, 1], color=RED, label="$q_2$")
+        b, c = ax[0, 1], ax[1, 0]
+        for i in range(s["q"].shape[-1]):
+            b.plot(t, s["q"][:, trial, i], color=COLOURS[i % len(COLOURS)], label=f"$q_{i + 1}$")
+            c.plot(t, s["u"][:, trial, i], color=COLOURS[i % len(COLOURS)], label=f"$u_{i + 1}$")
         b.set(xlabel="time [s]", ylabel="angle [rad]", title="(b) joint angles")
         b.legend(loc="best")
-        c = ax[1, 0]
-        c.plot(t, s["u"][:, trial, 0], color=BLUE, label="$u_1$")
-        c.plot(t, s["u"][:, trial, 1], color=RED, label="$u_2$")
         c.set(xlabel="time [s]", ylabel="torque [N m]", title="(c) joint torques")
         c.legend(loc="best")
         d = ax[1, 1]
@@ -108,6 +105,11 @@ def fig_tracking(log: RunLog, trial: int = 0) -> Figure:
         d.plot(t, err[:, 0], color=BLUE, label="$x_{ref} - x$")
         d.plot(t, err[:, 1], color=RED, label="$y_{ref} - y$")
         d.set(xlabel="time [s]", ylabel="error [m]", title="(d) tracking error")
+        if err.shape[-1] == 3:  # the pose task's orientation, on its own axis [rad]
+            d2 = d.twinx()
+            d2.plot(t, err[:, 2], color=GREEN, lw=0.8, label="$\\theta_{ref} - \\theta$ (right) [rad]")
+            d2.set_ylabel("orientation error [rad]")
+            d2.legend(loc="lower right")
         d.legend(loc="best")
         fig.suptitle(f"{log.path.stem}: trajectory tracking (trial {trial})")
     return fig
@@ -118,8 +120,9 @@ def fig_position_errors(log: RunLog, trial: int = 0) -> Figure:
     s, t = log.series, log.time
     with plt.rc_context(STYLE):
         fig, ax = _grid(2, 1, 4.2)
-        track = s["z_ref"] - s["z"][:, trial]
-        est = s["z_hat"][:, trial] - s["z"][:, trial]
+        # The position (x, y) [m]; a pose's orientation is in the tracking figure.
+        track = s["z_ref"][..., :2] - s["z"][:, trial, :2]
+        est = s["z_hat"][:, trial, :2] - s["z"][:, trial, :2]
         for a, e, title in (
             (ax[0, 0], track, "(a) position tracking error $z_{ref} - z$"),
             (ax[1, 0], est, "(b) position estimation error $\\hat z - z$"),
@@ -190,12 +193,21 @@ def fig_parameters(log: RunLog, trial: int = 0) -> Figure:
         c = ax[1, 0]
         for j in dyn:
             _err_band(c, t, err[:, j], sd[:, j], colour(j), _tex(lay.model_params[j]))
-        c.set(xlabel="time [s]", ylabel="error [kg m$^2$]", title="(c) errors of a, b, d ($\\pm 3\\sigma$ dashed)")
+        names = lay.model_params
+        c.set(
+            xlabel="time [s]",
+            ylabel="error [kg m$^2$]",
+            title=f"(c) errors of {', '.join(names[j] for j in dyn)} ($\\pm 3\\sigma$ dashed)",
+        )
         c.legend(loc="upper right", ncol=2, fontsize=6)
         d = ax[1, 1]
         for j in lengths:
             _err_band(d, t, err[:, j], sd[:, j], colour(j), _tex(lay.model_params[j]))
-        d.set(xlabel="time [s]", ylabel="error [m]", title="(d) errors of $L_1$, $L_2$ ($\\pm 3\\sigma$ dashed)")
+        d.set(
+            xlabel="time [s]",
+            ylabel="error [m]",
+            title=f"(d) errors of {', '.join(_tex(names[j]) for j in lengths)} ($\\pm 3\\sigma$ dashed)",
+        )
         d.legend(loc="upper right", ncol=2, fontsize=6)
         for axis in (c, d):
             cols = list(dyn if axis is c else lengths)
@@ -224,8 +236,8 @@ def fig_spread(log: RunLog) -> Figure:
     with plt.rc_context(STYLE):
         fig, ax = _grid(2, 2, 5.0)
         a = ax[0, 0]
-        _spread(a, t, np.linalg.norm(s["z_ref"][:, None] - s["z"], axis=-1), BLUE, "|z_ref - z|")
-        _spread(a, t, np.linalg.norm(s["z_hat"] - s["z"], axis=-1), RED, "|z^ - z|")
+        _spread(a, t, np.linalg.norm(s["z_ref"][:, None, :2] - s["z"][..., :2], axis=-1), BLUE, "|z_ref - z|")
+        _spread(a, t, np.linalg.norm(s["z_hat"][..., :2] - s["z"][..., :2], axis=-1), RED, "|z^ - z|")
         a.set_yscale("log")
         a.set(xlabel="time [s]", ylabel="error [m]", title="(a) position tracking and estimation errors")
         a.legend(loc="upper right")
@@ -233,13 +245,13 @@ def fig_spread(log: RunLog) -> Figure:
         for j, p in enumerate(dyn):
             _spread(b, t, np.abs(err[..., lay.index(p)]), COLOURS[j % len(COLOURS)], f"|{p} err|")
         b.set_yscale("log")
-        b.set(xlabel="time [s]", ylabel="|error| [kg m$^2$]", title="(b) errors of a, b, d")
+        b.set(xlabel="time [s]", ylabel="|error| [kg m$^2$]", title=f"(b) errors of {', '.join(dyn)}")
         b.legend(loc="lower left", ncol=2, fontsize=6)
         c = ax[1, 0]
         for j, p in enumerate(lengths):
             _spread(c, t, np.abs(err[..., lay.index(p)]), COLOURS[j % len(COLOURS)], f"|{p} err|")
         c.set_yscale("log")
-        c.set(xlabel="time [s]", ylabel="|error| [m]", title="(c) errors of $L_1$, $L_2$")
+        c.set(xlabel="time [s]", ylabel="|error| [m]", title=f"(c) errors of {', '.join(map(_tex, lengths))}")
         c.legend(loc="lower left", fontsize=6)
         d = ax[1, 1]
         for i in range(lay.n_joints):
@@ -317,21 +329,27 @@ def fig_comparison(logs: Sequence[RunLog]) -> Figure:
     """Several logs on shared axes: position tracking error and each parameter error (trial 0 of each)."""
     styles = ["-", "--", "-.", ":"]
     with plt.rc_context(STYLE):
-        fig, ax = plt.subplots(3, 2, figsize=(7.0, 6.4), layout="constrained", sharex=True)
+        names = logs[0].layout.model_params
+        rows = -(-(1 + len(names)) // 2)
+        fig, ax = plt.subplots(rows, 2, figsize=(7.0, 2.13 * rows), layout="constrained", sharex=True, squeeze=False)
         panels = [("position tracking error |z_ref - z| [m]", None)] + [
-            (f"{n} error, 1 s RMS [{UNITS[n]}]", j) for j, n in enumerate(PARAM_NAMES)
+            (f"{n} error, 1 s RMS [{UNITS.get(n, 'm' if n[0] == 'L' else 'kg m$^2$')}]", j) for j, n in enumerate(names)
         ]
-        for (title, col), a in zip(panels, ax.ravel(), strict=True):
+        for a in ax.ravel()[len(panels) :]:
+            a.set_visible(False)
+        for (title, col), a in zip(panels, ax.ravel(), strict=False):
             for k, log in enumerate(logs):
                 s = log.series
                 if col is None:
-                    y = np.linalg.norm(s["z_ref"] - s["z"][:, 0], axis=-1)
+                    y = np.linalg.norm(s["z_ref"][..., :2] - s["z"][:, 0, :2], axis=-1)
                 else:
-                    if "x_hat" not in s:
+                    name = names[col]
+                    if "x_hat" not in s or name not in log.layout.model_params:
                         continue
+                    j = log.layout.model_params.index(name)  # logs of different arms: matched by name
                     window = max(1, round(1.0 / max(log.time[1] - log.time[0], 1e-9)))  # 1 s
-                    est = _param_columns(log, "x_hat")[:, 0, col]
-                    y = _rolling_rms(est - log.true_params[0, col], window)
+                    est = _param_columns(log, "x_hat")[:, 0, j]
+                    y = _rolling_rms(est - log.true_params[0, j], window)
                 a.semilogy(
                     log.time,
                     np.maximum(y, 1e-12),

@@ -2,7 +2,9 @@
 
 Polar form ``r = r0 + r_amp sin(phi)``, ``phi(t) = phi0 + omega(t) t`` with
 ``omega(t) = omega0 + omega_dot cos(nu t)``, taken literally (``phi`` is not the
-integral of ``omega``), ``z_ref = r [cos phi, sin phi]``.
+integral of ``omega``), ``z_ref = r [cos phi, sin phi]``. An arm with the
+pose task (3 links) also tracks an orientation ``theta(t) = theta0 + theta_amp
+sin(theta_nu t)`` (:func:`task_reference`; not in the paper).
 """
 
 from __future__ import annotations
@@ -15,7 +17,7 @@ from robustrack.primitives import stack
 
 Array = Any
 
-__all__ = ["PathParams", "radius", "reference"]
+__all__ = ["PathParams", "orientation", "radius", "reference", "task_reference"]
 
 
 @dataclass(frozen=True)
@@ -28,6 +30,9 @@ class PathParams:
     omega_dot: float = 0.01  # angular-rate amplitude [rad/s]
     phi0: float = 0.7854  # initial polar angle [rad]
     nu: float = 0.01  # frequency of the angular-rate modulation [rad/s]
+    theta0: float = 0.0  # mean end-effector orientation of the pose task [rad]
+    theta_amp: float = 0.0  # its amplitude [rad]
+    theta_nu: float = 0.0  # its frequency [rad/s]
 
 
 def _phi(t: Array, p: PathParams) -> tuple[Array, Array, Array]:
@@ -65,3 +70,23 @@ def reference(t: Array, p: PathParams) -> tuple[Array, Array, Array]:
     dz = dr[..., None] * u + (r * dphi)[..., None] * v
     ddz = (ddr - r * dphi * dphi)[..., None] * u + (2.0 * dr * dphi + r * ddphi)[..., None] * v
     return z, dz, ddz
+
+
+def orientation(t: Array, p: PathParams) -> tuple[Array, Array, Array]:
+    """``(theta, theta', theta'')`` (...,) of the pose task's orientation at ``t`` (...,) [rad, rad/s, rad/s^2]."""
+    xp = namespace(t)
+    s, c = xp.sin(p.theta_nu * t), xp.cos(p.theta_nu * t)
+    return p.theta0 + p.theta_amp * s, p.theta_amp * p.theta_nu * c, -p.theta_amp * p.theta_nu * p.theta_nu * s
+
+
+def task_reference(t: Array, p: PathParams, task: str = "position") -> tuple[Array, Array, Array]:
+    """The task's reference and its derivatives, each (..., 2) for ``"position"`` or (..., 3) for ``"pose"``.
+
+    The pose appends :func:`orientation` to :func:`reference`'s position.
+    """
+    z, dz, ddz = reference(t, p)
+    if task == "position":
+        return z, dz, ddz
+    xp = namespace(t)
+    parts = orientation(t, p)
+    return tuple(xp.concat([v, o[..., None]], axis=-1) for v, o in zip((z, dz, ddz), parts, strict=True))  # type: ignore[return-value]

@@ -120,7 +120,9 @@ def execute(
     sim = scenario.simulation
     n_records = sim.n_steps + 1
     layout = StateLayout.from_scenario(scenario)
-    acc = MetricsAccumulator(n_records, sim.trials, sim.dt_s, scenario.mode == "filter", layout=layout)
+    acc = MetricsAccumulator(
+        n_records, sim.trials, sim.dt_s, scenario.mode == "filter", layout=layout, pose=scenario.n_joints == 3
+    )
     writer = None
     if out is not None:
         _check_disk(scenario, Path(out))
@@ -229,7 +231,8 @@ def metrics_batch(
     n_records = sim.n_steps + 1
     truths = [simulate.sample_truth(m) for m in members]
     T = sum(m.simulation.trials for m in members)
-    acc = MetricsAccumulator(n_records, T, sim.dt_s, first.mode == "filter", layout=StateLayout.from_scenario(first))
+    layout = StateLayout.from_scenario(first)
+    acc = MetricsAccumulator(n_records, T, sim.dt_s, first.mode == "filter", layout=layout, pose=first.n_joints == 3)
     acc.set_truth(np.concatenate(truths))
     t0 = time.perf_counter()
     result = simulate.run_batch(members, [acc, *sinks], backend=backend, workers=1, truths=truths)

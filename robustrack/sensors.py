@@ -2,11 +2,12 @@
 
 A :class:`Sensor` is a frozen record the loop (:func:`robustrack.closed_loop.step`)
 iterates over: a static Python loop, so each sensor is compiled in on JAX and
-a disabled one costs nothing. Its measurement function ``h(x, p, layout)``
+a disabled one costs nothing. Its measurement function ``h(x, p, layout, arm)``
 takes states ``x`` (..., n) whose first 2n entries are ``[q, w]`` (the true
-plant state or the filter's sigma points, :class:`~robustrack.layout.StateLayout`)
-and the model's parameter vector ``p`` (..., n_model), in the array namespace
-of its inputs. A *linear* sensor measures the states ``select`` (H picks them;
+plant state or the filter's sigma points, :class:`~robustrack.layout.StateLayout`),
+the model's parameter vector ``p`` (..., n_model) and the arm model
+(:class:`~robustrack.model.ArmModel`), in the array namespace of its inputs.
+A *linear* sensor measures the states ``select`` (H picks them;
 the exact Kalman update, :func:`robustrack.ukf.selected_update`); any other
 takes the unscented update.
 
@@ -28,8 +29,8 @@ from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
-from robustrack import arm
 from robustrack.layout import StateLayout
+from robustrack.model import ArmModel
 
 if TYPE_CHECKING:
     from robustrack.config import Scenario
@@ -51,7 +52,7 @@ class Sensor:
 
     name: str
     record: str
-    h: Callable[[Array, Array, StateLayout], Array]
+    h: Callable[[Array, Array, StateLayout, ArmModel], Array]
     std: tuple[float, ...]
     every: int
     linear: bool
@@ -70,19 +71,24 @@ class Sensor:
         return slice(*self.select)
 
 
-def measure_q(x: Array, p: Array, layout: StateLayout) -> Array:
+def measure_q(x: Array, p: Array, layout: StateLayout, arm: ArmModel) -> Array:
     """Joint angles q (..., n)."""
     return x[..., layout.q]
 
 
-def measure_w(x: Array, p: Array, layout: StateLayout) -> Array:
+def measure_w(x: Array, p: Array, layout: StateLayout, arm: ArmModel) -> Array:
     """Joint rates w (..., n)."""
     return x[..., layout.w]
 
 
-def end_effector(x: Array, p: Array, layout: StateLayout) -> Array:
-    """End-effector position g(q; lengths) (..., 2), each row with its own link lengths."""
-    return arm.forward_kinematics(x[..., layout.q], p[..., layout.model_lengths])
+def end_effector(x: Array, p: Array, layout: StateLayout, arm: ArmModel) -> Array:
+    """End-effector position g(q; lengths) (..., 2) [m], each row with its own link lengths."""
+    return arm.position(x[..., layout.q], p[..., layout.model_lengths])
+
+
+def orientation(x: Array, p: Array, layout: StateLayout, arm: ArmModel) -> Array:
+    """End-effector orientation theta = q1 + ... + qn (..., 1) [rad] (the pose task's third output)."""
+    return arm.forward_kinematics(x[..., layout.q], p[..., layout.model_lengths])[..., 2:]
 
 
 def _pair(s: slice) -> tuple[int, int]:
@@ -101,7 +107,7 @@ def joint_encoders(sc: Scenario, layout: StateLayout) -> Sensor:
 
 def position(sc: Scenario, layout: StateLayout) -> Sensor:
     s = sc.sensors.position
-    std = (s.std_m,) * layout.n_task
+    std = (s.std_m,) * 2  # (x, y) whatever the task
     return Sensor("position", "y_pos", end_effector, std, _every(sc, s.rate_hz), False, None, "m")
 
 
@@ -111,12 +117,18 @@ def tachometer(sc: Scenario, layout: StateLayout) -> Sensor:
     return Sensor("tachometer", "y_rate", measure_w, std, _every(sc, s.rate_hz), True, _pair(layout.w), "rad/s")
 
 
+def orientation_sensor(sc: Scenario, layout: StateLayout) -> Sensor:
+    s = sc.sensors.orientation
+    return Sensor("orientation", "y_theta", orientation, (s.std_rad,), _every(sc, s.rate_hz), False, None, "rad")
+
+
 #: Scenario section name -> builder, in the order the updates are applied each step (the paper's:
 #: position, then joints).
 BUILDERS: dict[str, Callable[[Scenario, StateLayout], Sensor]] = {
     "position": position,
     "joint": joint_encoders,
     "tachometer": tachometer,
+    "orientation": orientation_sensor,
 }
 
 

@@ -196,8 +196,10 @@ def unscented_update(
 
 
 def _right_divide(C: Array, S: Array) -> Array:
-    """``C S^-1`` for a symmetric ``S`` (..., m, m); the 2x2 case written out (both sensors are 2-D)."""
+    """``C S^-1`` for a symmetric ``S`` (..., m, m); m = 2 and 3 (the sensors of a 2- or 3-link arm) written out."""
     xp = namespace(C, S)
+    if S.shape[-1] == 3:
+        return _right_divide3(C, S)
     if S.shape[-1] != 2:
         return xp.matrix_transpose(xp.linalg.solve(S, xp.matrix_transpose(C)))
     a, b, d = S[..., 0, 0], S[..., 0, 1], S[..., 1, 1]
@@ -206,6 +208,26 @@ def _right_divide(C: Array, S: Array) -> Array:
     return (
         stack([(d[..., None] * c0 - b[..., None] * c1), (a[..., None] * c1 - b[..., None] * c0)], axis=-1)
         / (det[..., None, None])
+    )
+
+
+def _right_divide3(C: Array, S: Array) -> Array:
+    """``C S^-1`` for a symmetric 3x3 ``S`` by its adjugate (elementwise: no batched LAPACK call)."""
+    a, b, c = S[..., 0, 0], S[..., 0, 1], S[..., 0, 2]
+    d, e, f = S[..., 1, 1], S[..., 1, 2], S[..., 2, 2]
+    adj = [
+        [d * f - e * e, c * e - b * f, b * e - c * d],
+        [c * e - b * f, a * f - c * c, b * c - a * e],
+        [b * e - c * d, b * c - a * e, a * d - b * b],
+    ]
+    inv_det = (1.0 / (a * adj[0][0] + b * adj[0][1] + c * adj[0][2]))[..., None]
+    cols = [C[..., i] for i in range(3)]
+    return stack(
+        [
+            (cols[0] * adj[0][j][..., None] + cols[1] * adj[1][j][..., None] + cols[2] * adj[2][j][..., None]) * inv_det
+            for j in range(3)
+        ],
+        axis=-1,
     )
 
 

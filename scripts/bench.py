@@ -1,7 +1,11 @@
-"""Benchmark the closed loop (both sensors, the paper's scenario) on each backend against a filterpy loop.
+"""Benchmark the closed loop (both sensors) on each backend against a filterpy loop, for the paper's arm and 3 links.
 
     python scripts/bench.py                                # N = 1, 10, 100, 1000; 20 s; numpy and jax
     python scripts/bench.py --trials 1,1000 --duration 100 --log-every 10 --json
+    python scripts/bench.py --arms paper                   # the paper's 2-link arm only
+
+Arms: ``paper`` (Scenario(), 9 states) and ``three_link`` (configs/three_link.yaml: 14 states, the
+pose task); the targets and the filterpy loop are the paper's.
 
 For each backend and trial count N, in a fresh subprocess (so that its peak
 memory is its own): wall time, JAX compile time, microseconds per trial-step
@@ -33,17 +37,21 @@ import numpy as np
 HERE = Path(__file__).resolve().parent
 
 
-def _scenario(trials: int, duration: float, log_every: int = 1):
-    from robustrack.config import Scenario
-
-    return Scenario().with_overrides(simulation={"trials": trials, "duration_s": duration, "log_every": log_every})
+ARMS = {"paper": None, "three_link": HERE.parent / "configs" / "three_link.yaml"}
 
 
-def one(backend: str, trials: int, duration: float, log_every: int) -> dict:
+def _scenario(trials: int, duration: float, log_every: int = 1, arm: str = "paper"):
+    from robustrack.config import Scenario, load_scenario
+
+    base = Scenario() if ARMS[arm] is None else load_scenario(ARMS[arm])
+    return base.with_overrides(simulation={"trials": trials, "duration_s": duration, "log_every": log_every})
+
+
+def one(backend: str, trials: int, duration: float, log_every: int, arm: str = "paper") -> dict:
     """Run once in this process; return the timings (called in a subprocess by main)."""
     from robustrack.runner import execute
 
-    sc = _scenario(trials, duration, max(log_every, 1))
+    sc = _scenario(trials, duration, max(log_every, 1), arm)
     with tempfile.TemporaryDirectory() as tmp:
         out = Path(tmp) / "bench.h5" if log_every > 0 else None
         t0 = time.perf_counter()
@@ -52,6 +60,7 @@ def one(backend: str, trials: int, duration: float, log_every: int) -> dict:
         log_mb = out.stat().st_size / 2**20 if out is not None else 0.0
     r = report["run"]
     return {
+        "arm": arm,
         "backend": backend,
         "trials": trials,
         "duration_s": duration,
@@ -90,7 +99,7 @@ def targets(rows: list[dict], ref: dict) -> list[str]:
         f"this machine is {scale:.2f}x slower than the issue's, so the targets scale by {scale:.2f}"
     ]
     for backend, us in TARGET_US.items():
-        big = [r for r in rows if r["backend"] == backend and r["trials"] >= 1000]
+        big = [r for r in rows if r["backend"] == backend and r["trials"] >= 1000 and r["arm"] == "paper"]
         if not big:
             lines.append(f"{backend}: no run of 1000 trials, the size the target is set for")
             continue
@@ -103,7 +112,7 @@ def targets(rows: list[dict], ref: dict) -> list[str]:
             + ("met" if got >= need else "not met")
         )
     for r in rows:
-        if r["trials"] == 1:
+        if r["trials"] == 1 and r["arm"] == "paper":
             sim_100 = r["us_per_trial_step"] * 1e-6 * 10_000
             lines.append(
                 f"{r['backend']}, 1 trial: {sim_100:.2f} s of simulation per 100 s simulated "
@@ -147,12 +156,18 @@ def main() -> None:
     ap.add_argument("--log-every", type=int, default=0, help="also write an HDF5 log at this stride (0: none)")
     ap.add_argument("--ref-trials", type=int, default=2, help="trials of the filterpy reference loop (0: skip)")
     ap.add_argument("--ref-duration", type=float, default=None, help="its simulated time [s] (default --duration)")
+    ap.add_argument("--arms", default="paper,three_link", help="comma-separated: paper, three_link")
     ap.add_argument("--json", action="store_true", help="print JSON instead of a table")
     ap.add_argument("--one", nargs=3, metavar=("BACKEND", "TRIALS", "DURATION"), help=argparse.SUPPRESS)
+    ap.add_argument("--arm", default="paper", help=argparse.SUPPRESS)
     args = ap.parse_args()
     if args.one:
-        print(json.dumps(one(args.one[0], int(args.one[1]), float(args.one[2]), args.log_every)))
+        print(json.dumps(one(args.one[0], int(args.one[1]), float(args.one[2]), args.log_every, args.arm)))
         return
+    arms = [a for a in args.arms.split(",") if a]
+    unknown = [a for a in arms if a not in ARMS]
+    if unknown:
+        raise SystemExit(f"--arms: unknown {', '.join(unknown)}; use {', '.join(ARMS)}")
     backends = [b for b in args.backends.split(",") if b]
     if "jax" in backends:
         import importlib.util
@@ -161,7 +176,7 @@ def main() -> None:
             print("jax not installed (pip install 'robustrack[jax]'): skipping the jax backend", file=sys.stderr)
             backends.remove("jax")
     rows = []
-    for backend in backends:
+    for arm, backend in ((a, b) for a in arms for b in backends):
         for n in (int(x) for x in args.trials.split(",")):
             cmd = [
                 sys.executable,
@@ -172,6 +187,8 @@ def main() -> None:
                 str(args.duration),
                 "--log-every",
                 str(args.log_every),
+                "--arm",
+                arm,
             ]
             res = subprocess.run(cmd, capture_output=True, text=True, check=False, env=os.environ.copy())
             if res.returncode != 0:
@@ -180,7 +197,9 @@ def main() -> None:
             rows.append(json.loads(res.stdout.strip().splitlines()[-1]))
             if not args.json:
                 r = rows[-1]
-                print(f"  {backend:5s} N={n:5d}: {r['us_per_trial_step']:8.2f} us/trial-step", file=sys.stderr)
+                print(
+                    f"  {arm:10s} {backend:5s} N={n:5d}: {r['us_per_trial_step']:8.2f} us/trial-step", file=sys.stderr
+                )
     ref = None
     if args.ref_trials > 0:
         import importlib.util
@@ -198,7 +217,8 @@ def main() -> None:
     result = {"machine": machine, "runs": rows, "filterpy_reference": ref}
     if ref is not None:
         for r in rows:
-            r["speedup_vs_filterpy"] = ref["us_per_trial_step"] / r["us_per_trial_step"]
+            if r["arm"] == "paper":  # the reference loop is the paper's arm
+                r["speedup_vs_filterpy"] = ref["us_per_trial_step"] / r["us_per_trial_step"]
         result["targets"] = targets(rows, ref)
     if args.json:
         print(json.dumps(result, indent=2))
@@ -211,7 +231,7 @@ def main() -> None:
         + (f", HDF5 log every {args.log_every} steps" if args.log_every else ", no log")
     )
     head = (
-        f"{'backend':8s} {'trials':>6s} {'wall [s]':>9s} {'compile [s]':>11s} {'us/trial-step':>13s} "
+        f"{'arm':10s} {'backend':8s} {'trials':>6s} {'wall [s]':>9s} {'compile [s]':>11s} {'us/trial-step':>13s} "
         f"{'peak RSS [MB]':>13s} {'log [MB]':>9s} {'x filterpy':>10s}"
     )
     print(head)
@@ -219,12 +239,13 @@ def main() -> None:
     for r in rows:
         sp = f"{r['speedup_vs_filterpy']:10.0f}" if "speedup_vs_filterpy" in r else f"{'-':>10s}"
         print(
-            f"{r['backend']:8s} {r['trials']:6d} {r['wall_s']:9.2f} {r['compile_s']:11.2f} "
+            f"{r['arm']:10s} {r['backend']:8s} {r['trials']:6d} {r['wall_s']:9.2f} {r['compile_s']:11.2f} "
             f"{r['us_per_trial_step']:13.2f} {r['peak_rss_mb']:13.0f} {r['log_mb']:9.1f} {sp}"
         )
     if ref is not None:
         print(
-            f"filterpy  {ref['trials']:6d} {ref['wall_s']:9.2f} {'-':>11s} {ref['us_per_trial_step']:13.2f}"
+            f"{'paper':10s} filterpy {ref['trials']:6d} {ref['wall_s']:9.2f} {'-':>11s} "
+            f"{ref['us_per_trial_step']:13.2f}"
             f"   (per-trial loop, {ref['duration_s']:g} s)"
         )
         for b, d in ref["max_abs_diff"].items():

@@ -8,6 +8,7 @@ import pytest
 from robustrack import arm, estimator, ukf
 from robustrack.config import Scenario
 from robustrack.layout import StateLayout
+from robustrack.model import TwoLink
 from robustrack.sensors import end_effector
 
 
@@ -32,7 +33,7 @@ def _step_both(kind_a: str, kind_b: str) -> list[tuple[np.ndarray, np.ndarray, n
         return np.concatenate([xj, sig[..., lay.p]], axis=-1)
 
     def h(sig: np.ndarray) -> np.ndarray:
-        return end_effector(sig, sig[..., lay.p], lay)
+        return end_effector(sig, sig[..., lay.p], lay, TwoLink())
 
     out = []
     for _ in range(5):

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from robustrack.reference import PathParams, radius, reference
+from robustrack.reference import PathParams, radius, reference, task_reference
 
 
 def test_derivatives_against_finite_differences() -> None:
@@ -17,6 +17,20 @@ def test_derivatives_against_finite_differences() -> None:
     np.testing.assert_allclose(dz, (zp - zm) / (2 * h), atol=1e-8)
     np.testing.assert_allclose(ddz, (dzp - dzm) / (2 * h), atol=1e-8)
     np.testing.assert_allclose(np.linalg.norm(z, axis=-1), radius(t, p), atol=1e-15)
+
+
+def test_pose_reference_derivatives_against_finite_differences() -> None:
+    p = PathParams(theta0=0.7, theta_amp=0.2, theta_nu=0.05)
+    t = np.linspace(0.0, 200.0, 41)
+    h = 1e-4
+    z, dz, ddz = task_reference(t, p, "pose")
+    zp, dzp, _ = task_reference(t + h, p, "pose")
+    zm, dzm, _ = task_reference(t - h, p, "pose")
+    assert z.shape == (41, 3)
+    np.testing.assert_allclose(dz, (zp - zm) / (2 * h), atol=1e-8)
+    np.testing.assert_allclose(ddz, (dzp - dzm) / (2 * h), atol=1e-8)
+    np.testing.assert_array_equal(z[:, :2], reference(t, p)[0])
+    np.testing.assert_allclose(z[:, 2], 0.7 + 0.2 * np.sin(0.05 * t), rtol=1e-15)
 
 
 def test_phi_is_literal_not_integral() -> None:

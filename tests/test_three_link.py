@@ -1,0 +1,236 @@
+"""The arm as data in the loop: a 3-link arm with the pose task, and the 2-link chain against the closed forms."""
+
+from __future__ import annotations
+
+import importlib.util
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+from conftest import Collect
+from scipy.linalg import expm
+
+from robustrack import chain, control, gain, simulate, ukf
+from robustrack.config import Scenario, ScenarioError, load_scenario, validate_scenario
+from robustrack.layout import StateLayout
+from robustrack.model import Chain, TwoLink, from_scenario
+
+ROOT = Path(__file__).resolve().parents[1]
+THREE = ROOT / "configs" / "three_link.yaml"
+HAS_JAX = importlib.util.find_spec("jax") is not None
+
+
+def _three(**sections: dict) -> Scenario:
+    return load_scenario(THREE).with_overrides(**sections)
+
+
+def _paper_as_arm(**extra: dict) -> dict:
+    """The paper's scenario (Table 2, Table 5 read as absolute estimates) written as a 2-link ``arm`` section."""
+    p, pr = Scenario().plant, Scenario().prior
+    links = [
+        {"mass_kg": m, "length_m": L, "com_m": r, "inertia_kgm2": i}
+        for m, L, r, i in ((p.m1_kg, p.L1_m, p.r1_m, p.I1_kgm2), (p.m2_kg, p.L2_m, p.r2_m, p.I2_kgm2))
+    ]
+    names = ("a1", "b2", "a2", "L1", "L2")
+    params = {n: {"estimate": q.estimate, "std": q.std} for n, q in zip(names, pr.param_priors(), strict=True)}
+    arm = {
+        "links": links,
+        "q0_rad": list(p.q0_rad),
+        "prior": {
+            "q_rad": list(pr.q_rad),
+            "q_std_rad": list(pr.q_std_rad),
+            "w_rad_s": list(pr.w_rad_s),
+            "w_std_rad_s": list(pr.w_std_rad_s),
+            "params": params,
+        },
+    }
+    return {"arm": arm, **extra}
+
+
+# ----------------------------------------------------------------------------- model and scenario
+
+
+def test_three_link_scenario_is_the_documented_arm() -> None:
+    sc = load_scenario(THREE)
+    lay = StateLayout.from_scenario(sc)
+    assert from_scenario(sc) == Chain(3, "pose")
+    assert lay.names == ("q1", "q2", "q3", "w1", "w2", "w3", "a1", "b2", "a2", "b3", "a3", "L1", "L2", "L3")
+    np.testing.assert_allclose(sc.true_params()[:5], chain.PlanarChain.three_link().base_parameters(), rtol=1e-5)
+    np.testing.assert_array_equal(np.asarray(sc.controller.K), control.paper_gain(3))
+    # The log's state names give the same layout back.
+    assert StateLayout.from_names(lay.names) == lay
+
+
+def test_paper_scenario_keeps_the_closed_forms() -> None:
+    assert from_scenario(Scenario()) == TwoLink()
+    assert StateLayout.from_scenario(Scenario()) == StateLayout()
+
+
+@pytest.mark.parametrize(
+    ("sections", "message"),
+    [
+        ({"plant": {"m1_kg": 2.0}}, "the arm section replaces plant and prior"),
+        ({"controller": {"K": control.PAPER_K}}, "a 3-link arm has 3 task outputs, so K is 3x9"),
+        ({"reference": {"r0_m": 0.8}}, "the wrist's distance from the base"),
+        ({"arm": {"estimated_params": ["a1", "d"]}}, "estimated_params: must be distinct names of a1, b2"),
+    ],
+)
+def test_bad_arm_scenarios_name_the_problem(sections: dict, message: str) -> None:
+    data = load_scenario(THREE).model_dump(mode="json")
+    data.pop("uncertainty")
+    for k, v in sections.items():
+        data[k] = {**data[k], **v}
+    with pytest.raises(ScenarioError, match=message):
+        validate_scenario(data)
+
+
+def test_arm_prior_must_name_every_parameter() -> None:
+    data = _paper_as_arm()
+    del data["arm"]["prior"]["params"]["b2"]
+    with pytest.raises(ScenarioError, match="give the prior of b2"):
+        validate_scenario(data)
+
+
+def test_solve_square_equals_lapack_and_right_divide3_equals_inverse() -> None:
+    rng = np.random.default_rng(4)
+    J, v = rng.normal(size=(50, 3, 3)), rng.normal(size=(50, 3))
+    np.testing.assert_allclose(
+        control.solve_square(J, v, np.zeros(50, bool)), np.linalg.solve(J, v[..., None])[..., 0], rtol=1e-10
+    )
+    A = rng.normal(size=(50, 3, 3))
+    S, C = A @ A.transpose(0, 2, 1) + np.eye(3), rng.normal(size=(50, 14, 3))
+    np.testing.assert_allclose(ukf._right_divide(C, S), C @ np.linalg.inv(S), rtol=1e-10, atol=1e-13)
+
+
+def test_pose_control_law_cancels_the_three_link_dynamics() -> None:
+    """With exact estimates, ``J dw/dt + (dJ/dt) w = ddz_ref - K x_e``: e''' = K x_e for (x, y, theta)."""
+    rng = np.random.default_rng(1)
+    arm = chain.PlanarChain.three_link()
+    beta, L = arm.base_parameters(), np.asarray(arm.lengths)
+    model = Chain(3, "pose")
+    q = np.stack([rng.uniform(-3, 3, 20), rng.uniform(0.5, 2.6, 20), rng.uniform(-2, 2, 20)], axis=-1)
+    w, x_e, ddz = rng.normal(size=(20, 3)), rng.normal(size=(20, 9)), rng.normal(size=(20, 3))
+    K = control.paper_gain(3)
+    u, singular = control.control_law(K, x_e, ddz, q, w, beta, L, 0.05, model)
+    assert not singular.any()
+    dw = chain.forward_dynamics(q, w, u, beta, L)
+    e3 = ddz - chain.jdot_w(q, w, L, "pose") - np.einsum("nij,nj->ni", chain.jacobian(q, L, "pose"), dw)
+    np.testing.assert_allclose(e3, x_e @ K.T, atol=1e-10)
+
+
+# ----------------------------------------------------------------------------- the closed loop
+
+
+def test_three_link_perfect_loop_follows_its_linear_error_dynamics() -> None:
+    """Mode 'perfect': the pose error (x, y, theta) obeys dx_e/dt = (A + B0 K) x_e up to the sampled control."""
+    sc = _three(simulation={"dt_s": 0.0025, "duration_s": 4.0, "substeps": 1})
+    sc = sc.model_copy(update={"mode": "perfect"})
+    sink = Collect()
+    simulate.run(sc, [sink])
+    t, e1 = sink["t"], sink["z_ref"] - sink["z"][:, 0]
+    assert e1.shape[-1] == 3
+    K = np.asarray(sc.controller.K)
+    A, B0 = control.error_dynamics_matrices(3)
+    x0 = np.concatenate([sink["dz_ref"][0], e1[0], np.zeros(3)])  # the arm starts at rest, no integral
+    lin = np.stack([expm((A + B0 @ K) * ti) @ x0 for ti in t])
+    assert np.abs(lin[:, 3:6] - e1).max() / np.abs(e1).max() < 5e-3
+
+
+def test_two_link_chain_in_the_loop_equals_the_closed_forms() -> None:
+    """The paper's scenario through the generic chain (an ``arm`` section) gives the paper's numbers to 1e-9."""
+    sims = {"simulation": {"duration_s": 10.0, "trials": 2}}
+    paper = Scenario().with_overrides(**sims)
+    generic = validate_scenario({**_paper_as_arm(), **sims})
+    assert from_scenario(generic) == Chain(2, "position")
+    a, b = Collect(), Collect()
+    simulate.run(paper, [a])
+    simulate.run(generic, [b])
+    for name in ("z", "u", "x_hat", "P_diag", "nees"):
+        np.testing.assert_allclose(b[name], a[name], rtol=1e-9, atol=1e-12, err_msg=name)
+
+
+def test_three_link_filter_run_metrics_match_the_log(tmp_path: Path) -> None:
+    """The CLI run on the 3-link arm: the pose's orientation error metric equals the log's series."""
+    from typer.testing import CliRunner
+
+    from robustrack.cli import app
+    from robustrack.log import read_log
+
+    out = tmp_path / "t3.h5"
+    res = CliRunner().invoke(app, ["run", str(THREE), "--duration", "12", "--trials", "2", "--out", str(out), "--json"])
+    assert res.exit_code == 0, res.output
+    per_trial = json.loads(res.stdout)["per_trial"]
+    log = read_log(out)
+    s = log.series
+    assert s["z"].shape[-1] == 3 and s["y_pos"].shape[-1] == 2 and s["x_hat"].shape[-1] == 14
+    after = log.time >= 10.0 - 1e-9
+    theta = np.abs(s["z_ref"][after, None, 2] - s["z"][after, :, 2]).max(axis=0)
+    track = np.linalg.norm(s["z_ref"][:, None, :2] - s["z"][..., :2], axis=-1).max(axis=0)
+    for i, m in enumerate(per_trial):
+        assert m["orientation_error_max_after_10s_rad"] == pytest.approx(theta[i], rel=1e-12)
+        assert m["tracking_error_max_m"] == pytest.approx(track[i], rel=1e-12)
+        assert set(m["param_error_final"]) == {"a1", "b2", "a2", "b3", "a3", "L1", "L2", "L3"}
+
+
+@pytest.mark.skipif(not HAS_JAX, reason="JAX not installed")
+def test_three_link_jax_equals_numpy() -> None:
+    sc = _three(simulation={"duration_s": 3.0, "trials": 3})
+    a, b = Collect(), Collect()
+    simulate.run(sc, [a], backend="numpy")
+    simulate.run(sc, [b], backend="jax")
+    for name in ("z", "u", "x_hat", "P_diag"):
+        np.testing.assert_allclose(b[name], a[name], rtol=1e-8, atol=1e-11, err_msg=name)
+
+
+# ----------------------------------------------------------------------------- the gain
+
+
+def test_path_joint_ranges_hold_the_initial_pose() -> None:
+    sc = load_scenario(THREE)
+    (lo2, hi2), (lo3, hi3) = gain.path_joint_ranges(sc, margin=0.0)
+    q0 = sc.initial_state()
+    assert lo2 - 1e-2 <= q0[1] <= hi2 + 1e-2
+    assert -np.pi <= lo3 <= np.angle(np.exp(1j * q0[2])) <= hi3 <= np.pi
+
+
+def test_synth_gain_for_the_three_link_arm(tmp_path: Path) -> None:
+    """A 3x9 K certified over truth +- 10 %; over the prior box (up to 20 % off) the LMI is refused, exit 1."""
+    from typer.testing import CliRunner
+
+    from robustrack.cli import app
+    from robustrack.config import load_gain_file
+
+    out = tmp_path / "g3.yaml"
+    args = ["synth-gain", str(THREE), "--samples", "1000", "--out", str(out)]
+    res = CliRunner().invoke(app, [*args, "--box-pct", "10", "--json"])
+    assert res.exit_code == 0, res.output
+    report = json.loads(res.stdout)
+    K = np.asarray(load_gain_file(out)["K"])
+    assert K.shape == (3, 9) and report["certified"] and report["estimates"] == "truth +- 10 %"
+    A, B0 = control.error_dynamics_matrices(3)
+    assert np.linalg.eigvals(A + B0 @ K).real.max() < -0.1 + 1e-6
+    refused = CliRunner().invoke(app, [*args[:-1], str(tmp_path / "g_prior.yaml")])
+    assert refused.exit_code == 1 and "No gain file was written" in refused.output
+    assert not (tmp_path / "g_prior.yaml").exists()
+
+
+def test_orientation_sensor_measures_theta_with_its_own_noise_stream() -> None:
+    """The new sensor: y_theta - (q1 + q2 + q3) is its noise (std as configured); enabling it leaves the joint
+    encoders' noise draws bit for bit as they were (their own stream), though the loop then differs."""
+    sim = {"duration_s": 2.0, "trials": 4}
+    off = _three(simulation=sim)
+    on = _three(simulation=sim, sensors={"orientation": {"enabled": True, "std_rad": 0.02}})
+    a, b = Collect(), Collect()
+    simulate.run(off, [a])
+    simulate.run(on, [b])
+    assert "y_theta" not in a.chunks[0]
+    noise = b["y_theta"][..., 0] - b["q"].sum(axis=-1)
+    assert noise.std() == pytest.approx(0.02, rel=0.1)
+    assert np.abs(b["q"] - a["q"]).max() > 1e-6  # the loop did change
+    np.testing.assert_allclose(b["y_joint"] - b["q"], a["y_joint"] - a["q"], rtol=0, atol=1e-15)
+
+
+def test_orientation_sensor_needs_the_pose_task() -> None:
+    with pytest.raises(ScenarioError, match="only a 3-link arm has"):
+        Scenario().with_overrides(sensors={"orientation": {"enabled": True}})
