@@ -462,7 +462,7 @@ def write_pole_cloud(path: Path, poles: np.ndarray, report: dict[str, Any]) -> N
 
 
 def read_pole_cloud(path: Path) -> tuple[np.ndarray, dict[str, Any]]:
-    """The pole cloud (N, 6) complex and the gain report, or :class:`LogError`."""
+    """The pole cloud (N, 3 n_out) complex (n_out = 2: (N, 6)) and the gain report, or :class:`LogError`."""
     path = Path(path)
     with _open_h5(path) as f:
         if f.attrs.get("robustrack_poles", -1) != POLES_FORMAT:
@@ -470,9 +470,9 @@ def read_pole_cloud(path: Path) -> tuple[np.ndarray, dict[str, Any]]:
         try:
             poles = f["poles_real"][()] + 1j * f["poles_imag"][()]
             report = json.loads(f.attrs["report_json"])
-            if poles.ndim != 2 or poles.shape[1] != 6 or not isinstance(report, dict):
+            if poles.ndim != 2 or poles.shape[1] not in (6, 9) or not isinstance(report, dict):
                 raise ValueError(f"poles of shape {poles.shape}")
-            for key in ("K", "poles", "paper", "certificate"):
+            for key in ("K", "poles", "certificate"):
                 if key not in report:
                     raise KeyError(f"the report has no {key!r}")
             return poles, report
