@@ -175,7 +175,9 @@ def test_three_link_filter_run_metrics_match_the_log(tmp_path: Path) -> None:
 
 @pytest.mark.skipif(not HAS_JAX, reason="JAX not installed")
 def test_three_link_jax_equals_numpy() -> None:
-    sc = _three(simulation={"duration_s": 3.0, "trials": 3})
+    """Every sensor of the 3-link arm on (the orientation's 1-D update included), on both backends."""
+    on = {"enabled": True}
+    sc = _three(simulation={"duration_s": 3.0, "trials": 3}, sensors={"orientation": on, "tachometer": on})
     a, b = Collect(), Collect()
     simulate.run(sc, [a], backend="numpy")
     simulate.run(sc, [b], backend="jax")
