@@ -423,13 +423,15 @@ class FilterTuning(_Model):
         "(docs/filter.md)",
     )
     alpha: Annotated[float, BeforeValidator(_not_bool), Field(ge=1e-4, le=1.0)] = Field(
-        1.0, description="sigma-point spread alpha [-] (1: all weights non-negative for n=9, kappa=0)"
+        1.0, description="sigma-point spread alpha [-] (1 with kappa = 0: every weight non-negative, any n)"
     )
     beta: Annotated[float, BeforeValidator(_not_bool), Field(ge=0.0, le=100.0)] = Field(
         2.0, description="prior-distribution weight beta [-] (2 is optimal for Gaussians)"
     )
-    kappa: Annotated[float, BeforeValidator(_not_bool), Field(gt=-9.0, le=1e3)] = Field(
-        0.0, description="secondary scaling kappa [-] (the paper: 0); n + kappa > 0 with n = 9 states"
+    kappa: Annotated[float, BeforeValidator(_not_bool), Field(gt=-1e3, le=1e3)] = Field(
+        0.0,
+        description="secondary scaling kappa [-] (the paper: 0); n + kappa > 0 for the n estimated states "
+        "(the paper: 9; a 3-link arm: 14)",
     )
     rate_noise_std_rad_s: Annotated[float, BeforeValidator(_not_bool), Field(ge=0.0, le=1e3)] = Field(
         0.0, description="process-noise std per step on each joint rate [rad/s]"
@@ -667,6 +669,7 @@ class Scenario(_Model):
             *self._check_prior(),
             *self._check_uncertainty(),
         ]
+        problems += self._check_kappa()
         if self.mode == "filter" and not any(getattr(self.sensors, n).enabled for n in type(self.sensors).model_fields):
             problems.append("sensors: mode 'filter' needs at least one enabled sensor")
         if problems:
@@ -744,6 +747,16 @@ class Scenario(_Model):
                     f"1/dt = {step_rate:g} Hz (use {step_rate:g} Hz divided by a whole number)"
                 )
         return out
+
+    def _check_kappa(self) -> list[str]:
+        from robustrack.layout import StateLayout
+
+        n = StateLayout.from_scenario(self).n_state
+        if self.mode == "filter" and n + self.filter.kappa <= 0.0:
+            return [
+                f"filter.kappa: n + kappa must be positive for the n = {n} estimated states; got {self.filter.kappa}"
+            ]
+        return []
 
     def _check_arm(self) -> list[str]:
         if self.sensors.orientation.enabled and self.n_joints != 3 and self.mode == "filter":
@@ -962,7 +975,10 @@ class Scenario(_Model):
         """A re-validated copy with some fields replaced, e.g. ``simulation={"trials": 10}``."""
         data = self.model_dump(exclude_none=False)
         for section, values in sections.items():
-            data[section] = {**(data[section] or {}), **values}
+            base = dict(data[section] or {})
+            if section == "controller" and values.get("gain_file") is not None and "K" not in values:
+                base.pop("K", None)  # a new gain file brings its own K (the resolved one would contradict it)
+            data[section] = {**base, **values}
         return validate_scenario(data, source="<overrides>")
 
     def to_yaml(self) -> str:

@@ -236,3 +236,20 @@ def test_orientation_sensor_measures_theta_with_its_own_noise_stream() -> None:
 def test_orientation_sensor_needs_the_pose_task() -> None:
     with pytest.raises(ScenarioError, match="only a 3-link arm has"):
         Scenario().with_overrides(sensors={"orientation": {"enabled": True}})
+
+
+def test_kappa_is_checked_against_the_layouts_state_count() -> None:
+    """n + kappa > 0 for the scenario's n: kappa = -12 is valid for the 3-link arm's 14 states, not for 9."""
+    assert _three(filter={"kappa": -12.0}).filter.kappa == -12.0
+    with pytest.raises(ScenarioError, match="n = 9 estimated states"):
+        Scenario().with_overrides(filter={"kappa": -12.0})
+
+
+def test_overriding_the_gain_file_takes_its_k(tmp_path: Path) -> None:
+    """with_overrides(controller={"gain_file": F}) on a resolved scenario (which holds a K) takes F's K."""
+    from robustrack.log import write_gain_file
+
+    K = 2.0 * control.paper_gain(3)
+    write_gain_file(tmp_path / "g.yaml", {"K": K.tolist()})
+    sc = load_scenario(THREE).with_overrides(controller={"gain_file": str(tmp_path / "g.yaml")})
+    np.testing.assert_array_equal(np.asarray(sc.controller.K), K)
