@@ -38,7 +38,7 @@ __all__ = [
 ]
 
 BLUE, RED, GREEN, GREY = "#1f4fd1", "#d62728", "#2ca02c", "#555555"
-COLOURS = (BLUE, RED, GREEN)
+COLOURS = (BLUE, RED, GREEN, "#ff7f0e", "#9467bd")  # the paper's three, then two more for a 3-link arm
 STYLE = {
     "font.size": 8,
     "axes.titlesize": 8,

@@ -87,8 +87,13 @@ def main() -> None:
         print(f"{label}: {report['wall_s']:.1f} s ({report['run']['backend']})", flush=True)
         if not args.no_figs:
             args.figs.mkdir(parents=True, exist_ok=True)
-            plot_files([log], args.figs, "png", trial=0)
             read_log(log)  # the log reads back (checks its layout)
+            keep = {"tracking", "spread"} if gain is None else {"tracking"}
+            if stem == "both":
+                keep.add("parameters")
+            for path in plot_files([log], args.figs, "png", trial=0):
+                if path.stem.removeprefix(stem + "_") not in keep:  # docs/three_link.md shows these only
+                    path.unlink()
     head = "| sensors | " + " | ".join(c for c, _ in COLUMNS.values()) + " |"
     print(f"\n{args.trials} trials x {args.duration:g} s, medians over the trials\n")
     print(head)
