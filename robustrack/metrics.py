@@ -15,6 +15,7 @@ import numpy as np
 from scipy import stats
 
 from robustrack.layout import StateLayout
+from robustrack.model import ELBOW, ORIENTATION, POSITION
 
 __all__ = [
     "METRICS",
@@ -162,19 +163,19 @@ class MetricsAccumulator:
         S = chunk["t"].shape[0]
         idx = np.arange(start, start + S)
         # The tracking error is the position's (x, y) [m]; a pose's orientation is its own metric.
-        track = np.linalg.norm(chunk["z_ref"][:, None, :2] - chunk["z"][..., :2], axis=-1)  # (S, T)
+        track = np.linalg.norm(chunk["z_ref"][:, None, POSITION] - chunk["z"][..., POSITION], axis=-1)  # (S, T)
         self.track_max = np.maximum(self.track_max, track.max(axis=0))
         after = idx >= self.after_start
         if after.any():
             self.track_max_after = np.maximum(self.track_max_after, track[after].max(axis=0))
             if self.pose:
-                theta = np.abs(chunk["z_ref"][after, None, 2] - chunk["z"][after, :, 2])
+                theta = np.abs(chunk["z_ref"][after, None, ORIENTATION] - chunk["z"][after][..., ORIENTATION])[..., 0]
                 self.theta_max_after = np.maximum(self.theta_max_after, theta.max(axis=0))
         final = idx >= self.final_start
         self.final_count += int(final.sum())
         self.track_final_sum += track[final].sum(axis=0)
         self.torque_max = np.maximum(self.torque_max, np.abs(chunk["u"]).max(axis=(0, 2)))
-        q2 = chunk["q"][..., 1]
+        q2 = chunk["q"][..., ELBOW]
         self.elbow_min = np.minimum(self.elbow_min, q2.min(axis=0))
         self.elbow_max = np.maximum(self.elbow_max, q2.max(axis=0))
         if start == 0:
@@ -184,7 +185,7 @@ class MetricsAccumulator:
             return
         if self.true_params is None:
             raise RuntimeError("MetricsAccumulator.set_truth() must be called before the first chunk")
-        est = np.linalg.norm(chunk["z_hat"][..., :2] - chunk["z"][..., :2], axis=-1)
+        est = np.linalg.norm(chunk["z_hat"][..., POSITION] - chunk["z"][..., POSITION], axis=-1)
         self.est_max = np.maximum(self.est_max, est.max(axis=0))
         self.est_final_sum += est[final].sum(axis=0)
         truth = true_states(chunk["q"], chunk["w"], self.true_params, self.layout)

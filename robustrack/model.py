@@ -30,9 +30,15 @@ from robustrack.primitives import sincos, stack
 if TYPE_CHECKING:
     from robustrack.config import Scenario
 
-__all__ = ["ArmModel", "Chain", "TwoLink", "from_scenario", "rk4"]
+__all__ = ["ELBOW", "ORIENTATION", "POSITION", "ArmModel", "Chain", "TwoLink", "from_scenario", "rk4"]
 
 Array = Any
+
+#: Task-space components: the end effector's position (x, y) [m], and a pose's orientation theta [rad].
+POSITION = slice(0, 2)
+ORIENTATION = slice(2, 3)
+#: The elbow, q2, in q: its sine is the singularity of every square task Jacobian here.
+ELBOW = 1
 
 
 def rk4(deriv: Any, x: Array, dt: float, substeps: int) -> Array:
@@ -82,11 +88,11 @@ class ArmModel:
         For the 2-link position task and the 3-link pose task alike ``det J = L1 L2 sin q2``
         (the pose's last row, all ones, removes the third link): the elbow.
         """
-        return namespace(q).abs(sincos(q[..., 1])[0])
+        return namespace(q).abs(sincos(q[..., ELBOW])[0])
 
     def position(self, q: Array, lengths: Array) -> Array:
         """End-effector position (x, y) (..., 2) [m]."""
-        return self.forward_kinematics(q, lengths)[..., :2]
+        return self.forward_kinematics(q, lengths)[..., POSITION]
 
 
 @dataclass(frozen=True)

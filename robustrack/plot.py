@@ -23,6 +23,7 @@ from matplotlib.figure import Figure
 from robustrack import __version__, interrupt
 from robustrack.log import LogError, RunLog, read_log, read_pole_cloud
 from robustrack.metrics import nees_band, true_states
+from robustrack.model import POSITION
 from robustrack.outpath import DiskFullError, OutputError, check, claim, looks_like, printable, write_failure
 
 __all__ = [
@@ -121,8 +122,8 @@ def fig_position_errors(log: RunLog, trial: int = 0) -> Figure:
     with plt.rc_context(STYLE):
         fig, ax = _grid(2, 1, 4.2)
         # The position (x, y) [m]; a pose's orientation is in the tracking figure.
-        track = s["z_ref"][..., :2] - s["z"][:, trial, :2]
-        est = s["z_hat"][:, trial, :2] - s["z"][:, trial, :2]
+        track = s["z_ref"][..., POSITION] - s["z"][:, trial, POSITION]
+        est = s["z_hat"][:, trial, POSITION] - s["z"][:, trial, POSITION]
         for a, e, title in (
             (ax[0, 0], track, "(a) position tracking error $z_{ref} - z$"),
             (ax[1, 0], est, "(b) position estimation error $\\hat z - z$"),
@@ -236,8 +237,9 @@ def fig_spread(log: RunLog) -> Figure:
     with plt.rc_context(STYLE):
         fig, ax = _grid(2, 2, 5.0)
         a = ax[0, 0]
-        _spread(a, t, np.linalg.norm(s["z_ref"][:, None, :2] - s["z"][..., :2], axis=-1), BLUE, "|z_ref - z|")
-        _spread(a, t, np.linalg.norm(s["z_hat"][..., :2] - s["z"][..., :2], axis=-1), RED, "|z^ - z|")
+        pos = POSITION
+        _spread(a, t, np.linalg.norm(s["z_ref"][:, None, pos] - s["z"][..., pos], axis=-1), BLUE, "|z_ref - z|")
+        _spread(a, t, np.linalg.norm(s["z_hat"][..., pos] - s["z"][..., pos], axis=-1), RED, "|z^ - z|")
         a.set_yscale("log")
         a.set(xlabel="time [s]", ylabel="error [m]", title="(a) position tracking and estimation errors")
         a.legend(loc="upper right")
@@ -341,7 +343,7 @@ def fig_comparison(logs: Sequence[RunLog]) -> Figure:
             for k, log in enumerate(logs):
                 s = log.series
                 if col is None:
-                    y = np.linalg.norm(s["z_ref"][..., :2] - s["z"][:, 0, :2], axis=-1)
+                    y = np.linalg.norm(s["z_ref"][..., POSITION] - s["z"][:, 0, POSITION], axis=-1)
                 else:
                     name = names[col]
                     if "x_hat" not in s or name not in log.layout.model_params:

@@ -30,7 +30,7 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 
 from robustrack.layout import StateLayout
-from robustrack.model import ArmModel
+from robustrack.model import ORIENTATION, ArmModel
 
 if TYPE_CHECKING:
     from robustrack.config import Scenario
@@ -88,7 +88,7 @@ def end_effector(x: Array, p: Array, layout: StateLayout, arm: ArmModel) -> Arra
 
 def orientation(x: Array, p: Array, layout: StateLayout, arm: ArmModel) -> Array:
     """End-effector orientation theta = q1 + ... + qn (..., 1) [rad] (the pose task's third output)."""
-    return arm.forward_kinematics(x[..., layout.q], p[..., layout.model_lengths])[..., 2:]
+    return arm.forward_kinematics(x[..., layout.q], p[..., layout.model_lengths])[..., ORIENTATION]
 
 
 def _pair(s: slice) -> tuple[int, int]:
