@@ -8,6 +8,7 @@ first failing test, and restores the file, also when interrupted.
     python scripts/bug_injection.py              # every bug
     python scripts/bug_injection.py --only 3 7   # some of them
     python scripts/bug_injection.py --no-jax     # as the README's test command: without JAX's tests
+    python scripts/bug_injection.py --only 22 --tests tests/test_three_link.py   # against some test files
 
 A bug that no test catches is printed as 'NOT CAUGHT' and the exit code is 1.
 """
@@ -165,10 +166,47 @@ BUGS = [
         "            d = d - L[j, k] * L[j, k]",
         "L D L^T pivot computed without D",
     ),
+    # The arm in the loop (issue 13): the 3-link pose task.
+    Bug(
+        "robustrack/control.py",
+        "det = e(0, 0) * C[0][0] + e(0, 1) * C[0][1] + e(0, 2) * C[0][2]",
+        "det = e(0, 0) * C[0][0] + e(0, 1) * C[0][1] - e(0, 2) * C[0][2]",
+        "3x3 Jacobian's determinant with a wrong cofactor sign",
+    ),
+    Bug(
+        "robustrack/reference.py",
+        "return p.theta0 + p.theta_amp * s, p.theta_amp * p.theta_nu * c, -p.theta_amp * p.theta_nu * p.theta_nu * s",
+        "return p.theta0 + p.theta_amp * s, p.theta_amp * c, -p.theta_amp * p.theta_nu * p.theta_nu * s",
+        "orientation reference's rate missing its frequency",
+    ),
+    Bug(
+        "robustrack/metrics.py",
+        'track = np.linalg.norm(chunk["z_ref"][:, None, POSITION] - chunk["z"][..., POSITION], axis=-1)  # (S, T)',
+        'track = np.linalg.norm(chunk["z_ref"][:, None, :] - chunk["z"], axis=-1)  # (S, T)',
+        "tracking error counts the pose's orientation [rad] as metres",
+    ),
+    Bug(
+        "robustrack/ukf.py",
+        "[d * f - e * e, c * e - b * f, b * e - c * d],",
+        "[d * f - e * e, c * e - b * f, b * e + c * d],",
+        "3x3 innovation covariance's adjugate with a wrong entry",
+    ),
+    Bug(
+        "robustrack/sensors.py",
+        "return arm.forward_kinematics(x[..., layout.q], p[..., layout.model_lengths])[..., ORIENTATION]",
+        "return arm.forward_kinematics(x[..., layout.q], p[..., layout.model_lengths])[..., 1:2]",
+        "orientation sensor measures y instead of theta",
+    ),
+    Bug(
+        "robustrack/model.py",
+        "dw = chain.forward_dynamics(q, w, u, beta, lengths)",
+        "dw = chain.forward_dynamics(q, w, 0.0 * u, beta, lengths)",
+        "the chain's RK4 step ignores the torque",
+    ),
 ]
 
 
-def run_one(bug: Bug, env: dict[str, str], extra: list[str]) -> tuple[str, float]:
+def run_one(bug: Bug, env: dict[str, str], extra: list[str], tests: list[str] | None = None) -> tuple[str, float]:
     """Apply ``bug``, run pytest -x, restore; return (first failing test or 'NOT CAUGHT', seconds)."""
     path = ROOT / bug.file
     original = path.read_text()
@@ -180,7 +218,7 @@ def run_one(bug: Bug, env: dict[str, str], extra: list[str]) -> tuple[str, float
         # The unit and loop tests first, the end-to-end CLI tests last: the first failure names the closest test.
         files = sorted(str(p.relative_to(ROOT)) for p in (ROOT / "tests").glob("test_*.py"))
         last = [f for f in files if f.endswith(("test_cli_faults.py", "test_reproduce.py"))]
-        order = [f for f in files if f not in last] + last
+        order = tests or [f for f in files if f not in last] + last
         res = subprocess.run(
             [sys.executable, "-m", "pytest", "-x", "-q", "-p", "no:cacheprovider", *order, *extra],
             cwd=ROOT,
@@ -198,6 +236,7 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--only", type=int, nargs="*", help="1-based numbers of the bugs to apply")
     ap.add_argument("--no-jax", action="store_true", help="skip the tests that need JAX, as without the jax extra")
+    ap.add_argument("--tests", nargs="*", help="test files to run (default: all, the CLI ones last)")
     args = ap.parse_args()
     env = {**os.environ, "PYTHONPATH": os.pathsep.join(filter(None, [str(ROOT), os.environ.get("PYTHONPATH")]))}
     extra = ["-k", "not jax"] if args.no_jax else []
@@ -205,7 +244,7 @@ def main() -> None:
     missed = 0
     print(f"{'#':>2}  {'bug':58s}  {'caught by':70s}  {'s':>5s}")
     for i, bug in chosen:
-        caught, seconds = run_one(bug, env, extra)
+        caught, seconds = run_one(bug, env, extra, args.tests)
         missed += caught == "NOT CAUGHT"
         print(f"{i:2d}  {bug.what:58s}  {caught:70s}  {seconds:5.0f}", flush=True)
     sys.exit(1 if missed else 0)
