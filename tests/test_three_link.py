@@ -253,3 +253,28 @@ def test_overriding_the_gain_file_takes_its_k(tmp_path: Path) -> None:
     write_gain_file(tmp_path / "g.yaml", {"K": K.tolist()})
     sc = load_scenario(THREE).with_overrides(controller={"gain_file": str(tmp_path / "g.yaml")})
     np.testing.assert_array_equal(np.asarray(sc.controller.K), K)
+
+
+def test_a_sweep_over_the_three_link_arm_stores_its_parameters(tmp_path: Path) -> None:
+    """The store's parameter axis and per-parameter metrics are the arm's (8), equal to a run of the point."""
+    from concurrent.futures import ThreadPoolExecutor
+
+    from robustrack import sweep
+    from robustrack.runner import execute
+
+    text = (
+        f"base: {THREE}\noverrides: {{simulation.duration_s: 11}}\ntrials: 2\nseed: 4\n"
+        "axes:\n  - {path: sensors.position.std_m, values: [0.02, 0.08]}\n"
+    )
+    (tmp_path / "s.yaml").write_text(text)
+    resolved = sweep.load_sweep(tmp_path / "s.yaml")
+    with ThreadPoolExecutor(2) as ex:
+        sweep.run_sweep(resolved, tmp_path / "s.zarr", ex)
+    ds = sweep.open_store(tmp_path / "s.zarr")
+    assert list(ds["param"].values) == ["a1", "b2", "a2", "b3", "a3", "L1", "L2", "L3"]
+    assert ds["param_error_final_L3"].attrs["units"] == "m" and ds["param_error_final_b3"].attrs["units"] == "kg m^2"
+    report = execute(sweep.point_scenario(resolved.source, 1), None)
+    for trial, m in enumerate(report["per_trial"]):
+        assert ds["param_error_final_L3"].values[1, trial] == m["param_error_final"]["L3"]
+        assert ds["orientation_error_max_after_10s_rad"].values[1, trial] == m["orientation_error_max_after_10s_rad"]
+    np.testing.assert_array_equal(ds["true_params"].values[1, 0], load_scenario(THREE).true_params())
