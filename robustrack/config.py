@@ -987,6 +987,11 @@ class Scenario(_Model):
         for section in ("uncertainty", "arm"):
             if data[section] is None:  # absent, as in the files written before the section existed
                 data.pop(section)
+        if self.arm is not None:  # the arm section replaces these (they hold the defaults): not shown
+            for section in ("plant", "prior"):
+                data.pop(section)
+            for name in ("param_noise_var", "estimated_params"):
+                data["filter"].pop(name)
         return yaml.safe_dump(data, sort_keys=False)
 
 

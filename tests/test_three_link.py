@@ -278,3 +278,12 @@ def test_a_sweep_over_the_three_link_arm_stores_its_parameters(tmp_path: Path) -
         assert ds["param_error_final_L3"].values[1, trial] == m["param_error_final"]["L3"]
         assert ds["orientation_error_max_after_10s_rad"].values[1, trial] == m["orientation_error_max_after_10s_rad"]
     np.testing.assert_array_equal(ds["true_params"].values[1, 0], load_scenario(THREE).true_params())
+
+
+def test_an_arm_scenario_round_trips_through_yaml_without_the_unused_sections() -> None:
+    import yaml
+
+    sc = load_scenario(THREE)
+    data = yaml.safe_load(sc.to_yaml())
+    assert "plant" not in data and "prior" not in data and "param_noise_var" not in data["filter"]
+    assert validate_scenario(data) == sc
