@@ -287,3 +287,13 @@ def test_an_arm_scenario_round_trips_through_yaml_without_the_unused_sections() 
     data = yaml.safe_load(sc.to_yaml())
     assert "plant" not in data and "prior" not in data and "param_noise_var" not in data["filter"]
     assert validate_scenario(data) == sc
+
+
+def test_square_root_ukf_equals_the_ukf_on_the_three_link_arm() -> None:
+    on = {"enabled": True}
+    sections = {"simulation": {"duration_s": 2.0, "trials": 2}, "sensors": {"orientation": on, "tachometer": on}}
+    a, b = Collect(), Collect()
+    simulate.run(_three(**sections), [a])
+    simulate.run(_three(**sections, filter={"kind": "srukf"}), [b])
+    np.testing.assert_allclose(b["x_hat"], a["x_hat"], rtol=0, atol=1e-9)
+    np.testing.assert_allclose(b["P_diag"], a["P_diag"], rtol=1e-7, atol=1e-15)
