@@ -196,8 +196,10 @@ def unscented_update(
 
 
 def _right_divide(C: Array, S: Array) -> Array:
-    """``C S^-1`` for a symmetric ``S`` (..., m, m); m = 2 and 3 (the sensors of a 2- or 3-link arm) written out."""
+    """``C S^-1`` for a symmetric ``S`` (..., m, m); m = 1, 2 and 3 (the sensors of a 2- or 3-link arm) written out."""
     xp = namespace(C, S)
+    if S.shape[-1] == 1:  # the orientation sensor: a division (TrialsLast has no linalg.solve)
+        return C / S
     if S.shape[-1] == 3:
         return _right_divide3(C, S)
     if S.shape[-1] != 2:

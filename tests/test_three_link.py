@@ -183,6 +183,23 @@ def test_three_link_jax_equals_numpy() -> None:
         np.testing.assert_allclose(b[name], a[name], rtol=1e-8, atol=1e-11, err_msg=name)
 
 
+@pytest.mark.skipif(not HAS_JAX, reason="JAX not installed")
+def test_orientation_sensor_jax_equals_numpy() -> None:
+    """The orientation sensor's 1x1 unscented update runs on JAX's TrialsLast layout (no linalg.solve there)."""
+    sc = _three(simulation={"duration_s": 1.0, "trials": 2}, sensors={"orientation": {"enabled": True}})
+    a, b = Collect(), Collect()
+    simulate.run(sc, [a], backend="numpy")
+    simulate.run(sc, [b], backend="jax")
+    for name in ("z", "u", "x_hat", "P_diag", "y_theta"):
+        np.testing.assert_allclose(b[name], a[name], rtol=1e-8, atol=1e-11, err_msg=name)
+
+
+def test_right_divide_of_a_scalar_innovation_is_a_division() -> None:
+    rng = np.random.default_rng(7)
+    C, S = rng.normal(size=(5, 14, 1)), 1.0 + rng.uniform(size=(5, 1, 1))
+    np.testing.assert_allclose(ukf._right_divide(C, S), C @ np.linalg.inv(S), rtol=1e-14)
+
+
 # ----------------------------------------------------------------------------- the gain
 
 
