@@ -567,7 +567,11 @@ class Arm(_Model):
         n, names, out = self.n, self.names(), []
         vectors = {"q0_rad": self.q0_rad, "w0_rad_s": self.w0_rad_s}
         vectors |= {f"prior.{k}": getattr(self.prior, k) for k in ("q_rad", "q_std_rad", "w_rad_s", "w_std_rad_s")}
-        out += [f"{k}: give {n} values, one per joint (got {len(v)})" for k, v in vectors.items() if v and len(v) != n]
+        out += [
+            f"{k}: give {n} values, one per joint (got {len(v)})"
+            for k, v in vectors.items()
+            if v is not None and len(v) != n
+        ]
         missing = [x for x in names if x not in self.prior.params]
         if missing:
             out.append(f"prior.params: give the prior of {', '.join(missing)} (the parameters: {', '.join(names)})")
@@ -909,7 +913,8 @@ class Scenario(_Model):
         """The parameters the filter estimates, in state order."""
         if self.arm is None:
             return tuple(self.filter.estimated_params)
-        return self.arm.estimated_params or self.arm.names()
+        est = self.arm.estimated_params  # [] is none estimated, as filter.estimated_params: []
+        return self.arm.names() if est is None else est
 
     def param_noise_var(self) -> np.ndarray:
         """Random-walk variance per step of every model parameter (n_model,)."""

@@ -85,6 +85,25 @@ def test_bad_arm_scenarios_name_the_problem(sections: dict, message: str) -> Non
         validate_scenario(data)
 
 
+@pytest.mark.parametrize("where", ["q0_rad", "w0_rad_s", "prior.q_rad", "prior.q_std_rad", "prior.w_std_rad_s"])
+def test_empty_arm_vectors_are_refused(where: str) -> None:
+    """An empty per-joint vector is a wrong length too (it reached the layout and raised an IndexError)."""
+    data = load_scenario(THREE).model_dump(mode="json")
+    data.pop("uncertainty")
+    section = data["arm"]["prior"] if where.startswith("prior.") else data["arm"]
+    section[where.removeprefix("prior.")] = []
+    with pytest.raises(ScenarioError, match=f"{where}: give 3 values, one per joint \\(got 0\\)"):
+        validate_scenario(data)
+
+
+def test_empty_estimated_params_estimate_none() -> None:
+    """``arm.estimated_params: []`` holds every parameter at its prior, as ``filter.estimated_params: []`` does."""
+    sc = _three(arm={"estimated_params": []})
+    assert sc.estimated_params() == ()
+    assert StateLayout.from_scenario(sc).n_state == 6
+    assert Scenario().with_overrides(filter={"estimated_params": []}).estimated_params() == ()
+
+
 def test_arm_prior_must_name_every_parameter() -> None:
     data = _paper_as_arm()
     del data["arm"]["prior"]["params"]["b2"]
