@@ -20,6 +20,7 @@ __all__ = [
     "METRICS",
     "PARAM_METRICS",
     "PARAM_UNITS",
+    "POSE_ONLY",
     "WORST",
     "MetricsAccumulator",
     "nees_band",
@@ -60,6 +61,8 @@ METRICS: dict[str, tuple[str, str]] = {
     "nees_mean": ("1", "mean normalised estimation error squared of the estimated states (the paper: 9)"),
     "orientation_error_max_after_10s_rad": ("rad", "pose task only: largest orientation error after the first 10 s"),
 }
+#: Metrics of the pose task (a 3-link arm) only.
+POSE_ONLY = ("orientation_error_max_after_10s_rad",)
 #: Per-parameter metrics: name -> long name; one value per model parameter (the paper: PARAM_NAMES).
 PARAM_METRICS = {
     "param_error_final": "final estimation error of",

@@ -24,7 +24,7 @@ import numpy as np
 
 from robustrack import interrupt, sensitivity, uncertainty
 from robustrack.config import PARAM_NAMES, Scenario
-from robustrack.metrics import METRICS, PARAM_METRICS
+from robustrack.metrics import METRICS, PARAM_METRICS, POSE_ONLY
 
 __all__ = [
     "DEFAULT_METRIC",
@@ -50,9 +50,11 @@ MIN_TASK_TRIALS = 64
 
 def metric_names(sc: Scenario) -> list[str]:
     """The per-trial metrics a study of ``sc`` can use (those of ``robustrack run --json``, flattened)."""
-    names = [n for n in METRICS if sc.mode == "filter" or n not in FILTER_ONLY]
+    names = [
+        n for n in METRICS if (sc.mode == "filter" or n not in FILTER_ONLY) and (sc.n_joints == 3 or n not in POSE_ONLY)
+    ]
     if sc.mode == "filter":
-        names += [f"{m}_{p}" for m in PARAM_METRICS for p in PARAM_NAMES]
+        names += [f"{m}_{p}" for m in PARAM_METRICS for p in sc.model_param_names()]
     return names
 
 

@@ -31,8 +31,7 @@ from typing import Any
 import numpy as np
 
 from robustrack import __version__, closed_loop
-from robustrack.config import PARAM_NAMES
-from robustrack.metrics import METRICS, PARAM_METRICS, PARAM_UNITS
+from robustrack.metrics import METRICS, PARAM_METRICS, POSE_ONLY, param_unit
 from robustrack.outpath import Claim, OutputError, lock
 
 __all__ = [
@@ -112,7 +111,11 @@ def build_dataset(resolved: Any, command: str, backend: str) -> Any:
     nan = np.full((P, T), np.nan)
     data: dict[str, Any] = {}
     filter_mode = resolved.base.mode == "filter"
+    # The base scenario's arm names the parameters (the paper's a, b, d, L1, L2; an arm section's a1, b2, ...).
+    names = resolved.base.model_param_names()
     for name, (units, long_name) in METRICS.items():
+        if name in POSE_ONLY and resolved.base.n_joints != 3:
+            continue
         if filter_mode or name not in (
             "position_estimate_error_max_m",
             "position_estimate_error_final_m",
@@ -122,11 +125,11 @@ def build_dataset(resolved: Any, command: str, backend: str) -> Any:
             data[name] = (("point", "trial"), nan.copy(), {"units": units, "long_name": long_name})
     if filter_mode:
         for name, long_name in PARAM_METRICS.items():
-            for p in PARAM_NAMES:
+            for p in names:
                 data[f"{name}_{p}"] = (
                     ("point", "trial"),
                     nan.copy(),
-                    {"units": PARAM_UNITS[p], "long_name": f"{long_name} {p}"},
+                    {"units": param_unit(p), "long_name": f"{long_name} {p}"},
                 )
     flags = " ".join(FAILURE_FLAGS.values())
     data["failure"] = (
@@ -137,8 +140,8 @@ def build_dataset(resolved: Any, command: str, backend: str) -> Any:
     data["failure_time_s"] = (("point", "trial"), nan.copy(), {"units": "s", "long_name": "time of the failure"})
     data["true_params"] = (
         ("point", "trial", "param"),
-        np.full((P, T, len(PARAM_NAMES)), np.nan),
-        {"long_name": "the trial's true a, b, d [kg m^2], L1, L2 [m]"},
+        np.full((P, T, len(names)), np.nan),
+        {"long_name": f"the trial's true {', '.join(names)} (base parameters [kg m^2], lengths [m])"},
     )
     data["seed"] = (
         ("point",),
@@ -156,7 +159,7 @@ def build_dataset(resolved: Any, command: str, backend: str) -> Any:
         np.full(P, np.nan),
         {"units": "s", "long_name": "worker time of the point's trials"},
     )
-    coords: dict[str, Any] = {"point": np.arange(P), "trial": np.arange(T), "param": list(PARAM_NAMES)}
+    coords: dict[str, Any] = {"point": np.arange(P), "trial": np.arange(T), "param": list(names)}
     for axis in spec.axes:
         attrs = {"long_name": axis.label}
         attrs.update({"path": axis.path} if axis.path else {"paths": json.dumps(axis.paths)})

@@ -270,3 +270,46 @@ def test_orientation_sensor_measures_theta_with_its_own_noise_stream() -> None:
 def test_orientation_sensor_needs_the_pose_task() -> None:
     with pytest.raises(ScenarioError, match="only a 3-link arm has"):
         Scenario().with_overrides(sensors={"orientation": {"enabled": True}})
+
+
+# ----------------------------------------------------------------------------- studies of an arm
+
+
+def test_sweep_of_the_three_link_arm_stores_its_own_parameters(tmp_path: Path) -> None:
+    """The store's param axis, true_params and per-parameter metrics are the arm's 8 (it wrote the paper's 5
+    names over the first 5 of the arm's true parameters, and NaN for a, b, d)."""
+    from concurrent.futures import ThreadPoolExecutor
+
+    from robustrack import sweep
+    from robustrack.runner import execute
+
+    spec = tmp_path / "s.yaml"
+    spec.write_text(
+        f"base: {THREE}\noverrides: {{simulation.duration_s: 0.5}}\ntrials: 2\nseed: 3\n"
+        "axes:\n  - {path: sensors.position.std_m, values: [0.02, 0.08]}\n"
+    )
+    resolved = sweep.load_sweep(spec)
+    with ThreadPoolExecutor(1) as ex:
+        sweep.run_sweep(resolved, tmp_path / "s.zarr", ex)
+    ds = sweep.open_store(tmp_path / "s.zarr")
+    names = ["a1", "b2", "a2", "b3", "a3", "L1", "L2", "L3"]
+    assert ds["param"].values.tolist() == names
+    np.testing.assert_array_equal(ds["true_params"].values[1, 0], load_scenario(THREE).true_params())
+    report = execute(sweep.point_scenario(resolved.source, 1), None)
+    for trial, m in enumerate(report["per_trial"]):
+        for n in names:
+            assert ds[f"param_error_final_{n}"].values[1, trial] == m["param_error_final"][n], n
+    assert "param_error_final_a" not in ds
+
+
+def test_paper_studies_do_not_offer_the_pose_metric() -> None:
+    """The orientation metric exists for a 3-link arm only (worst-case --metric it on the paper: KeyError)."""
+    from robustrack import robust
+
+    paper = robust.metric_names(Scenario())
+    assert "orientation_error_max_after_10s_rad" not in paper
+    assert "param_error_final_a" in paper
+    three = robust.metric_names(load_scenario(THREE))
+    assert "orientation_error_max_after_10s_rad" in three
+    assert "param_error_final_a3" in three
+    assert robust.check_metric(Scenario(), "orientation_error_max_after_10s_rad") is not None
