@@ -86,11 +86,18 @@ class StateLayout:
         )
 
     @classmethod
-    def from_names(cls, names: tuple[str, ...] | list[str]) -> StateLayout:
-        """The layout whose :attr:`names` are ``names`` (as written in a log)."""
+    def from_names(
+        cls, names: tuple[str, ...] | list[str], model_params: tuple[str, ...] | list[str] | None = None
+    ) -> StateLayout:
+        """The layout whose :attr:`names` are ``names`` (as written in a log), of the model whose parameter
+        vector is ``model_params`` (base parameters, then the n lengths); without it, guessed from ``names``
+        (the paper's names for 2 joints whose estimated parameters are among them)."""
         n = sum(1 for s in names if s.startswith("q"))
         params = tuple(names[2 * n :])
-        if n == 2 and set(params) <= set(MODEL_PARAMS):
+        if model_params is not None:
+            model = tuple(model_params)
+            layout = cls(n, params, model, model[:-n], model[-n:])
+        elif n == 2 and set(params) <= set(MODEL_PARAMS):
             layout = cls(n_joints=n, params=params)
         else:  # an n-link chain's names (robustrack.chain)
             from robustrack.chain import base_parameter_names

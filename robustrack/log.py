@@ -71,9 +71,12 @@ def trailing_shape(name: str, layout: StateLayout) -> tuple[int, ...]:
 
 
 def log_layout(attrs: dict[str, Any]) -> StateLayout:
-    """The state layout of a log: from its ``state_names`` attribute (the paper's 9 states in older logs)."""
-    names = attrs.get("state_names")
-    return StateLayout() if names is None else StateLayout.from_names(json.loads(names))
+    """The state layout of a log: from its ``state_names`` and ``model_params`` attributes (the paper's 9 states
+    in older logs; without ``model_params`` the model is guessed from the state names)."""
+    names, model = attrs.get("state_names"), attrs.get("model_params")
+    if names is None:
+        return StateLayout()
+    return StateLayout.from_names(json.loads(names), None if model is None else json.loads(model))
 
 
 class LogError(Exception):
@@ -262,7 +265,9 @@ class LogWriter:
             self._flush(f[SERIES[name][0]], pending, final=True)
         f["time"][:] = (np.arange(self.n_logged) * self.log_every) * self.dt  # as the chunks' k dt
         tg = f.create_group("trials")
-        tg.create_dataset("true_params", data=true_params).attrs["description"] = "true [a, b, d, L1, L2]"
+        tg.create_dataset("true_params", data=true_params).attrs["description"] = (
+            "true model parameters, as the root attribute model_params names them"
+        )
         tg.create_dataset("failure", data=failure).attrs["description"] = ", ".join(
             f"{code} {name}" for code, name in closed_loop.FAILURE_LABELS.items()
         )

@@ -136,6 +136,7 @@ def execute(
             attrs={
                 "scenario_yaml": scenario.to_yaml(),
                 "state_names": json.dumps(layout.names),
+                "model_params": json.dumps(layout.model_params),
                 "scenario_source": scenario_source,
                 "robustrack_version": __version__,
                 "seed": sim.seed,

@@ -646,6 +646,7 @@ class _block_logs:  # noqa: N801 - a context manager used like a function
                 attrs={
                     "scenario_yaml": sc.to_yaml(),
                     "state_names": json.dumps(StateLayout.from_scenario(sc).names),
+                    "model_params": json.dumps(StateLayout.from_scenario(sc).model_params),
                     "scenario_source": f"sweep point {point}",
                     "robustrack_version": __version__,
                     "seed": sim.seed,

@@ -313,3 +313,19 @@ def test_paper_studies_do_not_offer_the_pose_metric() -> None:
     assert "orientation_error_max_after_10s_rad" in three
     assert "param_error_final_a3" in three
     assert robust.check_metric(Scenario(), "orientation_error_max_after_10s_rad") is not None
+
+
+def test_log_of_a_two_link_arm_section_keeps_its_parameter_names(tmp_path: Path) -> None:
+    """A 2-link arm estimating only L1, L2 has state names like the paper's; the log's model_params attribute
+    keeps a1, b2, a2 (read back as the paper's a, b, d before, mislabelling true_params and the figures)."""
+    from robustrack.log import read_log
+    from robustrack.runner import execute
+
+    data = _paper_as_arm()
+    data["arm"]["estimated_params"] = ["L1", "L2"]
+    sc = validate_scenario(data).with_overrides(simulation={"duration_s": 0.2})
+    execute(sc, tmp_path / "a.h5")
+    log = read_log(tmp_path / "a.h5")
+    assert log.layout == StateLayout.from_scenario(sc)
+    assert log.layout.model_params == ("a1", "b2", "a2", "L1", "L2")
+    assert set(log.metrics["per_trial"][0]["param_error_final"]) == set(log.layout.model_params)
