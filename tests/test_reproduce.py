@@ -45,3 +45,19 @@ def test_reproduce_end_to_end_short(tmp_path: Path) -> None:
 def test_reproduce_needs_the_case_files(tmp_path: Path) -> None:
     res = runner.invoke(app, ["reproduce", "--configs", str(tmp_path), "--out", str(tmp_path / "o")])
     assert res.exit_code == 2 and "missing case file" in res.output
+
+
+def test_reproduce_refuses_an_arm_case_before_any_work(tmp_path: Path) -> None:
+    """A case file with an arm section fails at once with one error line (it ran the gain and every case, then
+    raised KeyError 'a' in the claims)."""
+    import shutil
+
+    cfg = tmp_path / "cfg"
+    cfg.mkdir()
+    for case in ("perfect", "joint_only", "position_only"):
+        shutil.copy(ROOT / "configs" / f"{case}.yaml", cfg)
+    shutil.copy(ROOT / "configs" / "three_link.yaml", cfg / "both_sensors.yaml")
+    res = runner.invoke(app, ["reproduce", "--configs", str(cfg), "--out", str(tmp_path / "o"), "--trials", "1"])
+    assert res.exit_code == 2, res.output
+    assert "reproduce runs the paper's 2-link cases" in res.output
+    assert not (tmp_path / "o" / "gain.yaml").exists()
