@@ -860,6 +860,8 @@ def _study_scenario(scenario: Path, duration: float | None, seed: int | None) ->
             sc = sc.with_overrides(simulation=overrides)
         except ScenarioError as exc:
             _fail(str(exc).replace("<overrides>", f"{scenario} with command-line overrides"))
+    if sc.arm is not None:  # Scenario refuses arm + uncertainty: the advice below would lead to that error
+        _fail(f"{scenario}: worst-case and sensitivity studies take the paper's 2-link plant, not an arm section yet")
     if sc.uncertainty is None:
         _fail(
             f"{scenario}: has no uncertainty section; add 'uncertainty: parameters:' listing the true parameters "

@@ -12,6 +12,7 @@ import numpy as np
 import pytest
 import yaml
 
+ROOT = Path(__file__).resolve().parents[1]
 CLI = [sys.executable, "-m", "robustrack"]
 PCT10 = {n: {"pct": 10} for n in ("a", "b", "d", "L1_m", "L2_m")}
 
@@ -64,6 +65,12 @@ def test_no_or_empty_uncertainty_section_gives_one_line_and_exit_2(tmp_path: Pat
     one_error(rr(command, str(plain)), "has no uncertainty section")
     empty = write(tmp_path / "empty.yaml", {"uncertainty": {"parameters": {}}})
     one_error(rr(command, str(empty)), "uncertainty.parameters", "lists no parameter")
+
+
+@pytest.mark.parametrize("command", ["sensitivity", "worst-case"])
+def test_an_arm_scenario_is_refused_in_one_line(command: str) -> None:
+    """Not 'add an uncertainty section', which an arm scenario then refuses."""
+    one_error(rr(command, str(ROOT / "configs" / "three_link.yaml")), "not an arm section yet")
 
 
 def test_sensitivity_option_errors(study: Path, tmp_path: Path) -> None:
