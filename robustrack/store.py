@@ -31,7 +31,7 @@ from typing import Any
 import numpy as np
 
 from robustrack import __version__, closed_loop
-from robustrack.metrics import METRICS, PARAM_METRICS, param_unit
+from robustrack.metrics import METRICS, PARAM_METRICS, POSE_ONLY, param_unit
 from robustrack.outpath import Claim, OutputError, lock
 
 __all__ = [
@@ -111,10 +111,11 @@ def build_dataset(resolved: Any, command: str, backend: str) -> Any:
     nan = np.full((P, T), np.nan)
     data: dict[str, Any] = {}
     filter_mode = resolved.base.mode == "filter"
-    names = resolved.base.model_param_names()  # the paper's a, b, d, L1, L2, or an arm's
+    # The base scenario's arm names the parameters (the paper's a, b, d, L1, L2; an arm section's a1, b2, ...).
+    names = resolved.base.model_param_names()
     for name, (units, long_name) in METRICS.items():
-        if name == "orientation_error_max_after_10s_rad" and resolved.base.n_joints != 3:
-            continue  # the pose task's only
+        if name in POSE_ONLY and resolved.base.n_joints != 3:
+            continue
         if filter_mode or name not in (
             "position_estimate_error_max_m",
             "position_estimate_error_final_m",

@@ -297,3 +297,60 @@ def test_square_root_ukf_equals_the_ukf_on_the_three_link_arm() -> None:
     simulate.run(_three(**sections, filter={"kind": "srukf"}), [b])
     np.testing.assert_allclose(b["x_hat"], a["x_hat"], rtol=0, atol=1e-9)
     np.testing.assert_allclose(b["P_diag"], a["P_diag"], rtol=1e-7, atol=1e-15)
+
+
+# ----------------------------------------------------------------------------- studies and logs of an arm
+
+
+def test_paper_studies_do_not_offer_the_pose_metric() -> None:
+    """The orientation metric exists for a 3-link arm only (worst-case --metric it on the paper: KeyError)."""
+    from robustrack import robust
+
+    paper = robust.metric_names(Scenario())
+    assert "orientation_error_max_after_10s_rad" not in paper
+    assert "param_error_final_a" in paper
+    three = robust.metric_names(load_scenario(THREE))
+    assert "orientation_error_max_after_10s_rad" in three
+    assert "param_error_final_a3" in three
+    assert robust.check_metric(Scenario(), "orientation_error_max_after_10s_rad") is not None
+
+
+def test_log_of_a_two_link_arm_section_keeps_its_parameter_names(tmp_path: Path) -> None:
+    """A 2-link arm estimating only L1, L2 has state names like the paper's; the log's model_params attribute
+    keeps a1, b2, a2 (read back as the paper's a, b, d before, mislabelling true_params and the figures)."""
+    from robustrack.log import read_log
+    from robustrack.runner import execute
+
+    data = _paper_as_arm()
+    data["arm"]["estimated_params"] = ["L1", "L2"]
+    sc = validate_scenario(data).with_overrides(simulation={"duration_s": 0.2})
+    execute(sc, tmp_path / "a.h5")
+    log = read_log(tmp_path / "a.h5")
+    assert log.layout == StateLayout.from_scenario(sc)
+    assert log.layout.model_params == ("a1", "b2", "a2", "L1", "L2")
+    assert set(log.metrics["per_trial"][0]["param_error_final"]) == set(log.layout.model_params)
+
+
+@pytest.mark.parametrize("where", ["q0_rad", "w0_rad_s", "prior.q_rad", "prior.q_std_rad", "prior.w_std_rad_s"])
+def test_empty_arm_vectors_are_refused(where: str) -> None:
+    """An empty per-joint vector is a wrong length too (it reached the layout and raised an IndexError)."""
+    data = load_scenario(THREE).model_dump(mode="json")
+    data.pop("uncertainty")
+    section = data["arm"]["prior"] if where.startswith("prior.") else data["arm"]
+    section[where.removeprefix("prior.")] = []
+    with pytest.raises(ScenarioError, match=f"{where}: give 3 values, one per joint \\(got 0\\)"):
+        validate_scenario(data)
+
+
+def test_empty_estimated_params_estimate_none() -> None:
+    """``arm.estimated_params: []`` holds every parameter at its prior, as ``filter.estimated_params: []`` does."""
+    sc = _three(arm={"estimated_params": []})
+    assert sc.estimated_params() == ()
+    assert StateLayout.from_scenario(sc).n_state == 6
+    assert Scenario().with_overrides(filter={"estimated_params": []}).estimated_params() == ()
+
+
+def test_right_divide_of_a_scalar_innovation_is_a_division() -> None:
+    rng = np.random.default_rng(7)
+    C, S = rng.normal(size=(5, 14, 1)), 1.0 + rng.uniform(size=(5, 1, 1))
+    np.testing.assert_allclose(ukf._right_divide(C, S), C @ np.linalg.inv(S), rtol=1e-14)
