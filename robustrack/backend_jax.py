@@ -36,7 +36,7 @@ from typing import Any
 
 import numpy as np
 
-from robustrack import closed_loop, interrupt, primitives, reference, ukf
+from robustrack import closed_loop, driver, primitives, reference, ukf
 from robustrack.config import Scenario
 from robustrack.trials_last import TrialsLast, unwrap
 
@@ -192,7 +192,7 @@ def run_jax(
     scenario: Scenario,
     trial: closed_loop.TrialParams,
     noise_chunks: Callable[[int], dict[str, np.ndarray]],
-    sinks: Sequence[Any],
+    sinks: Sequence[driver.Sink],
     progress: Callable[[int], None] | None,
     chunk_steps: int,
     corrupt_at: dict[int, np.ndarray],
@@ -285,10 +285,9 @@ def run_jax(
     # The primitives' forms are chosen when the step is traced (robustrack.primitives.PLATFORM_FORMS).
     forms = repr(primitives.forms()[primitives.platform(jnp)])
 
-    def launch(c0: int) -> tuple[int, list[Any]]:
-        """Start every block's loop over the chunk from record c0; JAX returns before they finish."""
+    def launch(c0: int, S_real: int) -> tuple[int, list[Any]]:
+        """Start every block's loop over the chunk of ``S_real`` records from c0; JAX returns before they finish."""
         nonlocal compiled, compile_s
-        S_real = min(S, n_records - c0)
         k = np.arange(c0, c0 + S)
         noise = {}
         for name, v in noise_chunks(S_real).items():  # per sensor (S_real, T, dim)
@@ -325,18 +324,14 @@ def run_jax(
             parts.append(recs)
         return S_real, parts
 
-    # Pipelined: the next chunk runs on the devices while the host hands this one to the sinks.
-    starts = list(range(0, n_records, S))
-    pending = launch(starts[0])
-    records_run = n_records
-    for n, c0 in enumerate(starts):
-        interrupt.checkpoint()
-        S_real, parts = pending
-        # Waits for this chunk (as its records would): the next one cannot start before it anyway.
+    def all_failed() -> bool:
+        # Waits for the chunk (as its records would): the next one cannot start before it anyway.
         failed = np.concatenate([np.asarray(c["failure"]) for c in carries])[:T] != 0  # padded trials excluded
-        stop = bool(np.all(failed))
-        if n + 1 < len(starts) and not stop:
-            pending = launch(starts[n + 1])
+        return bool(np.all(failed))
+
+    def records(done: tuple[int, list[Any]]) -> dict[str, np.ndarray]:
+        """The chunk's records from every block, trials first again, padding dropped."""
+        S_real, parts = done
         chunk = {}
         for name in parts[0]:
             if name in closed_loop.SHARED_RECORDS:
@@ -344,17 +339,16 @@ def run_jax(
             else:
                 arr = np.concatenate([np.asarray(p[name]) for p in parts], axis=-1)[:S_real, ..., :T]
                 chunk[name] = np.moveaxis(arr, -1, 1)
-        chunk["t"] = np.arange(c0, c0 + S_real) * sim.dt_s
-        for sink in sinks:
-            sink(c0, chunk)
-        if progress is not None:
-            progress(c0 + S_real)
-        if stop:  # every trial has failed: the rest would only be NaN
-            records_run = c0 + S_real
-            break
-    carry = {k: np.concatenate([np.asarray(c[k]) for c in carries], axis=-1) for k in ("failure", "failure_step")}
-    failure = np.asarray(carry["failure"])[:T]
-    failure_step = np.asarray(carry["failure_step"])[:T]
+        return chunk
+
+    def finish() -> tuple[np.ndarray, np.ndarray]:
+        carry = {k: np.concatenate([np.asarray(c[k]) for c in carries], axis=-1) for k in ("failure", "failure_step")}
+        return np.asarray(carry["failure"])[:T], np.asarray(carry["failure_step"])[:T]
+
+    # The devices run the next chunk while the host hands this one to the sinks (robustrack.driver).
+    chunks = driver.Chunks(launch, lambda pending: pending, all_failed, records, finish)
+    records_run = driver.drive(chunks, n_records, S, sim.dt_s, sinks, progress)
+    failure, failure_step = finish()
     # compile_s: JAX's one-off costs, kept out of the per-step figure: runtime start-up and compilation.
     return (
         failure,

@@ -39,11 +39,11 @@ from concurrent.futures import Executor, Future
 from concurrent.futures.process import BrokenProcessPool
 from dataclasses import dataclass, field
 from enum import IntEnum
-from typing import Any, Protocol
+from typing import Any
 
 import numpy as np
 
-from robustrack import closed_loop, executor, interrupt, primitives, sensors
+from robustrack import closed_loop, driver, executor, interrupt, primitives, sensors
 from robustrack.config import CHUNK_STEPS, Scenario
 
 __all__ = [
@@ -73,10 +73,7 @@ class Failure(IntEnum):
         return closed_loop.FAILURE_LABELS[int(self)]
 
 
-class Sink(Protocol):
-    """Receives the records ``start .. start + len(chunk['t'])`` of a run."""
-
-    def __call__(self, start: int, chunk: dict[str, np.ndarray]) -> None: ...
+Sink = driver.Sink
 
 
 @dataclass
@@ -286,41 +283,17 @@ def run_batch(
     groups = [
         _Trials(params, N, trial.select(sl), {k: v[sl] for k, v in corrupt_at.items()}, block_trials) for sl in slices
     ]
-    records_run = n_records
     with contextlib.ExitStack() as stack:
         pool = stack.enter_context(executor.process_pool(workers)) if workers > 1 else None
-        # Pipelined: workers run chunk n + 1 while this process hands chunk n to the sinks.
-        starts = list(range(0, n_records, chunk_steps))
-        S0 = min(chunk_steps, n_records)
-        noise = _draw_noise(noise_rngs, dims, S0)
-        pending = [g.submit(pool, 0, _slice_noise(noise, sl), S0) for g, sl in zip(groups, slices, strict=True)]
-        for n, c0 in enumerate(starts):
-            parts = [g.collect(p) for g, p in zip(groups, pending, strict=True)]
-            S = min(chunk_steps, n_records - c0)
-            stop = all(g.all_failed() for g in groups)
-            if n + 1 < len(starts) and not stop:
-                nxt = starts[n + 1]
-                S1 = min(chunk_steps, n_records - nxt)
-                noise = _draw_noise(noise_rngs, dims, S1)
-                pending = [
-                    g.submit(pool, nxt, _slice_noise(noise, sl), S1) for g, sl in zip(groups, slices, strict=True)
-                ]
-            chunk = _join(parts)
-            chunk["t"] = np.arange(c0, c0 + S) * sim.dt_s
-            for sink in sinks:
-                sink(c0, chunk)
-            if progress is not None:
-                progress(c0 + S)
-            if stop:  # every trial has failed: the rest would only be NaN
-                records_run = c0 + S
-                break
-    ends = [g.finish() for g in groups]
+        chunks = _Chunks(groups, slices, pool, lambda S: _draw_noise(noise_rngs, dims, S))
+        records_run = driver.drive(chunks, n_records, chunk_steps, sim.dt_s, sinks, progress)
+    failure, failure_step = chunks.finish()
     return RunResult(
         n_records=n_records,
         trials=T,
         true_params=trial.truth,
-        failure=np.concatenate([e[0] for e in ends]),
-        failure_step=np.concatenate([e[1] for e in ends]),
+        failure=failure,
+        failure_step=failure_step,
         wall_time_s=time.perf_counter() - t_start,
         extras={
             "backend": "numpy",
@@ -450,3 +423,35 @@ class _Trials:
             np.concatenate([c["failure"] for c in self.carries]),
             np.concatenate([c["failure_step"] for c in self.carries]),
         )
+
+
+class _Chunks:
+    """The numpy backend of :func:`robustrack.driver.drive`: slices of trials (one per worker) advanced chunk by
+    chunk, each with its slice of every chunk's noise."""
+
+    def __init__(
+        self,
+        groups: list[_Trials],
+        slices: list[slice],
+        pool: Executor | None,
+        draw_noise: Callable[[int], dict[str, np.ndarray]],
+    ) -> None:
+        self.groups, self.slices, self.pool, self.draw_noise = groups, slices, pool, draw_noise
+
+    def launch(self, c0: int, steps: int) -> list[Any]:
+        noise = self.draw_noise(steps)  # (steps, T, dim) per sensor, drawn chunk after chunk
+        pairs = zip(self.groups, self.slices, strict=True)
+        return [g.submit(self.pool, c0, _slice_noise(noise, sl), steps) for g, sl in pairs]
+
+    def wait(self, pending: list[Any]) -> list[dict[str, np.ndarray]]:
+        return [g.collect(p) for g, p in zip(self.groups, pending, strict=True)]
+
+    def all_failed(self) -> bool:
+        return all(g.all_failed() for g in self.groups)
+
+    def records(self, parts: list[dict[str, np.ndarray]]) -> dict[str, np.ndarray]:
+        return _join(parts)
+
+    def finish(self) -> tuple[np.ndarray, np.ndarray]:
+        ends = [g.finish() for g in self.groups]
+        return np.concatenate([e[0] for e in ends]), np.concatenate([e[1] for e in ends])
