@@ -9,9 +9,9 @@ The maths is :func:`robustrack.closed_loop.step`, unchanged. This driver:
   ones: ``robustrack.primitives.PLATFORM_FORMS``);
 * runs it in a ``lax.while_loop`` over a chunk of steps inside one ``jit``
   (the step count is traced: one compiled program for every chunk and every
-  run length), and launches the next chunk before handing the current one's
-  records to the sinks, so the devices keep computing while the host
-  accumulates metrics and writes the log;
+  run length); :func:`robustrack.driver.drive` launches the next chunk
+  before handing the current one's records to the sinks, so the devices
+  keep computing while the host accumulates metrics and writes the log;
 * splits the trials over every device: on a CPU, over one XLA host device per
   core (``--xla_force_host_platform_device_count``, set before JAX starts);
   on a GPU, over the GPUs, with no code change;

@@ -45,6 +45,7 @@ from robustrack._xp import namespace
 from robustrack.config import Scenario
 from robustrack.controller import FeedbackLinearising
 from robustrack.layout import StateLayout
+from robustrack.records import SHARED as SHARED_RECORDS  # records without a trial axis
 from robustrack.sensors import Sensor
 
 __all__ = [
@@ -71,8 +72,6 @@ FAILURE_LABELS = {
     DIVERGED: "diverged",
     JACOBIAN_SINGULAR: "jacobian_singular",
 }
-#: Records of a step that have no trial axis (the reference is the same for every trial).
-SHARED_RECORDS = ("z_ref", "dz_ref", "ddz_ref")
 
 
 @dataclass(frozen=True)

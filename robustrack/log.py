@@ -18,7 +18,7 @@ from typing import Any
 import h5py
 import numpy as np
 
-from robustrack import __version__, closed_loop, interrupt, jsonout
+from robustrack import __version__, closed_loop, interrupt, jsonout, records
 from robustrack.layout import StateLayout
 from robustrack.outpath import Claim, DiskFullError, claim, free_bytes, looks_like, printable, write_failure
 
@@ -41,32 +41,10 @@ __all__ = [
 #: Bump when the layout changes in a way older readers cannot follow.
 SCHEMA_VERSION = 1
 
-# Per-record series: name -> (group/dataset path, trailing shape, description with units, per-trial). A
-# trailing shape's entries are sizes or the names of the layout's sizes (:func:`trailing_shape`): "n_joints",
-# "n_task", "n_state" (robustrack.layout.StateLayout).
-SERIES: dict[str, tuple[str, tuple[int | str, ...], str, bool]] = {
-    "q": ("truth/q", ("n_joints",), "true joint angles [rad]", True),
-    "w": ("truth/w", ("n_joints",), "true joint rates [rad/s]", True),
-    "z": ("truth/z", ("n_task",), "true end-effector position [m]", True),
-    "z_ref": ("reference/z", ("n_task",), "reference position [m]", False),
-    "dz_ref": ("reference/dz", ("n_task",), "reference velocity [m/s]", False),
-    "ddz_ref": ("reference/ddz", ("n_task",), "reference acceleration [m/s^2]", False),
-    "u": ("control/u", ("n_joints",), "applied joint torque [N m]", True),
-    "e_int": ("control/e_int", ("n_task",), "integral of the estimated position error [m s]", True),
-    "x_hat": ("estimate/x", ("n_state",), "estimate, states named by the root attribute state_names", True),
-    "P_diag": ("estimate/P_diag", ("n_state",), "diagonal of the estimate covariance", True),
-    "P": ("estimate/P", ("n_state", "n_state"), "full estimate covariance", True),
-    "nees": ("estimate/nees", (), "normalised estimation error squared of the estimated states [-]", True),
-    "z_hat": ("estimate/z", ("n_task",), "estimated end-effector position g(q^; L1^, L2^) [m]", True),
-    "y_joint": ("measurements/joint", ("n_joints",), "joint-sensor measurement [rad], NaN where none", True),
-    "y_pos": ("measurements/position", ("n_task",), "position-sensor measurement [m], NaN where none", True),
-    "y_rate": ("measurements/tachometer", ("n_joints",), "joint-rate measurement [rad/s], NaN where none", True),
-}
-
 
 def trailing_shape(name: str, layout: StateLayout) -> tuple[int, ...]:
-    """The trailing shape of series ``name`` in a run of state layout ``layout``."""
-    return tuple(d if isinstance(d, int) else int(getattr(layout, d)) for d in SERIES[name][1])
+    """The trailing shape of series ``name`` in a run of state layout ``layout`` (:mod:`robustrack.records`)."""
+    return records.trailing_shape(name, layout)
 
 
 def log_layout(attrs: dict[str, Any]) -> StateLayout:
@@ -180,16 +158,16 @@ class LogWriter:
         return self.file
 
     def _dataset(self, name: str, value: np.ndarray) -> h5py.Dataset:
-        path, _, desc, per_trial = SERIES[name]
+        rec = records.REGISTRY[name]
         f = self._open()
-        if path in f:
-            return f[path]
-        lead = (self.n_logged, self.trials) if per_trial else (self.n_logged,)
+        if rec.path in f:
+            return f[rec.path]
+        lead = (self.n_logged, self.trials) if rec.per_trial else (self.n_logged,)
         shape = (*lead, *value.shape[len(lead) :])  # the record's own trailing shape (from the run's layout)
         rows = max(1, min(self.n_logged, (1 << 18) // max(1, int(np.prod(shape[1:])))))
         chunks = (min(rows, 1024), *shape[1:])
         ds = f.create_dataset(
-            path,
+            rec.path,
             shape,
             dtype=self.dtype,
             chunks=chunks,
@@ -198,8 +176,9 @@ class LogWriter:
             shuffle=True,
             fillvalue=np.nan,
         )
-        ds.attrs["description"] = desc
-        ds.attrs["axes"] = "record, trial, ..." if per_trial else "record, ..."
+        ds.attrs["description"] = rec.description
+        ds.attrs["units"] = rec.unit
+        ds.attrs["axes"] = "record, trial, ..." if rec.per_trial else "record, ..."
         return ds
 
     def __call__(self, start: int, chunk: dict[str, np.ndarray]) -> None:
@@ -258,7 +237,7 @@ class LogWriter:
     ) -> None:
         f = self._open()
         for name, pending in self._pending.items():
-            self._flush(f[SERIES[name][0]], pending, final=True)
+            self._flush(f[records.REGISTRY[name].path], pending, final=True)
         f["time"][:] = (np.arange(self.n_logged) * self.log_every) * self.dt  # as the chunks' k dt
         tg = f.create_group("trials")
         tg.create_dataset("true_params", data=true_params).attrs["description"] = "true [a, b, d, L1, L2]"
@@ -295,7 +274,7 @@ def is_log(path: Path) -> bool:
 
 @dataclass
 class RunLog:
-    """A log read back: ``series`` maps the names of :data:`SERIES` to arrays."""
+    """A log read back: ``series`` maps record names (:data:`robustrack.records.REGISTRY`) to arrays."""
 
     path: Path
     time: np.ndarray
@@ -362,10 +341,10 @@ def read_log(path: str | Path) -> RunLog:
 
 
 def _read_complete(path: Path, f: h5py.File) -> RunLog:
-    series = {name: f[spec[0]][()] for name, spec in SERIES.items() if spec[0] in f}
+    series = {name: f[rec.path][()] for name, rec in records.REGISTRY.items() if rec.path in f}
     for needed in ("q", "w", "z", "z_ref", "u"):
         if needed not in series:
-            raise KeyError(f"dataset {SERIES[needed][0]!r} is missing")
+            raise KeyError(f"dataset {records.REGISTRY[needed].path!r} is missing")
     attrs = {k: (v.decode() if isinstance(v, bytes) else v) for k, v in f.attrs.items()}
     status = [s.decode() if isinstance(s, bytes) else str(s) for s in f["trials/status"][()]]
     time = np.asarray(f["time"][()], dtype=float)
@@ -378,9 +357,9 @@ def _read_complete(path: Path, f: h5py.File) -> RunLog:
             f"inconsistent shapes: time {time.shape}, q {series['q'].shape}, true_params "
             f"{true_params.shape}, {len(status)} statuses"
         )
-    for name, (_, _, _, per_trial) in SERIES.items():
-        if name in series and series[name].shape != ((R, T) if per_trial else (R,)) + trailing_shape(name, layout):
-            raise ValueError(f"{SERIES[name][0]} has shape {series[name].shape}")
+    for name, rec in records.REGISTRY.items():
+        if name in series and series[name].shape != ((R, T) if rec.per_trial else (R,)) + rec.trailing_shape(layout):
+            raise ValueError(f"{rec.path} has shape {series[name].shape}")
     metrics = json.loads(attrs["metrics_json"])
     if not isinstance(metrics, dict):
         raise ValueError("metrics_json is not a mapping")

@@ -20,7 +20,7 @@ import matplotlib.pyplot as plt
 import numpy as np
 from matplotlib.figure import Figure
 
-from robustrack import __version__, interrupt
+from robustrack import __version__, interrupt, records
 from robustrack.config import PARAM_NAMES
 from robustrack.log import LogError, RunLog, read_log, read_pole_cloud
 from robustrack.metrics import nees_band, true_states
@@ -91,23 +91,28 @@ def fig_tracking(log: RunLog, trial: int = 0) -> Figure:
         a.plot(s["z"][:, trial, 0], s["z"][:, trial, 1], color=BLUE, label="tracked")
         if "z_hat" in s:
             a.plot(s["z_hat"][:, trial, 0], s["z_hat"][:, trial, 1], color=RED, lw=0.6, alpha=0.8, label="estimated")
-        a.set(xlabel="x [m]", ylabel="y [m]", title="(a) end-effector path", aspect="equal")
+        a.set(
+            xlabel=records.label("z", "x"),
+            ylabel=records.label("z", "y"),
+            title="(a) end-effector path",
+            aspect="equal",
+        )
         a.legend(loc="best")
         b = ax[0, 1]
         b.plot(t, s["q"][:, trial, 0], color=BLUE, label="$q_1$")
         b.plot(t, s["q"][:, trial, 1], color=RED, label="$q_2$")
-        b.set(xlabel="time [s]", ylabel="angle [rad]", title="(b) joint angles")
+        b.set(xlabel="time [s]", ylabel=records.label("q", "angle"), title="(b) joint angles")
         b.legend(loc="best")
         c = ax[1, 0]
         c.plot(t, s["u"][:, trial, 0], color=BLUE, label="$u_1$")
         c.plot(t, s["u"][:, trial, 1], color=RED, label="$u_2$")
-        c.set(xlabel="time [s]", ylabel="torque [N m]", title="(c) joint torques")
+        c.set(xlabel="time [s]", ylabel=records.label("u", "torque"), title="(c) joint torques")
         c.legend(loc="best")
         d = ax[1, 1]
         err = s["z_ref"] - s["z"][:, trial]
         d.plot(t, err[:, 0], color=BLUE, label="$x_{ref} - x$")
         d.plot(t, err[:, 1], color=RED, label="$y_{ref} - y$")
-        d.set(xlabel="time [s]", ylabel="error [m]", title="(d) tracking error")
+        d.set(xlabel="time [s]", ylabel=records.label("z", "error"), title="(d) tracking error")
         d.legend(loc="best")
         fig.suptitle(f"{log.path.stem}: trajectory tracking (trial {trial})")
     return fig
@@ -126,7 +131,7 @@ def fig_position_errors(log: RunLog, trial: int = 0) -> Figure:
         ):
             a.plot(t, e[:, 0], color=BLUE, label="x")
             a.plot(t, e[:, 1], color=RED, label="y")
-            a.set(xlabel="time [s]", ylabel="error [m]", title=title)
+            a.set(xlabel="time [s]", ylabel=records.label("z", "error"), title=title)
             a.legend(loc="upper right")
         fig.suptitle(f"{log.path.stem}: position errors (trial {trial})")
     return fig
@@ -149,7 +154,7 @@ def fig_joint_estimation(log: RunLog, trial: int = 0) -> Figure:
     with plt.rc_context(STYLE):
         fig, ax = _grid(2, n, 4.6)
         labels = [f"$q_{i}$" for i in range(1, n + 1)] + [f"$\\omega_{i}$" for i in range(1, n + 1)]
-        units = ["rad"] * n + ["rad/s"] * n
+        units = [records.unit("q")] * n + [records.unit("w")] * n
         for i in range(lay.n_joint_state):
             a = ax[i // n, i % n]
             _err_band(a, t, err[:, i], sd[:, i], COLOURS[i % n % len(COLOURS)], labels[i])
@@ -227,7 +232,9 @@ def fig_spread(log: RunLog) -> Figure:
         _spread(a, t, np.linalg.norm(s["z_ref"][:, None] - s["z"], axis=-1), BLUE, "|z_ref - z|")
         _spread(a, t, np.linalg.norm(s["z_hat"] - s["z"], axis=-1), RED, "|z^ - z|")
         a.set_yscale("log")
-        a.set(xlabel="time [s]", ylabel="error [m]", title="(a) position tracking and estimation errors")
+        a.set(
+            xlabel="time [s]", ylabel=records.label("z", "error"), title="(a) position tracking and estimation errors"
+        )
         a.legend(loc="upper right")
         b = ax[0, 1]
         for j, p in enumerate(dyn):
@@ -245,7 +252,7 @@ def fig_spread(log: RunLog) -> Figure:
         for i in range(lay.n_joints):
             _spread(d, t, np.abs(err[..., i]), COLOURS[i % len(COLOURS)], f"|{lay.names[i]} err|")
         d.set_yscale("log")
-        d.set(xlabel="time [s]", ylabel="|error| [rad]", title="(d) joint angle errors")
+        d.set(xlabel="time [s]", ylabel=records.label("q", "|error|"), title="(d) joint angle errors")
         d.legend(loc="lower left", fontsize=6)
         fig.suptitle(f"{log.path.stem}: spread over {T} trials")
     return fig
@@ -263,7 +270,7 @@ def fig_nees(log: RunLog) -> Figure:
         a.axhline(n, color=GREY, ls=":", label=f"expected ({n})")
         a.axhspan(lo, hi, color=GREY, alpha=0.2, label=f"95 % band [{lo:.2f}, {hi:.2f}]")
         a.set_yscale("log")
-        a.set(xlabel="time [s]", ylabel="NEES [-]", title=f"{log.path.stem}: filter consistency")
+        a.set(xlabel="time [s]", ylabel=records.label("nees", "NEES"), title=f"{log.path.stem}: filter consistency")
         a.legend(loc="upper right")
     return fig
 
@@ -318,7 +325,7 @@ def fig_comparison(logs: Sequence[RunLog]) -> Figure:
     styles = ["-", "--", "-.", ":"]
     with plt.rc_context(STYLE):
         fig, ax = plt.subplots(3, 2, figsize=(7.0, 6.4), layout="constrained", sharex=True)
-        panels = [("position tracking error |z_ref - z| [m]", None)] + [
+        panels = [(records.label("z", "position tracking error |z_ref - z|"), None)] + [
             (f"{n} error, 1 s RMS [{UNITS[n]}]", j) for j, n in enumerate(PARAM_NAMES)
         ]
         for (title, col), a in zip(panels, ax.ravel(), strict=True):

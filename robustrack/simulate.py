@@ -6,9 +6,10 @@ carrying the trial axis first (truth (T, 2n), estimate (T, n_state),
 covariance (T, n_state, n_state), sigma points (T, n_sigma, n_state): sizes of
 the scenario's :class:`~robustrack.layout.StateLayout`); on JAX,
 ``robustrack.backend_jax``.
-Results leave the loop in chunks of records, handed to *sinks* (the HDF5
-writer, the metrics accumulator), so memory does not grow with the run's
-length and this module writes no files.
+Results leave the loop in chunks of records (:mod:`robustrack.records`),
+handed to *sinks* (the HDF5 writer, the metrics accumulator) by the one
+chunk loop of :func:`robustrack.driver.drive`, so memory does not grow with
+the run's length and this module writes no files.
 
 Step k (time t_k = k dt), for k = 0..N (N = duration / dt, so N + 1 records):
 

@@ -165,6 +165,19 @@ BUGS = [
         "            d = d - L[j, k] * L[j, k]",
         "L D L^T pivot computed without D",
     ),
+    # The one driver loop and the record registry (issue 13 item 5).
+    Bug(
+        "robustrack/driver.py",
+        "if nxt < n_records and not stop:",
+        "if nxt < n_records:",
+        "the next chunk launched also after every trial has failed",
+    ),
+    Bug(
+        "robustrack/records.py",
+        '"full estimate covariance", "full_cov"),',
+        '"full estimate covariance", "filter"),',
+        "the full covariance P registered as returned by every filter run",
+    ),
 ]
 
 
