@@ -72,9 +72,12 @@ REGISTRY: dict[str, Record] = {
         Record("nees", "estimate/nees", (), True, "1", "normalised estimation error squared", "filter"),
         Record("z_hat", "estimate/z", ("n_task",), True, "m", "estimated end-effector position", "filter"),
         Record("y_joint", "measurements/joint", ("n_joints",), True, "rad", "joint measurement, NaN if none", "sensor"),
-        Record("y_pos", "measurements/position", ("n_task",), True, "m", "position measurement, NaN if none", "sensor"),
+        Record("y_pos", "measurements/position", (2,), True, "m", "position measurement, NaN if none", "sensor"),
         Record(
             "y_rate", "measurements/tachometer", ("n_joints",), True, "rad/s", "rate measurement, NaN if none", "sensor"
+        ),
+        Record(
+            "y_theta", "measurements/orientation", (1,), True, "rad", "orientation measurement, NaN if none", "sensor"
         ),
     )
 }

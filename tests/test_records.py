@@ -9,12 +9,13 @@ import numpy as np
 import pytest
 
 from robustrack import closed_loop, records, sensors, simulate
-from robustrack.config import Scenario
+from robustrack.config import Scenario, load_scenario
 from robustrack.layout import StateLayout
 from robustrack.log import read_log
 from robustrack.metrics import METRICS
 from robustrack.runner import execute
 
+THREE = Path(__file__).resolve().parents[1] / "configs" / "three_link.yaml"
 SCENARIOS = {
     "filter": Scenario(),
     "filter_full_cov_tachometer": Scenario().with_overrides(
@@ -25,6 +26,12 @@ SCENARIOS = {
     ),
     "srukf_position_only": Scenario().with_overrides(filter={"kind": "srukf"}, sensors={"joint": {"enabled": False}}),
     "perfect": Scenario(mode="perfect"),
+    # The 3-link arm: the pose task (n_task 3), 3 joints, every sensor (the orientation's record included).
+    "three_link_every_sensor": load_scenario(THREE).with_overrides(
+        sensors={"orientation": {"enabled": True}, "tachometer": {"enabled": True}},
+        simulation={"log_full_covariance": True},
+    ),
+    "three_link_perfect": load_scenario(THREE).model_copy(update={"mode": "perfect"}),
 }
 
 
@@ -51,7 +58,10 @@ def test_a_steps_records_are_the_registrys_with_their_shapes(name: str) -> None:
     want = records.expected(params.filter, params.full_cov, [s.record for s in params.sensors])
     assert sorted(rec) == sorted(want)
     layout = params.layout
-    assert layout.n_state == (7 if name == "filter_joint_only_3_params" else 9)  # the shapes follow the layout
+    if name == "filter_joint_only_3_params":  # the shapes follow the layout
+        assert layout.n_state == 7
+    if name.startswith("three_link"):
+        assert (layout.n_joints, layout.n_task) == (3, 3)
     for key, value in rec.items():
         r = records.REGISTRY[key]
         assert np.shape(value) == ((T,) if r.per_trial else ()) + r.trailing_shape(layout), key
@@ -68,7 +78,7 @@ def test_registry_shapes_name_layout_sizes_and_shared_records_are_the_drivers() 
 
 
 def test_sensor_records_and_units_are_registered() -> None:
-    sc = Scenario().with_overrides(sensors={"tachometer": {"enabled": True}})
+    sc = SCENARIOS["three_link_every_sensor"]
     layout = StateLayout.from_scenario(sc)
     for build in sensors.BUILDERS.values():
         s = build(sc, layout)
@@ -93,18 +103,16 @@ def test_metric_units_are_those_of_the_records_they_reduce() -> None:
 
 
 def test_log_datasets_carry_the_registrys_units_and_descriptions(tmp_path: Path) -> None:
-    sc = Scenario().with_overrides(
-        simulation={"duration_s": 0.2, "trials": 2, "log_full_covariance": True},
-        sensors={"tachometer": {"enabled": True}},
-    )
+    sc = SCENARIOS["three_link_every_sensor"].with_overrides(simulation={"duration_s": 0.2, "trials": 2})
     execute(sc, tmp_path / "r.h5")
     log = read_log(tmp_path / "r.h5")
     assert sorted(log.series) == sorted(records.REGISTRY)  # every record of this run, read back by name
+    R = log.time.shape[0]
     with h5py.File(tmp_path / "r.h5", "r") as f:
         for name, r in records.REGISTRY.items():
             ds = f[r.path]
             assert ds.attrs["units"] == r.unit and ds.attrs["description"] == r.description, name
-            assert ds.shape == (21, *((2,) if r.per_trial else ()), *r.trailing_shape(log.layout)), name
+            assert ds.shape == (R, *((2,) if r.per_trial else ()), *r.trailing_shape(log.layout)), name
 
 
 def test_log_without_units_attributes_still_reads(tmp_path: Path) -> None:
