@@ -49,6 +49,9 @@ class Record:
         return tuple(d if isinstance(d, int) else int(getattr(layout, d)) for d in self.shape)
 
 
+#: What a 3-link arm's pose task adds to the task records (robustrack.model: x, y, then theta).
+_POSE = " (x, y; a 3-link arm's pose adds theta [rad])"
+_POSE_RATE = " (x, y; a pose adds theta's, in rad)"
 # The estimated states' units, by state (state_names: q, w, then model parameters).
 _STATES = "rad, rad/s, kg m^2 or m by state"
 _SQUARES = "squares of the states' units"
@@ -60,17 +63,17 @@ REGISTRY: dict[str, Record] = {
     for r in (
         Record("q", "truth/q", ("n_joints",), True, "rad", "true joint angles"),
         Record("w", "truth/w", ("n_joints",), True, "rad/s", "true joint rates"),
-        Record("z", "truth/z", ("n_task",), True, "m", "true end-effector position"),
-        Record("z_ref", "reference/z", ("n_task",), False, "m", "reference position"),
-        Record("dz_ref", "reference/dz", ("n_task",), False, "m/s", "reference velocity"),
-        Record("ddz_ref", "reference/ddz", ("n_task",), False, "m/s^2", "reference acceleration"),
+        Record("z", "truth/z", ("n_task",), True, "m", "true end-effector position" + _POSE),
+        Record("z_ref", "reference/z", ("n_task",), False, "m", "reference position" + _POSE),
+        Record("dz_ref", "reference/dz", ("n_task",), False, "m/s", "reference velocity" + _POSE_RATE),
+        Record("ddz_ref", "reference/ddz", ("n_task",), False, "m/s^2", "reference acceleration" + _POSE_RATE),
         Record("u", "control/u", ("n_joints",), True, "N m", "joint torque applied from this record to the next"),
-        Record("e_int", "control/e_int", ("n_task",), True, "m s", "integral of the estimated position error"),
+        Record("e_int", "control/e_int", ("n_task",), True, "m s", "integral of the estimated task error" + _POSE),
         Record("x_hat", "estimate/x", ("n_state",), True, _STATES, "estimate of the states state_names", "filter"),
         Record("P_diag", "estimate/P_diag", ("n_state",), True, _SQUARES, "estimate covariance diagonal", "filter"),
         Record("P", "estimate/P", ("n_state", "n_state"), True, _PRODUCTS, "full estimate covariance", "full_cov"),
         Record("nees", "estimate/nees", (), True, "1", "normalised estimation error squared", "filter"),
-        Record("z_hat", "estimate/z", ("n_task",), True, "m", "estimated end-effector position", "filter"),
+        Record("z_hat", "estimate/z", ("n_task",), True, "m", "estimated end-effector position" + _POSE, "filter"),
         Record("y_joint", "measurements/joint", ("n_joints",), True, "rad", "joint measurement, NaN if none", "sensor"),
         Record("y_pos", "measurements/position", (2,), True, "m", "position measurement, NaN if none", "sensor"),
         Record(
