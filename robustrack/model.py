@@ -6,8 +6,9 @@ functions, so the arm is data: :class:`TwoLink` is the paper's arm in the
 closed forms of :mod:`robustrack.arm` (eqs. 17-25: the reference, bit for bit
 the numbers of every earlier release), :class:`Chain` the planar chain of
 :mod:`robustrack.chain` for any n whose task Jacobian is square: 2 links with
-the end-effector position (x, y) as the task (equal to :class:`TwoLink` to
-1e-13, tests/test_model.py), 3 links with the pose (x, y, phi).
+the end-effector position (x, y) as the task (equal to the closed forms to
+1e-13, tests/test_chain.py, and in the loop to 1e-9, tests/test_three_link.py),
+3 links with the pose (x, y, theta).
 
 Every method is batch-first in the array namespace of its inputs. The
 parameters arrive as the model's parameter vector split in two
@@ -15,7 +16,7 @@ parameters arrive as the model's parameter vector split in two
 dynamics' base parameters [kg m^2] and ``lengths`` (..., n) [m]. For n >= 3
 the dynamics depend on the ratios of the lengths too (docs/arm_model.md), so
 :meth:`rk4_step` takes both. ``q``, ``w``, ``u`` (..., n) [rad], [rad/s], [N m];
-the task output (..., n_task): [m] for x, y and [rad] for phi.
+the task output (..., n_task): [m] for x, y and [rad] for theta.
 """
 
 from __future__ import annotations
@@ -57,8 +58,8 @@ def rk4(deriv: Any, x: Array, dt: float, substeps: int) -> Array:
 class ArmModel:
     """What the loop needs of an arm: sizes, parameter names, dynamics and task-space kinematics.
 
-    ``n`` joints; ``task`` ``"position"`` (x, y) or ``"pose"`` (x, y, phi), with ``n_task == n`` (a square
-    Jacobian: the feedback linearisation inverts it). Subclasses implement the maths.
+    ``n`` joints; ``task`` ``"position"`` (x, y) or ``"pose"`` (x, y, theta; chain.py calls it phi), with
+    ``n_task == n`` (a square Jacobian: the feedback linearisation inverts it). Subclasses implement the maths.
     """
 
     n: int
