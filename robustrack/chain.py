@@ -60,7 +60,9 @@ __all__ = [
     "inverse_dynamics",
     "jacobian",
     "jdot_w",
+    "length_names",
     "mass_matrix",
+    "parameter_names",
     "regressor",
 ]
 
@@ -74,6 +76,16 @@ def base_parameter_names(n: int) -> tuple[str, ...]:
     for k in range(2, n + 1):
         names += [f"b{k}", f"a{k}"]
     return tuple(names)
+
+
+def length_names(n: int) -> tuple[str, ...]:
+    """Names of the link lengths ``("L1", ..., "Ln")``."""
+    return tuple(f"L{k}" for k in range(1, n + 1))
+
+
+def parameter_names(n: int) -> tuple[str, ...]:
+    """The model's parameter vector of an n-link chain: the base parameters, then the lengths."""
+    return (*base_parameter_names(n), *length_names(n))
 
 
 def base_parameters(masses: Array, lengths: Array, com: Array, inertias: Array) -> Array:

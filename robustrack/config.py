@@ -551,9 +551,9 @@ class Arm(_Model):
 
     def names(self) -> tuple[str, ...]:
         """The model's parameter names: base parameters, then lengths."""
-        from robustrack.chain import base_parameter_names
+        from robustrack.chain import parameter_names
 
-        return (*base_parameter_names(self.n), *(f"L{k}" for k in range(1, self.n + 1)))
+        return parameter_names(self.n)
 
     def chain(self) -> Any:
         """The true arm as a :class:`robustrack.chain.PlanarChain`."""
@@ -814,9 +814,7 @@ class Scenario(_Model):
         L = np.asarray((self.plant.L1_m, self.plant.L2_m)) if self.arm is None else self.true_params()[-self.n_joints :]
         r, what = reference.radius(t, path), "its radius"
         if self.n_joints == 3:  # the wrist (joint 3) must reach: the end effector minus the last link along theta
-            z, _, _ = reference.reference(t, path)
-            theta, _, _ = reference.orientation(t, path)
-            r = np.hypot(z[:, 0] - L[2] * np.cos(theta), z[:, 1] - L[2] * np.sin(theta))
+            r = np.linalg.norm(reference.wrist(t, path, L[2]), axis=-1)
             what = "the wrist's distance from the base (the pose with the last link along theta)"
         lo, hi = abs(L[0] - L[1]), L[0] + L[1]
         bad = np.flatnonzero((r <= lo) | (r >= hi))

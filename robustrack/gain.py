@@ -946,9 +946,8 @@ def path_joint_ranges(scenario: Scenario, margin: float = 0.1) -> tuple[tuple[fl
     L = scenario.true_params()[-n:]
     t = np.linspace(0.0, sim.duration_s, min(sim.n_steps + 1, 20_001))
     path = scenario.reference.path()
-    z, _, _ = reference.reference(t, path)
     theta = reference.orientation(t, path)[0]
-    wrist = z - (L[2] * np.stack([np.cos(theta), np.sin(theta)], axis=-1) if n == 3 else 0.0)
+    wrist = reference.wrist(t, path, L[2]) if n == 3 else reference.reference(t, path)[0]
     c2 = (np.sum(wrist**2, axis=-1) - L[0] ** 2 - L[1] ** 2) / (2 * L[0] * L[1])
     q2 = np.sign(scenario.initial_state()[1] or 1.0) * np.arccos(np.clip(c2, -1.0, 1.0))
     ranges = [(float(q2.min()) - margin, float(q2.max()) + margin)]

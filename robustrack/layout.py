@@ -100,11 +100,9 @@ class StateLayout:
         elif n == 2 and set(params) <= set(MODEL_PARAMS):
             layout = cls(n_joints=n, params=params)
         else:  # an n-link chain's names (robustrack.chain)
-            from robustrack.chain import base_parameter_names
+            from robustrack.chain import base_parameter_names, length_names, parameter_names
 
-            lengths = tuple(f"L{k}" for k in range(1, n + 1))
-            dyn = base_parameter_names(n)
-            layout = cls(n, params, (*dyn, *lengths), dyn, lengths)
+            layout = cls(n, params, parameter_names(n), base_parameter_names(n), length_names(n))
         if layout.names != tuple(names):
             raise ValueError(f"state names {list(names)} are not [q1..qn, w1..wn, parameters]")
         return layout

@@ -76,7 +76,7 @@ class ArmModel:
 
     @property
     def length_names(self) -> tuple[str, ...]:
-        return tuple(f"L{k}" for k in range(1, self.n + 1))
+        return chain.length_names(self.n)
 
     @property
     def param_names(self) -> tuple[str, ...]:

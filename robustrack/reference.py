@@ -17,7 +17,7 @@ from robustrack.primitives import stack
 
 Array = Any
 
-__all__ = ["PathParams", "orientation", "radius", "reference", "task_reference"]
+__all__ = ["PathParams", "orientation", "radius", "reference", "task_reference", "wrist"]
 
 
 @dataclass(frozen=True)
@@ -90,3 +90,12 @@ def task_reference(t: Array, p: PathParams, task: str = "position") -> tuple[Arr
     xp = namespace(t)
     parts = orientation(t, p)
     return tuple(xp.concat([v, o[..., None]], axis=-1) for v, o in zip((z, dz, ddz), parts, strict=True))  # type: ignore[return-value]
+
+
+def wrist(t: Array, p: PathParams, last_length: float) -> Array:
+    """Where the last joint of a pose-tracking arm is at ``t`` (...,): the reference position less the last
+    link, of length ``last_length`` [m], along the orientation theta; (..., 2) [m]."""
+    xp = namespace(t)
+    z, _, _ = reference(t, p)
+    theta, _, _ = orientation(t, p)
+    return z - last_length * stack([xp.cos(theta), xp.sin(theta)], axis=-1)
