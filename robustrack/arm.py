@@ -21,7 +21,7 @@ from __future__ import annotations
 from typing import Any
 
 from robustrack._xp import namespace
-from robustrack.primitives import matmul, sincos, stack
+from robustrack.primitives import matmul, rk4, sincos, stack
 
 Array = Any
 
@@ -119,16 +119,9 @@ def rk4_step(x: Array, u: Array, abd: Array, dt: float, substeps: int = 1) -> Ar
     ``substeps`` RK4 steps of ``dt / substeps`` each (the truth may use several,
     the filter's process model uses one). Returns the new state (..., 4).
     """
-    h = dt / substeps
     # The parameters and the torque are constant over the step: split them once.
     args = (u[..., 0], u[..., 1], abd[..., 0], abd[..., 1], abd[..., 2])
-    for _ in range(substeps):
-        k1 = _derivative(x, *args)
-        k2 = _derivative(x + (0.5 * h) * k1, *args)
-        k3 = _derivative(x + (0.5 * h) * k2, *args)
-        k4 = _derivative(x + h * k3, *args)
-        x = x + (h / 6.0) * (k1 + 2.0 * (k2 + k3) + k4)
-    return x
+    return rk4(lambda s: _derivative(s, *args), x, dt, substeps)
 
 
 def kinetic_energy(x: Array, abd: Array) -> Array:

@@ -26,12 +26,12 @@ from typing import TYPE_CHECKING, Any, Literal
 
 from robustrack import arm, chain
 from robustrack._xp import namespace
-from robustrack.primitives import sincos, stack
+from robustrack.primitives import rk4, sincos, stack
 
 if TYPE_CHECKING:
     from robustrack.config import Scenario
 
-__all__ = ["ELBOW", "ORIENTATION", "POSITION", "ArmModel", "Chain", "TwoLink", "from_scenario", "rk4"]
+__all__ = ["ELBOW", "ORIENTATION", "POSITION", "ArmModel", "Chain", "TwoLink", "from_scenario"]
 
 Array = Any
 
@@ -40,18 +40,6 @@ POSITION = slice(0, 2)
 ORIENTATION = slice(2, 3)
 #: The elbow, q2, in q: its sine is the singularity of every square task Jacobian here.
 ELBOW = 1
-
-
-def rk4(deriv: Any, x: Array, dt: float, substeps: int) -> Array:
-    """``substeps`` classic RK4 steps of ``dt / substeps`` [s] of ``dx/dt = deriv(x)``."""
-    h = dt / substeps
-    for _ in range(substeps):
-        k1 = deriv(x)
-        k2 = deriv(x + (0.5 * h) * k1)
-        k3 = deriv(x + (0.5 * h) * k2)
-        k4 = deriv(x + h * k3)
-        x = x + (h / 6.0) * (k1 + 2.0 * (k2 + k3) + k4)
-    return x
 
 
 @dataclass(frozen=True)

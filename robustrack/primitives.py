@@ -47,6 +47,7 @@ __all__ = [
     "platform",
     "qr_r",
     "qr_r_unrolled",
+    "rk4",
     "sincos",
     "sincos_poly",
     "solve_lower",
@@ -356,3 +357,15 @@ def qr_r_unrolled(A: Array) -> Array:
             cols[j] = y[..., 1:]
     zero = 0.0 * A[..., 0, 0]
     return stack([stack([R[i][j] if j >= i else zero for j in range(n)], axis=-1) for i in range(n)], axis=-2)
+
+
+def rk4(deriv: Any, x: Array, dt: float, substeps: int = 1) -> Array:
+    """``substeps`` classic RK4 steps of ``dt / substeps`` [s] of ``dx/dt = deriv(x)`` (the arms' integrator)."""
+    h = dt / substeps
+    for _ in range(substeps):
+        k1 = deriv(x)
+        k2 = deriv(x + (0.5 * h) * k1)
+        k3 = deriv(x + (0.5 * h) * k2)
+        k4 = deriv(x + h * k3)
+        x = x + (h / 6.0) * (k1 + 2.0 * (k2 + k3) + k4)
+    return x

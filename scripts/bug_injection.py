@@ -69,7 +69,7 @@ BUGS = [
         "sign of the Coriolis torque on joint 1",
     ),
     Bug(
-        "robustrack/arm.py",
+        "robustrack/primitives.py",
         "x = x + (h / 6.0) * (k1 + 2.0 * (k2 + k3) + k4)",
         "x = x + (h / 6.0) * (k1 + 2.0 * (k2 + k3) + k3)",
         "RK4 combines k3 where k4 belongs",
