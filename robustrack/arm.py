@@ -1,4 +1,4 @@
-"""Planar two-link arm: dynamics, kinematics and one RK4 step (NOTES.md section 1).
+"""Planar two-link arm: dynamics, kinematics and one RK4 step (docs/equations.md#the-2-link-arm).
 
 All functions are pure and batch-first: every argument may carry leading batch
 axes ``...`` (trials, sigma points, Monte Carlo samples), which broadcast.
@@ -67,7 +67,8 @@ def mass_matrix(q: Array, abd: Array) -> Array:
 def coriolis(q: Array, w: Array, abd: Array) -> Array:
     """Coriolis/centripetal torque ``C(q, w) w`` (..., 2) [N m].
 
-    ``C(q, w) w = b s2 [-(2 w1 w2 + w2^2), w1^2]`` (NOTES.md corrects eq. 25).
+    ``C(q, w) w = b s2 [-(2 w1 w2 + w2^2), w1^2]``: the paper's eq. 25, whose ``M dq/dt + C q`` is a typo
+    (docs/equations.md#departures-from-the-printed-paper, D18).
     """
     bs2 = abd[..., 1] * sincos(q[..., 1])[0]
     w1, w2 = w[..., 0], w[..., 1]

@@ -1,14 +1,16 @@
 """Scenario models (pydantic v2), YAML loading and validation messages.
 
-``Scenario()`` is the paper's case with both sensors (NOTES.md section 6); a
-YAML file overrides only what differs. Every field carries its unit in its
-name or description. A bad scenario raises :class:`ScenarioError`, whose
-message names the file, the field path and the reason.
+``Scenario()`` is the paper's case with both sensors
+(docs/equations.md#scenario-values); a YAML file overrides only what differs.
+Every field carries its unit in its name or description. A bad scenario
+raises :class:`ScenarioError`, whose message names the file, the field path
+and the reason.
 
-Departure from ../shared/STYLE.md: this module imports numpy and the two tiny
-pure modules ``reference`` and ``control`` to run the physical checks (path
-inside the reachable annulus, RK4 step small enough for the closed loop) at
-validation time, so that the formulas live in one place.
+Departure from the team's layering rule (config.py imports no numerical
+module): this module imports numpy and the two tiny pure modules
+``reference`` and ``control`` to run the physical checks (path inside the
+reachable annulus, RK4 step small enough for the closed loop) at validation
+time, so that the formulas live in one place.
 """
 
 from __future__ import annotations
@@ -229,7 +231,7 @@ class ParamPrior(_Model):
 
 
 class Prior(_Model):
-    """The filter's initial estimate and standard deviations (Table 5 as read in NOTES.md section 6)."""
+    """The filter's initial estimate and standard deviations (Table 5 as read in docs/equations.md#scenario-values)."""
 
     q_rad: Vec2 = Field((0.001, math.pi / 2 + 0.003), description="initial estimate of q [rad]")
     q_std_rad: StdVec2 = Field((0.01, 0.01), description="initial std of q [rad]")

@@ -1,4 +1,4 @@
-"""Feedback-linearising tracking controller with an integral error state (NOTES.md section 3).
+"""Feedback-linearising tracking controller with an integral error state (docs/equations.md#controller).
 
 Error state ``x_e = [e'', e', e]`` (each an n_task-vector: (..., 6) for the paper's (x, y)) with
 ``e' = z_ref - z``, ``e'' = dz_ref/dt - J w`` and ``e`` the integral of ``e'``.

@@ -1,4 +1,4 @@
-"""Robust gain K by LMI (NOTES.md section 4), certification and the Monte Carlo pole cloud.
+"""Robust gain K by LMI (docs/equations.md#robust-gain), certification and the Monte Carlo pole cloud.
 
 The only module that imports cvxpy. Pieces, each a pure function:
 

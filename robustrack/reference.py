@@ -1,4 +1,4 @@
-"""The desired end-effector path and its analytic time derivatives (NOTES.md section 2).
+"""The desired end-effector path and its analytic time derivatives (docs/equations.md#reference-path).
 
 Polar form ``r = r0 + r_amp sin(phi)``, ``phi(t) = phi0 + omega(t) t`` with
 ``omega(t) = omega0 + omega_dot cos(nu t)``, taken literally (``phi`` is not the

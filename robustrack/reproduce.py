@@ -23,8 +23,12 @@ from robustrack.runner import execute
 __all__ = ["CASES", "claims", "reproduce"]
 
 CASES = ("perfect", "both_sensors", "position_only", "joint_only")
-#: The paper's K's characteristic polynomial roots (NOTES.md section 3).
-NOTES_NOMINAL = (-2.958, -0.436, -0.322)
+#: Roots of the printed K's characteristic polynomial s^3 + 3.7156 s^2 + 2.3804 s + 0.4145: the nominal poles
+#: the paper's K has (its Fig. 2 text prints others; docs/equations.md#departures-from-the-printed-paper, D23).
+PRINTED_K_NOMINAL = (-2.958, -0.436, -0.322)
+#: Where a report sends its reader for the equations and the departures from the printed paper.
+EQUATIONS = "docs/equations.md"
+DEPARTURES = "docs/equations.md#departures-from-the-printed-paper"
 
 Row = tuple[str, str, str, str]
 
@@ -93,7 +97,7 @@ def claims(
     duration: float = PAPER_DURATION_S,
     scenario: Scenario | None = None,
 ) -> list[Row]:
-    """Rows (claim, the paper's figure, measured, verdict with its criterion) for NOTES.md section 7.
+    """Rows (claim, the paper's figure, measured, verdict with its criterion): docs/equations.md#what-the-paper-reports.
 
     A claim the run's ``duration`` cannot show (the converged state needs the paper's 100 s, the elbow's range
     the path's whole radius range) gets 'run too short' instead of a verdict.
@@ -108,9 +112,9 @@ def claims(
             "Fig. 2: nominal poles of the paper's K",
             "-2.9575, -0.4154, -0.3235",
             ", ".join(f"{v:.4g}" for v in nominal),
-            "as NOTES §3: the printed K gives -2.958, -0.436, -0.322 (within 1e-3)"
-            if np.allclose(nominal, sorted(NOTES_NOMINAL), atol=1e-3)
-            else "NOT reproduced (NOTES §3's roots within 1e-3)",
+            f"as the printed K implies: -2.958, -0.436, -0.322 within 1e-3 (its Fig. 2 text differs: {DEPARTURES}, D23)"
+            if np.allclose(nominal, sorted(PRINTED_K_NOMINAL), atol=1e-3)
+            else "NOT reproduced (the printed K's roots -2.958, -0.436, -0.322 within 1e-3)",
         )
     )
     rows.append(
@@ -128,7 +132,7 @@ def claims(
             f"{p['fastest']:.3g}",
             _verdict(True, "within 0.5 of -4.8")
             if abs(p["fastest"] + 4.8) <= 0.5
-            else "differs (not within 0.5 of -4.8): set by the largest eigenvalue of I~ (docs/gain.md)",
+            else f"differs (not within 0.5 of -4.8): set by the largest eigenvalue of I~ ({DEPARTURES}, D24)",
         )
     )
     rows.append(
@@ -319,6 +323,8 @@ def _report_md(
         "",
         f"{trials} trial(s) of {duration:g} s per sensor case; medians and worst values over the trials.",
         "Made by `robustrack reproduce`; every number below comes from the logs in this folder.",
+        f"The equations as implemented, and every departure from the printed paper: {EQUATIONS} in the robustrack",
+        "repository.",
         "",
         "| claim | paper | measured | verdict (criterion) |",
         "| --- | --- | --- | --- |",

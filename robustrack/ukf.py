@@ -2,8 +2,9 @@
 
 Shapes: mean ``x`` (..., n), covariance ``P`` (..., n, n), sigma points
 (..., 2n+1, n), measurement ``y`` (..., m). Nothing is kept between calls:
-every step takes (mean, covariance) and returns new ones. NOTES.md section 5
-fixes the paper's weight formulas (Table 1, eq. 24): with
+every step takes (mean, covariance) and returns new ones. The weights
+(docs/equations.md#sigma-points-and-weights; the paper's Table 1 and eq. 24
+print them with typos) are, with
 ``lambda = alpha^2 (n + kappa) - n``,
 
     gamma = sqrt(n + lambda),   Wm0 = lambda / (n + lambda),

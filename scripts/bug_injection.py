@@ -216,6 +216,13 @@ BUGS = [
         '"full estimate covariance", "filter"),',
         "the full covariance P registered as returned by every filter run",
     ),
+    # A repository that stands alone (issue 19 item 6).
+    Bug(
+        "robustrack/reproduce.py",
+        'DEPARTURES = "docs/equations.md#departures-from-the-printed-paper"',
+        'DEPARTURES = "docs/equations.md#departures"',
+        "the report's link to the departures table names a heading docs/equations.md does not have",
+    ),
 ]
 
 

@@ -22,6 +22,11 @@ def test_reproduce_end_to_end_short(tmp_path: Path) -> None:
     assert "| claim | paper | measured | verdict (criterion) |" in report
     for claim in ("Fig. 2: slowest uncertain pole", "Fig. 3: torques below 0.3 N m", "joint only: L1, L2 stay"):
         assert claim in report
+    # The report stands alone: it cites the repository's equations, never a file outside it.
+    assert "docs/equations.md" in report and "NOTES" not in report and "../" not in report
+    line = next(x for x in report.splitlines() if x.startswith("| Fig. 2: nominal poles"))
+    assert "| as the printed K implies: -2.958, -0.436, -0.322 within 1e-3" in line, line
+    assert "docs/equations.md#departures-from-the-printed-paper, D23" in line, line
     # The paper's K: slowest pole -0.29 reproduces whatever the run length.
     line = next(x for x in report.splitlines() if x.startswith("| Fig. 2: slowest"))
     assert line.endswith("| reproduced (within 0.02 of -0.29) |")
