@@ -13,11 +13,14 @@ validation time, so that the formulas live in one place.
 
 from __future__ import annotations
 
+import difflib
 import math
 import os
 import re
+import types
+from collections.abc import Iterable, Sequence
 from pathlib import Path
-from typing import Annotated, Any, Literal
+from typing import Annotated, Any, Literal, Union, get_args, get_origin
 
 import numpy as np
 import yaml
@@ -47,6 +50,8 @@ __all__ = [
     "Simulation",
     "UncertainParam",
     "Uncertainty",
+    "did_you_mean",
+    "known_fields",
     "load_gain_file",
     "load_scenario",
     "validate_scenario",
@@ -67,17 +72,18 @@ def _not_bool(value: Any) -> Any:
     return value
 
 
+#: The bounds come before the bool check in each Annotated: so they sit on the number's own schema, and the JSON
+#: Schema says minimum / exclusiveMinimum / maximum (after a validator pydantic writes non-standard gt / le keys).
 #: Every float field is finite (ConfigDict(allow_inf_nan=False)) and bounded: no square overflows, and values
 #: far outside any physical arm are refused instead of simulated. BIG bounds the fields with no tighter limit.
 BIG = 1e6
-Num = Annotated[float, BeforeValidator(_not_bool), Field(ge=-BIG, le=BIG)]
-Int = Annotated[int, BeforeValidator(_not_bool)]
-Pos = Annotated[float, BeforeValidator(_not_bool), Field(gt=0.0, le=BIG)]
-NonNeg = Annotated[float, BeforeValidator(_not_bool), Field(ge=0.0, le=BIG)]
-Length = Annotated[float, BeforeValidator(_not_bool), Field(gt=0.0, le=1e3)]
-Angle = Annotated[float, BeforeValidator(_not_bool), Field(ge=-1e3, le=1e3)]
-AngleRate = Annotated[float, BeforeValidator(_not_bool), Field(ge=-1e3, le=1e3)]
-Std = Annotated[float, BeforeValidator(_not_bool), Field(gt=0.0, le=1e3)]
+Num = Annotated[float, Field(ge=-BIG, le=BIG), BeforeValidator(_not_bool)]
+Pos = Annotated[float, Field(gt=0.0, le=BIG), BeforeValidator(_not_bool)]
+NonNeg = Annotated[float, Field(ge=0.0, le=BIG), BeforeValidator(_not_bool)]
+Length = Annotated[float, Field(gt=0.0, le=1e3), BeforeValidator(_not_bool)]
+Angle = Annotated[float, Field(ge=-1e3, le=1e3), BeforeValidator(_not_bool)]
+AngleRate = Annotated[float, Field(ge=-1e3, le=1e3), BeforeValidator(_not_bool)]
+Std = Annotated[float, Field(gt=0.0, le=1e3), BeforeValidator(_not_bool)]
 Vec2 = tuple[Angle, Angle]
 RateVec2 = tuple[AngleRate, AngleRate]
 StdVec2 = tuple[Std, Std]
@@ -173,6 +179,52 @@ class ScenarioError(Exception):
         super().__init__("\n".join(lines))
 
 
+def did_you_mean(name: str, known: Iterable[str]) -> str:
+    """The hint that follows an unknown name in every robustrack message: the closest known name, if one is
+    close (difflib), then every known name, e.g. "; did you mean 'enabled'? (known: enabled, rate_hz, std_m)"."""
+    known = [str(k) for k in known]
+    close = difflib.get_close_matches(str(name), known, n=1, cutoff=0.6)
+    if not close:  # a different case only ('l1_m' for 'L1_m') is close too
+        folded = {k.lower(): k for k in known}
+        close = [folded[m] for m in difflib.get_close_matches(str(name).lower(), list(folded), n=1, cutoff=0.6)]
+    hint = f"; did you mean '{close[0]}'?" if close else ""
+    return f"{hint} (known: {', '.join(known)})" if known else hint
+
+
+def _bare(annotation: Any) -> Any:
+    """``Annotated[X, ...]`` and ``X | None`` reduced to ``X``."""
+    while True:
+        if get_origin(annotation) is Annotated:
+            annotation = get_args(annotation)[0]
+            continue
+        if get_origin(annotation) in (Union, types.UnionType):
+            args = [a for a in get_args(annotation) if a is not type(None)]
+            if len(args) == 1:
+                annotation = args[0]
+                continue
+        return annotation
+
+
+def known_fields(root: type[BaseModel], loc: Sequence[str | int]) -> list[str] | None:
+    """The field names of the section at ``loc`` (e.g. ``("sensors", "position")``, list indices and mapping
+    keys included) under the model ``root``; None where ``loc`` names no section."""
+    node: Any = root
+    for part in loc:
+        if str(part).startswith("function-"):  # a validator's step in pydantic's location, not a field
+            continue
+        node = _bare(node)
+        if isinstance(node, type) and issubclass(node, BaseModel):
+            if part not in node.model_fields:
+                return None
+            node = node.model_fields[part].annotation
+        elif get_origin(node) in (dict, tuple, list) and get_args(node):
+            node = get_args(node)[-1 if get_origin(node) is dict else 0]
+        else:
+            return None
+    node = _bare(node)
+    return list(node.model_fields) if isinstance(node, type) and issubclass(node, BaseModel) else None
+
+
 class _Model(BaseModel):
     model_config = ConfigDict(extra="forbid", frozen=True, validate_default=True, allow_inf_nan=False)
 
@@ -207,7 +259,7 @@ class ParamPrior(_Model):
     """Initial estimate of one parameter: an absolute value or an offset from the truth in percent."""
 
     estimate: Num | None = Field(None, description="initial estimate, in the parameter's unit (kg m^2 or m)")
-    offset_pct: Annotated[float, BeforeValidator(_not_bool), Field(gt=-100.0, le=1e4)] | None = Field(
+    offset_pct: Annotated[float, Field(gt=-100.0, le=1e4), BeforeValidator(_not_bool)] | None = Field(
         None, description="initial estimate as an offset from the true value [%], e.g. +10 or -10"
     )
     std: Pos = Field(
@@ -291,7 +343,7 @@ class Reference(_Model):
     """Reference path ``r = r0 + r_amp sin(phi)``, ``phi = phi0 + (omega0 + omega_dot cos(nu t)) t``."""
 
     r0_m: Length = Field(0.5, description="mean radius [m]")
-    r_amp_m: Annotated[float, BeforeValidator(_not_bool), Field(ge=0.0, le=1e3)] = Field(
+    r_amp_m: Annotated[float, Field(ge=0.0, le=1e3), BeforeValidator(_not_bool)] = Field(
         0.3, description="radius amplitude [m]"
     )
     omega0_rad_s: AngleRate = Field(0.1, description="base angular rate [rad/s]")
@@ -301,7 +353,7 @@ class Reference(_Model):
     theta0_rad: Angle = Field(
         0.0, description="pose task (a 3-link arm) only: mean end-effector orientation theta [rad]"
     )
-    theta_amp_rad: Annotated[float, BeforeValidator(_not_bool), Field(ge=0.0, le=10.0)] = Field(
+    theta_amp_rad: Annotated[float, Field(ge=0.0, le=10.0), BeforeValidator(_not_bool)] = Field(
         0.0, description="pose task only: orientation amplitude, theta = theta0 + theta_amp sin(theta_nu t) [rad]"
     )
     theta_nu_rad_s: AngleRate = Field(0.0, description="pose task only: orientation frequency theta_nu [rad/s]")
@@ -334,7 +386,7 @@ class Controller(_Model):
         description="YAML gain file written by 'robustrack synth-gain' (relative to the scenario file); "
         "when set, K is read from it",
     )
-    sin_elbow_min: Annotated[float, BeforeValidator(_not_bool), Field(gt=0.0, lt=1.0)] = Field(
+    sin_elbow_min: Annotated[float, Field(gt=0.0, lt=1.0), BeforeValidator(_not_bool)] = Field(
         0.05, description="|sin q2| below which the Jacobian counts as singular and the trial fails [-]"
     )
 
@@ -422,18 +474,18 @@ class FilterTuning(_Model):
         "(very precise sensors, wide priors); the same numbers otherwise, at a higher cost per step "
         "(docs/filter.md)",
     )
-    alpha: Annotated[float, BeforeValidator(_not_bool), Field(ge=1e-4, le=1.0)] = Field(
+    alpha: Annotated[float, Field(ge=1e-4, le=1.0), BeforeValidator(_not_bool)] = Field(
         1.0, description="sigma-point spread alpha [-] (1 with kappa = 0: every weight non-negative, any n)"
     )
-    beta: Annotated[float, BeforeValidator(_not_bool), Field(ge=0.0, le=100.0)] = Field(
+    beta: Annotated[float, Field(ge=0.0, le=100.0), BeforeValidator(_not_bool)] = Field(
         2.0, description="prior-distribution weight beta [-] (2 is optimal for Gaussians)"
     )
-    kappa: Annotated[float, BeforeValidator(_not_bool), Field(gt=-1e3, le=1e3)] = Field(
+    kappa: Annotated[float, Field(gt=-1e3, le=1e3), BeforeValidator(_not_bool)] = Field(
         0.0,
         description="secondary scaling kappa [-] (the paper: 0); n + kappa > 0 for the n estimated states "
         "(the paper: 9; a 3-link arm: 14)",
     )
-    rate_noise_std_rad_s: Annotated[float, BeforeValidator(_not_bool), Field(ge=0.0, le=1e3)] = Field(
+    rate_noise_std_rad_s: Annotated[float, Field(ge=0.0, le=1e3), BeforeValidator(_not_bool)] = Field(
         0.0, description="process-noise std per step on each joint rate [rad/s]"
     )
     param_noise_var: ParamNoise = Field(ParamNoise(), description="parameter random-walk variances per step")
@@ -448,13 +500,13 @@ class FilterTuning(_Model):
         "(exact on linear models whatever Q; one more Cholesky per step; as filterpy) or 'propagated' from the "
         "time update (the paper's Table 1; ignores Q in the measurement prediction)",
     )
-    divergence_sigma: Annotated[float, BeforeValidator(_not_bool), Field(gt=0.0, le=1e9)] = Field(
+    divergence_sigma: Annotated[float, Field(gt=0.0, le=1e9), BeforeValidator(_not_bool)] = Field(
         100.0,
         description="a trial fails when any state error exceeds this many prior stds, or is not finite [-]",
     )
 
 
-Pct = Annotated[float, BeforeValidator(_not_bool), Field(gt=0.0, lt=100.0)]
+Pct = Annotated[float, Field(gt=0.0, lt=100.0), BeforeValidator(_not_bool)]
 
 
 class UncertainParam(_Model):
@@ -579,11 +631,17 @@ class Arm(_Model):
             out.append(f"prior.params: give the prior of {', '.join(missing)} (the parameters: {', '.join(names)})")
         for where, given in (("prior.params", self.prior.params), ("param_noise_var", self.param_noise_var)):
             out += [
-                f"{where}.{x}: not a parameter of a {n}-link arm ({', '.join(names)})" for x in given if x not in names
+                f"{where}.{x}: not a parameter of a {n}-link arm" + did_you_mean(x, names)
+                for x in given
+                if x not in names
             ]
         est = self.estimated_params or ()
-        bad = [x for x in est if x not in names]
-        if bad or len(set(est)) != len(est):
+        out += [
+            f"estimated_params: '{x}' is not a parameter of a {n}-link arm" + did_you_mean(x, names)
+            for x in est
+            if x not in names
+        ]
+        if len(set(est)) != len(est):
             out.append(f"estimated_params: must be distinct names of {', '.join(names)}; got {list(est)}")
         if out:
             raise ValueError("; ".join(out))
@@ -593,17 +651,19 @@ class Arm(_Model):
 class Simulation(_Model):
     """Time grid, trials and logging."""
 
-    dt_s: Annotated[float, BeforeValidator(_not_bool), Field(ge=1e-6, le=10.0)] = Field(
+    dt_s: Annotated[float, Field(ge=1e-6, le=10.0), BeforeValidator(_not_bool)] = Field(
         0.01, description="control and filter step [s]"
     )
-    duration_s: Annotated[float, BeforeValidator(_not_bool), Field(gt=0.0, le=1e8)] = Field(
+    duration_s: Annotated[float, Field(gt=0.0, le=1e8), BeforeValidator(_not_bool)] = Field(
         100.0, description="simulated time [s]"
     )
-    substeps: Annotated[Int, Field(ge=1, le=1000)] = Field(
+    substeps: Annotated[int, Field(ge=1, le=1000), BeforeValidator(_not_bool)] = Field(
         2, description="RK4 substeps per step for the true plant [-]"
     )
-    trials: Annotated[Int, Field(ge=1, le=MAX_TRIALS)] = Field(1, description="Monte Carlo trials run as one batch [-]")
-    seed: Annotated[Int, Field(ge=0)] = Field(
+    trials: Annotated[int, Field(ge=1, le=MAX_TRIALS), BeforeValidator(_not_bool)] = Field(
+        1, description="Monte Carlo trials run as one batch [-]"
+    )
+    seed: Annotated[int, Field(ge=0), BeforeValidator(_not_bool)] = Field(
         0,
         description="base seed, 0 <= seed and seed + trials <= 2^63; trial k draws its noise from seed + k, so it "
         "equals a 1-trial run with that seed",
@@ -614,7 +674,9 @@ class Simulation(_Model):
         "trial draws its true parameters from the uncertainty section, or without one its true a, b, d, L1, L2 "
         "from N(prior estimate, prior std^2) clipped to 3 std",
     )
-    log_every: Annotated[Int, Field(ge=1, le=MAX_STEPS)] = Field(1, description="log every n-th step [-]")
+    log_every: Annotated[int, Field(ge=1, le=MAX_STEPS), BeforeValidator(_not_bool)] = Field(
+        1, description="log every n-th step [-]"
+    )
     log_float32: bool = Field(False, description="store logged time series as float32 (metrics use float64)")
     log_full_covariance: bool = Field(False, description="log the full 9x9 covariance, not only its diagonal")
 
@@ -845,7 +907,7 @@ class Scenario(_Model):
         unknown = [n for n in names if n not in UNCERTAIN_NAMES]
         if unknown:
             return [
-                f"uncertainty.parameters.{n}: not an uncertain parameter; use one of " + ", ".join(UNCERTAIN_NAMES)
+                f"uncertainty.parameters.{n}: not an uncertain parameter" + did_you_mean(n, UNCERTAIN_NAMES)
                 for n in unknown
             ]
         grouped = [n for n in names if n in UNCERTAIN_GROUPED]
@@ -857,6 +919,11 @@ class Scenario(_Model):
             ]
         out = []
         if unc.at is not None:
+            out += [
+                f"uncertainty.at.{n}: not an uncertain parameter of this scenario" + did_you_mean(n, names)
+                for n in unc.at
+                if n not in names
+            ]
             if set(unc.at) != set(names):
                 out.append(f"uncertainty.at: give a value for each uncertain parameter ({', '.join(names)})")
             for n, v in unc.at.items():
@@ -998,6 +1065,21 @@ class Scenario(_Model):
         return yaml.safe_dump(data, sort_keys=False)
 
 
+def name_problem(root: type[BaseModel], err: Any, see: str) -> str | None:
+    """The message of an unknown field or a misspelt choice in pydantic's error ``err`` under the model ``root``,
+    with :func:`did_you_mean`'s hint (``see`` names the reference where no section is found); None for others."""
+    loc = [p for p in err["loc"] if not str(p).startswith("function-")]
+    if err["type"] == "extra_forbidden":
+        known = known_fields(root, loc[:-1])
+        if known is None:
+            return f"unknown field (misspelt?); see {see} for the valid names"
+        return "unknown field" + did_you_mean(str(loc[-1]), known)
+    if err["type"] == "literal_error" and isinstance(err.get("input"), str):
+        choices = re.findall(r"'([^']*)'", str((err.get("ctx") or {}).get("expected", "")))
+        return f"{_short(err['input'])} is not a valid choice" + did_you_mean(err["input"], choices)
+    return None
+
+
 def _problems(exc: ValidationError) -> list[tuple[str, str]]:
     out = []
     for err in exc.errors():
@@ -1005,8 +1087,9 @@ def _problems(exc: ValidationError) -> list[tuple[str, str]]:
         msg = err["msg"]
         if msg.startswith("Value error, "):
             msg = msg[len("Value error, ") :]
-        if err["type"] == "extra_forbidden":
-            msg = "unknown field (misspelt?); see 'robustrack config schema' for the valid names"
+        named = name_problem(Scenario, err, "'robustrack config schema'")
+        if named is not None:
+            msg = named
         elif err["type"] not in ("value_error",) and "input" in err and not isinstance(err["input"], dict):
             msg = f"{msg} (got {_short(err['input'])})"
         if not loc and "\n" in msg:

@@ -405,11 +405,15 @@ def _store_figures(path: Path, options: dict[str, str | None]) -> list[tuple[str
         ds = store.open_dataset(path).load()
     except Exception as exc:  # a damaged store: any reader error
         raise LogError(f"{path}: damaged or unreadable sweep store ({type(exc).__name__}: {exc})") from None
+    import json
+
+    from robustrack.config import did_you_mean
+
     for key in ("metric", "x", "hue"):
         name = options.get(key)
         if name is not None and name not in ds:
-            known = ", ".join(sorted(ds.data_vars if key == "metric" else ds.attrs.get("axes", "[]")))
-            raise LogError(f"{path}: --{key} {name!r} is not in the store ({known})")
+            known = sorted(map(str, ds.data_vars)) if key == "metric" else json.loads(ds.attrs.get("axes", "[]"))
+            raise LogError(f"{path}: --{key} {name!r} is not in the store" + did_you_mean(name, known))
     return plot_sweep.jobs_for_store(
         ds, plot_sweep.store_stem(path), options.get("metric"), options.get("x"), options.get("hue")
     )

@@ -23,7 +23,7 @@ from typing import Any
 import numpy as np
 
 from robustrack import interrupt, sensitivity, uncertainty
-from robustrack.config import PARAM_NAMES, Scenario
+from robustrack.config import PARAM_NAMES, Scenario, did_you_mean
 from robustrack.metrics import METRICS, PARAM_METRICS, POSE_ONLY
 
 __all__ = [
@@ -63,7 +63,7 @@ def check_metric(sc: Scenario, metric: str) -> str | None:
     names = metric_names(sc)
     if metric not in names:
         extra = " (mode 'perfect' has no filter)" if metric in FILTER_ONLY or metric.startswith("param_") else ""
-        return f"'{metric}' is not a per-trial metric of this scenario{extra}; use one of {', '.join(names)}"
+        return f"'{metric}' is not a per-trial metric of this scenario{extra}" + did_you_mean(metric, names)
     if metric == DEFAULT_METRIC and sc.simulation.duration_s <= 10.0:
         return f"'{metric}' needs a run longer than 10 s (simulation.duration_s is {sc.simulation.duration_s:g} s)"
     return None

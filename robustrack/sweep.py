@@ -45,7 +45,9 @@ from robustrack.config import (
     SEED_LIMIT,
     Scenario,
     ScenarioError,
+    did_you_mean,
     load_scenario,
+    name_problem,
     parse_yaml,
     read_text,
     validate_scenario,
@@ -241,8 +243,7 @@ class ResolvedSweep:
 def _field_of(model: Any, name: str) -> Any:
     fields = getattr(model, "model_fields", None)
     if fields is None or name not in fields:
-        known = ", ".join(sorted(fields)) if fields else "none"
-        return None, known
+        return None, did_you_mean(name, sorted(fields or ()))
     return fields[name].annotation, None
 
 
@@ -260,7 +261,7 @@ def check_path(path: str) -> str | None:
         annotation, known = _field_of(model, part)
         if annotation is None:
             where = ".".join(parts[:i]) or "the scenario"
-            return f"no field '{part}' in {where} (known: {known})"
+            return f"no field '{part}' in {where}{known}"
         model = _unwrap(annotation)
     return None
 
@@ -327,9 +328,7 @@ def _problems(exc: ValidationError) -> list[tuple[str, str]]:
     out = []
     for err in exc.errors():
         loc = ".".join(str(p) for p in err["loc"] if not str(p).startswith("function-"))
-        msg = err["msg"].removeprefix("Value error, ")
-        if err["type"] == "extra_forbidden":
-            msg = "unknown field (misspelt?); see docs/sweeps.md for the valid names"
+        msg = name_problem(SweepSpec, err, "docs/sweeps.md") or err["msg"].removeprefix("Value error, ")
         out.append((loc, msg))
     return out
 
@@ -343,7 +342,12 @@ def resolve(spec: SweepSpec, source: str, text: str, base_dir: Path) -> Resolved
             if why is not None:
                 problems.append((f"axes.{i}.{'path' if axis.path else 'paths'}", f"'{p}': {why}"))
     for key in spec.overrides:
-        why = check_path(key) if "." in key else (None if key in Scenario.model_fields else f"no section '{key}'")
+        sections = Scenario.model_fields
+        why = (
+            check_path(key)
+            if "." in key
+            else (None if key in sections else f"no section '{key}'{did_you_mean(key, sections)}")
+        )
         if why is not None:
             problems.append((f"overrides.{key}", why))
     if problems:
