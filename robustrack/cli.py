@@ -1234,12 +1234,41 @@ def config_show(
 
 
 @config_app.command("schema")
-def config_schema() -> None:
-    """Print the scenario's JSON schema (every field, its unit and default).
+def config_schema(
+    path: Annotated[
+        str | None, typer.Argument(help="a section or field, e.g. sensors.position: its rows with descriptions")
+    ] = None,
+    json_out: Annotated[bool, typer.Option("--json", help="print the JSON Schema (draft 2020-12) instead")] = False,
+) -> None:
+    """Print every scenario field: path, type, unit, default and bounds, grouped by section.
 
-    Example: robustrack config schema > scenario.schema.json
+    Examples:
+
+      robustrack config schema                      # the table of every field
+
+      robustrack config schema sensors.position     # one section, each field described
+
+      robustrack config schema --json > scenario.schema.json
     """
-    emit(json.dumps(Scenario.model_json_schema(), indent=2) + "\n")
+    import textwrap
+
+    from robustrack import fields
+
+    if json_out:
+        if path is not None:
+            _fail("--json prints the whole JSON Schema: give no section with it")
+        emit(json.dumps(fields.json_schema(), indent=2) + "\n")
+        return
+    rows = fields.rows()
+    if path is not None:
+        try:
+            rows = fields.select(rows, path)
+        except ValueError as exc:
+            _fail(f"config schema: {exc}")
+    width = out_console.width if out_console.is_terminal else None
+    footer = fields.LEGEND + ("" if path is not None else " " + fields.MORE)
+    footer = "\n".join(textwrap.wrap(footer, min(width or 100, 100)))
+    emit(fields.render(rows, width, describe=path is not None) + "\n" + footer + "\n")
 
 
 #: Click's exception base, whether Typer vendors click or uses it (the class of every usage error).

@@ -50,6 +50,7 @@ __all__ = [
     "Simulation",
     "UncertainParam",
     "Uncertainty",
+    "bare_type",
     "did_you_mean",
     "known_fields",
     "load_gain_file",
@@ -191,7 +192,7 @@ def did_you_mean(name: str, known: Iterable[str]) -> str:
     return f"{hint} (known: {', '.join(known)})" if known else hint
 
 
-def _bare(annotation: Any) -> Any:
+def bare_type(annotation: Any) -> Any:
     """``Annotated[X, ...]`` and ``X | None`` reduced to ``X``."""
     while True:
         if get_origin(annotation) is Annotated:
@@ -212,7 +213,7 @@ def known_fields(root: type[BaseModel], loc: Sequence[str | int]) -> list[str] |
     for part in loc:
         if str(part).startswith("function-"):  # a validator's step in pydantic's location, not a field
             continue
-        node = _bare(node)
+        node = bare_type(node)
         if isinstance(node, type) and issubclass(node, BaseModel):
             if part not in node.model_fields:
                 return None
@@ -221,7 +222,7 @@ def known_fields(root: type[BaseModel], loc: Sequence[str | int]) -> list[str] |
             node = get_args(node)[-1 if get_origin(node) is dict else 0]
         else:
             return None
-    node = _bare(node)
+    node = bare_type(node)
     return list(node.model_fields) if isinstance(node, type) and issubclass(node, BaseModel) else None
 
 
@@ -378,8 +379,9 @@ class Controller(_Model):
 
     K: tuple[tuple[Num, ...], ...] = Field(
         control.PAPER_K,
-        description="gain [K2 K1 K0] (n_task x 3 n_task: 2x6 for the paper's (x, y), 3x9 for a 3-link arm's "
-        "pose; units 1/s, 1/s^2, 1/s^3 by block), default the paper's (for 3 links its K2, K1, K0 per output)",
+        description="gain (K2 K1 K0), n_task x 3 n_task: 2x6 for the paper's (x, y), 3x9 for a 3-link arm's "
+        "pose; K2 in 1/s, K1 in 1/s^2, K0 in 1/s^3 [1/s .. 1/s^3]; default the paper's (for 3 links its K2, K1, K0 "
+        "per output)",
     )
     gain_file: Path | None = Field(
         None,
@@ -491,7 +493,7 @@ class FilterTuning(_Model):
     param_noise_var: ParamNoise = Field(ParamNoise(), description="parameter random-walk variances per step")
     estimated_params: tuple[Literal["a", "b", "d", "L1", "L2"], ...] = Field(
         PARAM_NAMES,
-        description="model parameters the filter estimates, in state order after [q, w] (the paper: all five); "
+        description="model parameters the filter estimates, in state order after q and w (the paper: all five); "
         "the others are held at their prior estimate",
     )
     update_sigma_points: Literal["redraw", "propagated"] = Field(
@@ -513,7 +515,7 @@ class UncertainParam(_Model):
     """The range of one uncertain true parameter and the distribution that samples it."""
 
     pct: Pct | None = Field(None, description="range: the nominal value +- this many percent [%], 0 < pct < 100")
-    range: tuple[Pos, Pos] | None = Field(None, description="range: [low, high] in the parameter's unit, 0 < low")
+    range: tuple[Pos, Pos] | None = Field(None, description="range: (low, high) in the parameter's unit, 0 < low")
     distribution: Literal["uniform", "truncnormal"] = Field(
         "uniform",
         description="'uniform' on the range, or 'truncnormal': normal about the range's midpoint with std 'std', "

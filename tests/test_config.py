@@ -94,5 +94,5 @@ def test_config_show_and_schema() -> None:
     res = runner.invoke(app, ["config", "show", str(ROOT / "configs" / "joint_only.yaml")])
     assert res.exit_code == 0
     assert yaml.safe_load(res.output)["sensors"]["position"]["enabled"] is False
-    res = runner.invoke(app, ["config", "schema"])
+    res = runner.invoke(app, ["config", "schema", "--json"])
     assert res.exit_code == 0 and '"Scenario"' in res.output and "[kg]" in res.output
