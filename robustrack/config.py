@@ -52,10 +52,12 @@ __all__ = [
     "Uncertainty",
     "bare_type",
     "did_you_mean",
+    "file_kind",
     "known_fields",
     "load_gain_file",
     "load_scenario",
     "validate_scenario",
+    "wrong_kind",
 ]
 
 #: Version of the gain-file format written by ``robustrack synth-gain``.
@@ -1171,6 +1173,16 @@ _Loader.add_implicit_resolver(
     list("-+0123456789."),
 )
 
+#: A Zarr store's root (v2, v3) and an HDF5 file's first bytes: results of robustrack, given where YAML is expected.
+ZARR_MARKERS = (".zgroup", ".zattrs", "zarr.json")
+ZARR_MESSAGE = (
+    "a Zarr store of results (a sweep's or a study's), not a YAML file: robustrack plot {source} draws a sweep's"
+)
+HDF5_SIGNATURE = b"\x89HDF\r\n\x1a\n"
+HDF5_MESSAGE = (
+    "an HDF5 file (a log of robustrack run or a pole cloud of synth-gain), not a YAML file: "
+    "robustrack plot {source} draws it"
+)
 #: Scenario and sweep files larger than this are refused before parsing [bytes].
 MAX_FILE_BYTES = 1 << 20
 
@@ -1179,6 +1191,8 @@ def read_text(path: Path) -> str:
     """A robustrack input file as text, or :class:`ScenarioError` (missing, too large, not UTF-8 text)."""
     source = str(path)
     if path.is_dir():
+        if any((path / marker).is_file() for marker in ZARR_MARKERS):
+            raise ScenarioError(source, [("", ZARR_MESSAGE.format(source=source))])
         raise ScenarioError(source, [("", "is a directory, not a YAML file")])
     if not path.is_file():
         raise ScenarioError(source, [("", "no such file")])
@@ -1189,6 +1203,8 @@ def read_text(path: Path) -> str:
         raw = path.read_bytes()
     except OSError as exc:
         raise ScenarioError(source, [("", f"cannot read it: {exc.strerror or exc}")]) from None
+    if raw.startswith(HDF5_SIGNATURE):
+        raise ScenarioError(source, [("", HDF5_MESSAGE.format(source=source))])
     if raw[:2] in (b"\xff\xfe", b"\xfe\xff") or raw[:4] in (b"\x00\x00\xfe\xff", b"\xff\xfe\x00\x00"):
         raise ScenarioError(source, [("", "the file is UTF-16 or UTF-32 text; save it as UTF-8")])
     try:
@@ -1222,10 +1238,51 @@ def parse_yaml(text: str, source: str) -> Any:
         raise ScenarioError(source, [("", f"a value YAML cannot read: {str(exc)[:100]}")]) from None
 
 
+#: Fields of a sweep file (robustrack.sweep.SweepSpec) that no scenario has: a mapping with one is a sweep file.
+SWEEP_ONLY_KEYS = ("axes", "base", "design", "overrides")
+
+
+def file_kind(data: Any) -> Literal["scenario", "sweep", "gain"] | None:
+    """What a parsed robustrack YAML file is: a sweep (it has axes, or a base and no scenario section), a gain
+    file of synth-gain, a scenario (only scenario sections), or None (none of these)."""
+    if not isinstance(data, dict):
+        return None
+    keys = set(map(str, data))
+    if "robustrack_gain" in keys:
+        return "gain"
+    if "axes" in keys or (keys & set(SWEEP_ONLY_KEYS) and not keys & set(Scenario.model_fields)):
+        return "sweep"
+    return "scenario" if keys and keys <= set(Scenario.model_fields) else None
+
+
+def wrong_kind(data: Any, source: str, want: Literal["scenario", "sweep"]) -> str | None:
+    """One line saying that a file given for a ``want`` is another robustrack file, and which command takes it;
+    None when it is not a different kind."""
+    kind = file_kind(data)
+    if kind is None or kind == want:
+        return None
+    if kind == "sweep":
+        return (
+            f"this is a sweep file, not a scenario: robustrack sweep {source} runs it "
+            "(--point I prints one point's scenario)"
+        )
+    if kind == "gain":
+        return (
+            f"this is a gain file of robustrack synth-gain, not a {want}: a scenario takes it as controller.gain_file, "
+            f"robustrack plot {source} draws its pole cloud"
+        )
+    study = isinstance(data.get("uncertainty"), dict)
+    takes = "robustrack run, worst-case or sensitivity take it" if study else f"robustrack run {source} runs it"
+    return f"this is a scenario file, not a sweep (a sweep file has axes, docs/sweeps.md): {takes}"
+
+
 def load_scenario(path: str | Path | None) -> Scenario:
     """Load a YAML scenario file (None: the paper's default) or raise :class:`ScenarioError`."""
     if path is None:
         return Scenario()
     path = Path(path)
     data = parse_yaml(read_text(path), str(path))
+    other = wrong_kind(data, str(path), "scenario")
+    if other is not None:
+        raise ScenarioError(str(path), [("", other)])
     return validate_scenario(data, source=str(path), base_dir=path.parent)

@@ -419,6 +419,28 @@ def _store_figures(path: Path, options: dict[str, str | None]) -> list[tuple[str
     )
 
 
+#: What plot takes, for the message on any other input.
+INPUTS = "plot takes the HDF5 logs of robustrack run, the gain files (or .poles.h5) of synth-gain and sweep stores"
+
+
+def _check_gain_input(path: Path) -> None:
+    """A YAML input must be a gain file: LogError saying what a scenario or sweep file is and what to run first."""
+    from robustrack.config import ScenarioError, file_kind, parse_yaml, read_text
+
+    try:
+        kind = file_kind(parse_yaml(read_text(path), str(path)))
+    except ScenarioError as exc:
+        raise LogError(str(exc)) from None
+    if kind == "gain":
+        return
+    first = {
+        "scenario": f"robustrack run {path} writes a log to plot",
+        "sweep": f"robustrack sweep {path} writes a store to plot",
+    }
+    what = f"a {kind} file is not a plot input" if kind else "not a gain file of synth-gain"
+    raise LogError(f"{path}: {what}; {INPUTS}" + (f" ({first[kind]})" if kind in first else ""))
+
+
 def plot_files(
     paths: Sequence[Path],
     out: Path,
@@ -438,6 +460,8 @@ def plot_files(
         if p.is_dir():
             jobs += _store_figures(p, sweep_options or {})
             continue
+        if p.suffix in (".yaml", ".yml"):
+            _check_gain_input(p)
         if p.suffix in (".yaml", ".yml") or p.name.endswith(".poles.h5"):
             poles_path = p if p.name.endswith(".poles.h5") else p.with_name(p.stem + ".poles.h5")
             poles, report = read_pole_cloud(poles_path)

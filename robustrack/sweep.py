@@ -51,6 +51,7 @@ from robustrack.config import (
     parse_yaml,
     read_text,
     validate_scenario,
+    wrong_kind,
 )
 
 __all__ = [
@@ -317,6 +318,9 @@ def load_sweep(path: str | Path) -> ResolvedSweep:
     data = parse_yaml(text, source)
     if not isinstance(data, dict):
         raise ScenarioError(source, [("", "the top level must be a mapping (base, trials, seed, design, axes)")])
+    other = wrong_kind(data, source, "sweep")
+    if other is not None:
+        raise ScenarioError(source, [("", other)])
     try:
         spec = SweepSpec.model_validate(data)
     except ValidationError as exc:

@@ -169,3 +169,139 @@ def test_did_you_mean_names_the_closest_and_every_known_name() -> None:
     assert did_you_mean("enabeld", ["enabled", "std_m"]) == "; did you mean 'enabled'? (known: enabled, std_m)"
     assert did_you_mean("l1_m", ["L1_m", "L2_m"]).startswith("; did you mean 'L1_m'?")
     assert did_you_mean("zzz", ["enabled"]) == " (known: enabled)"
+
+
+def test_a_misspelt_field_at_any_depth_gets_the_closest_name(tmp_path: Path) -> None:
+    f = tmp_path / "typo.yaml"
+    f.write_text("sensors:\n  position:\n    enabeld: false\n")
+    one_line_error(
+        ["run", str(f), "--no-log"],
+        f"{f}: sensors.position.enabeld: unknown field; did you mean 'enabled'? (known: enabled, std_m, rate_hz)",
+    )
+    f.write_text("simulaton:\n  trials: 2\n")
+    one_line_error(
+        ["config", "show", str(f)],
+        f"{f}: simulaton: unknown field; did you mean 'simulation'? (known: mode, plant, prior, sensors, reference, "
+        "controller, filter, simulation, uncertainty, arm)",
+    )
+    f.write_text("arm:\n  links:\n    - {mass: 1, length_m: 0.5, com_m: 0.2, inertia_kgm2: 0.1}\n")
+    code, _, err = cli("run", str(f), "--no-log")
+    assert code == 2
+    assert f"{f}: arm.links.0.mass: unknown field; did you mean 'mass_kg'? (known: mass_kg, length_m, com_m, " in err
+    f.write_text("mode: perfekt\n")
+    one_line_error(
+        ["run", str(f)], f"{f}: mode: 'perfekt' is not a valid choice; did you mean 'perfect'? (known: filter, perfect)"
+    )
+
+
+def test_a_study_files_misspelt_parameter_and_metric_get_the_closest_name(tmp_path: Path) -> None:
+    f = tmp_path / "study.yaml"
+    f.write_text("uncertainty:\n  parameters:\n    L1: {pct: 10}\n")
+    code, _, err = cli("worst-case", str(f))
+    assert code == 2
+    assert err.startswith(
+        f"error: {f}: uncertainty.parameters.L1: not an uncertain parameter; did you mean 'L1_m'? (known: a, b, d, "
+    )
+    f.write_text("uncertainty:\n  parameters:\n    L1_m: {pctt: 10}\n")
+    code, _, err = cli("sensitivity", str(f))
+    assert f"{f}: uncertainty.parameters.L1_m.pctt: unknown field; did you mean 'pct'?" in err and code == 2
+    f.write_text("uncertainty:\n  parameters:\n    L1_m: {pct: 10}\n")
+    code, _, err = cli("worst-case", str(f), "--metric", "tracking_eror_final_m", "--out", str(tmp_path / "o"))
+    assert code == 2 and len(err.splitlines()) == 1
+    assert err.startswith(
+        "error: --metric: 'tracking_eror_final_m' is not a per-trial metric of this scenario; "
+        "did you mean 'tracking_error_final_m'? (known: "
+    )
+    assert not (tmp_path / "o").exists()
+
+
+SWEEP_TYPO_AXIS = "trials: 2\naxes:\n  - path: sensors.positon.std_m\n    values: [0.01]\n"
+
+
+def test_a_sweep_files_misspelt_key_and_path_get_the_closest_name(tmp_path: Path) -> None:
+    f = tmp_path / "sweep.yaml"
+    f.write_text(SWEEP_TYPO_AXIS)
+    one_line_error(
+        ["sweep", str(f), "--point", "0"],
+        f"{f}: axes.0.path: 'sensors.positon.std_m': no field 'positon' in sensors; did you mean 'position'? "
+        "(known: joint, orientation, position, tachometer)",
+    )
+    f.write_text("trails: 2\naxes:\n  - path: sensors.position.std_m\n    values: [0.01]\n")
+    one_line_error(
+        ["sweep", str(f), "--point", "0"],
+        f"{f}: trails: unknown field; did you mean 'trials'? (known: base, overrides, trials, seed, design, points, "
+        "axes, task_trial_steps, task_trials)",
+    )
+    f.write_text("overrides: {sensor: {}}\naxes:\n  - path: sensors.position.std_m\n    values: [0.01]\n")
+    code, _, err = cli("sweep", str(f), "--point", "0")
+    assert code == 2 and err.startswith(f"error: {f}: overrides.sensor: no section 'sensor'; did you mean 'sensors'?")
+
+
+# --- a file given to the wrong command ----------------------------------------------------------------------
+
+
+def test_a_sweep_file_given_to_a_scenario_command_names_robustrack_sweep() -> None:
+    f = ROOT / "configs" / "sweeps" / "noise.yaml"
+    line = f"{f}: this is a sweep file, not a scenario: robustrack sweep {f} runs it (--point I prints one point's "
+    line += "scenario)"
+    for command in (["run"], ["config", "show"], ["synth-gain"], ["worst-case"], ["sensitivity"]):
+        one_line_error([*command, str(f)], line)
+
+
+def test_a_scenario_given_to_sweep_names_the_commands_that_take_it() -> None:
+    f = ROOT / "configs" / "perfect.yaml"
+    one_line_error(
+        ["sweep", str(f)],
+        f"{f}: this is a scenario file, not a sweep (a sweep file has axes, docs/sweeps.md): robustrack run {f} "
+        "runs it",
+    )
+    f = ROOT / "configs" / "robustness" / "both_sensors.yaml"
+    one_line_error(
+        ["sweep", str(f)],
+        f"{f}: this is a scenario file, not a sweep (a sweep file has axes, docs/sweeps.md): robustrack run, "
+        "worst-case or sensitivity take it",
+    )
+
+
+def test_results_given_where_yaml_is_expected_name_robustrack_plot(tmp_path: Path) -> None:
+    import h5py
+    import zarr
+
+    gain = tmp_path / "gain.yaml"
+    gain.write_text("robustrack_gain: 1\nK: [[1, 0, 1, 0, 1, 0], [0, 1, 0, 1, 0, 1]]\n")
+    for command, what in (("run", "scenario"), ("sweep", "sweep")):
+        one_line_error(
+            [command, str(gain)],
+            f"{gain}: this is a gain file of robustrack synth-gain, not a {what}: a scenario takes it as "
+            f"controller.gain_file, robustrack plot {gain} draws its pole cloud",
+        )
+    log = tmp_path / "run.h5"
+    h5py.File(log, "w").close()
+    store = tmp_path / "study.zarr"
+    zarr.open_group(str(store), mode="w")
+    for command in ("run", "sweep", "worst-case"):
+        one_line_error(
+            [command, str(log)],
+            f"{log}: an HDF5 file (a log of robustrack run or a pole cloud of synth-gain), not a YAML file: "
+            f"robustrack plot {log} draws it",
+        )
+        one_line_error(
+            [command, str(store)],
+            f"{store}: a Zarr store of results (a sweep's or a study's), not a YAML file: robustrack plot {store} "
+            "draws a sweep's",
+        )
+
+
+def test_plot_of_a_scenario_or_sweep_file_says_what_plot_takes(tmp_path: Path) -> None:
+    takes = "plot takes the HDF5 logs of robustrack run, the gain files (or .poles.h5) of synth-gain and sweep stores"
+    f = ROOT / "configs" / "perfect.yaml"
+    one_line_error(
+        ["plot", str(f), "--out", str(tmp_path / "figs")],
+        f"{f}: a scenario file is not a plot input; {takes} (robustrack run {f} writes a log to plot)",
+    )
+    f = ROOT / "configs" / "sweeps" / "noise.yaml"
+    one_line_error(
+        ["plot", str(f), "--out", str(tmp_path / "figs")],
+        f"{f}: a sweep file is not a plot input; {takes} (robustrack sweep {f} writes a store to plot)",
+    )
+    assert not (tmp_path / "figs").exists()
