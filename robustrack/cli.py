@@ -334,8 +334,11 @@ def _print_run(report: dict[str, Any], log_path: Path | None) -> None:
         + (f" (JAX start-up and compile {r['compile_s']:.1f} s)" if r["compile_s"] else "")
     )
     if r.get("nees_mean") is not None:
+        from robustrack.metrics import nees_verdict
+
         lo, hi = r["nees_band_95"]
-        line += f"; NEES mean {r['nees_mean']:.3g} (95 % band {lo:.3g}-{hi:.3g})"
+        verdict = nees_verdict(r["nees_mean"], (lo, hi))
+        line += f"; NEES mean {r['nees_mean']:.3g} (95 % band {lo:.3g}-{hi:.3g}; {verdict})"
     show(line)
     if r.get("xla_flags_skipped"):
         show("XLA flags not set: " + ", ".join(r["xla_flags_skipped"]))
@@ -364,9 +367,9 @@ def _gain_table(report: dict[str, Any]) -> Table:
     for b, name in enumerate(("K2", "K1", "K0")):
         blk = K[:, m * b : m * (b + 1)]
         table.add_row(
-            f"{name} (row by row)" if m != 2 else f"{name} (k11 k12 k21 k22)",
-            " ".join(f"{v:.4f}" for v in blk.ravel()),
-            " ".join(f"{v:.4g}" for v in Kp[:, m * b : m * (b + 1)].ravel()),
+            f"{name} (one row per line)" if m != 2 else f"{name} (k11 k12 k21 k22)",
+            _block_text(blk, "{:.4f}"),
+            _block_text(Kp[:, m * b : m * (b + 1)], "{:.4g}"),
         )
     table.add_row(
         "LMI (15) certificate",
@@ -398,6 +401,16 @@ def _gain_table(report: dict[str, Any]) -> Table:
         "not stated" if has_paper else "",
     )
     return table
+
+
+def _block_text(block: Any, fmt: str) -> str:
+    """A gain block (m, m) for a table cell: a 2x2 on one line (k11 k12 k21 k22); larger ones one row per line,
+    the numbers right-aligned in columns (a 3x3 on one line wraps its rows into each other)."""
+    cells = [[fmt.format(v) for v in row] for row in block.tolist()]
+    if len(cells) == 2:
+        return " ".join(c for row in cells for c in row)
+    width = max(len(c) for row in cells for c in row)
+    return "\n".join(" ".join(c.rjust(width) for c in row) for row in cells)
 
 
 def _check_gain_options(
@@ -738,7 +751,7 @@ def sweep_command(
     if point is not None:
         if not 0 <= point < len(resolved.points):
             _fail(f"--point: {point} is outside 0 .. {len(resolved.points) - 1}")
-        emit(resolved.points[point].scenario.to_yaml())
+        emit(sw.point_yaml(resolved, point))
         return
     store = out or Path("results") / f"{file.stem}.zarr"
     env: dict[str, str] = {}
@@ -902,6 +915,8 @@ def _study_executor(scheduler: str | None, workers: int | None, backend: str) ->
         yield {"backend": backend, "executor": dask.executor, "workers": dask.workers, "stop_event": dask.stop_event}
 
 
+#: Most points one worst-case search may evaluate.
+MAX_BUDGET = 1_000_000
 #: Options sensitivity and worst-case share.
 StudySeeds = Annotated[int, typer.Option(min=1, max=4096, help="noise seeds per point, the same for every point")]
 StudyWorkers = Annotated[
@@ -1035,7 +1050,11 @@ def worst_case_command(
     ] = "tracking_error_max_after_10s_m",
     seeds: StudySeeds = 4,
     budget: Annotated[
-        int, typer.Option(min=4, max=1_000_000, help="points the search may evaluate (each with every seed)")
+        int,
+        typer.Option(
+            help="points the search may evaluate (each with every seed): at least 4 per uncertain parameter (20 "
+            "for the 5 of configs/robustness), at most 1000000"
+        ),
     ] = 200,
     json_out: Annotated[bool, typer.Option("--json", help="print the report as JSON on stdout, nothing else")] = False,
     out: Annotated[Path | None, typer.Option(help="output directory [default: results/<scenario>_worst_case]")] = None,
@@ -1066,6 +1085,8 @@ def worst_case_command(
 
     from robustrack.robust import population_size
 
+    if not 1 <= budget <= MAX_BUDGET:  # the least budget depends on the scenario: checked below
+        _fail(f"--budget: {budget} is outside 1 .. {MAX_BUDGET} (at least 4 points per uncertain parameter)")
     sc = _study_scenario(scenario, duration, seed)
     _study_options(sc, [metric], backend, scheduler, workers)
     k = len(sc.uncertainty.parameters)  # type: ignore[union-attr]

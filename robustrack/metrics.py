@@ -25,6 +25,7 @@ __all__ = [
     "WORST",
     "MetricsAccumulator",
     "nees_band",
+    "nees_verdict",
     "summarise",
     "to_arrays",
     "true_states",
@@ -102,6 +103,17 @@ def nees_band(n_states: int, trials: int, level: float = 0.95) -> tuple[float, f
     dof = n_states * trials
     lo, hi = stats.chi2.ppf([(1 - level) / 2, (1 + level) / 2], dof)
     return float(lo / trials), float(hi / trials)
+
+
+def nees_verdict(mean: float, band: tuple[float, float]) -> str:
+    """What a mean NEES says against its band: below it the filter's covariance is larger than its errors
+    (underconfident, conservative), above it smaller (overconfident), inside it consistent."""
+    lo, hi = band
+    if mean < lo:
+        return "below the band: the filter is underconfident (conservative), its covariance larger than its errors"
+    if mean > hi:
+        return "above the band: the filter is overconfident, its covariance smaller than its errors"
+    return "inside the band: the filter is consistent"
 
 
 def true_states(q: np.ndarray, w: np.ndarray, true_params: np.ndarray, layout: StateLayout | None = None) -> np.ndarray:

@@ -67,6 +67,7 @@ __all__ = [
     "open_for_run",
     "open_store",
     "point_scenario",
+    "point_yaml",
     "run_sweep",
     "run_task",
 ]
@@ -433,6 +434,18 @@ def _samples(spec: SweepSpec, axes: list[Axis]) -> list[tuple[float, ...]]:
         u = rng.random((n, d))
     cols = [a.range.from_unit(u[:, j]) for j, a in enumerate(axes)]  # type: ignore[union-attr]
     return [tuple(float(c[i]) for c in cols) for i in range(n)]
+
+
+def point_yaml(resolved: ResolvedSweep, index: int) -> str:
+    """Point ``index``'s scenario as YAML under a comment naming the sweep file, the point and its axis values."""
+    p = resolved.points[index]
+    coords = ", ".join(f"{k} = {_show(v)}" for k, v in p.coords.items())
+    head = (
+        f"# robustrack sweep {resolved.source}, point {index} (of {len(resolved.points)}, from 0): {coords}\n"
+        f"# (seed {p.seed}, {p.scenario.simulation.trials} trials); robustrack run on this file gives the point's "
+        "numbers in the sweep's store\n"
+    )
+    return head + p.scenario.to_yaml()
 
 
 def point_scenario(source: str | Path, index: int) -> Scenario:

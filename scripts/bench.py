@@ -13,7 +13,7 @@ memory is its own): wall time, JAX compile time, microseconds per trial-step
 reference loop built on filterpy (scripts/filterpy_reference.py; `pip install
 'robustrack[bench]'`) for a few trials, its microseconds per trial-step, the
 speed-up of each backend over it, the largest difference of the
-estimates on identical measurements, and issue 6's targets as ratios over
+estimates on identical measurements, and the speed targets (docs/performance.md) as ratios over
 that loop (this shared machine's speed varies by 2x between hours; ratios
 measured in one run do not). numpy runs use their worker processes (one per
 core); their peak memory includes them.
@@ -85,18 +85,18 @@ def _workers(device: str) -> int:
     return int(words[2]) if len(words) > 3 and words[3].startswith("process") and int(words[2]) > 1 else 0
 
 
-#: Issue 6's targets (us per trial-step at 1000 trials) and its filterpy loop on the machine it was
+#: The speed targets (us per trial-step at 1000 trials) and its filterpy loop on the machine it was
 #: measured on (1180 us): as ratios over filterpy they carry over to a machine of another speed.
-ISSUE_FILTERPY_US = 1180.0
+TARGET_FILTERPY_US = 1180.0
 TARGET_US = {"jax": 2.0, "numpy": 6.0}
 
 
 def targets(rows: list[dict], ref: dict) -> list[str]:
-    """Lines comparing the measured speed-ups over filterpy with the issue's targets as ratios."""
-    scale = ref["us_per_trial_step"] / ISSUE_FILTERPY_US
+    """Lines comparing the measured speed-ups over filterpy with the speed targets as ratios."""
+    scale = ref["us_per_trial_step"] / TARGET_FILTERPY_US
     lines = [
-        f"filterpy here {ref['us_per_trial_step']:.0f} us vs {ISSUE_FILTERPY_US:.0f} us in the issue: "
-        f"this machine is {scale:.2f}x slower than the issue's, so the targets scale by {scale:.2f}"
+        f"filterpy here {ref['us_per_trial_step']:.0f} us vs {TARGET_FILTERPY_US:.0f} us where the targets were set: "
+        f"this machine is {scale:.2f}x slower than that one, so the targets scale by {scale:.2f}"
     ]
     for backend, us in TARGET_US.items():
         big = [r for r in rows if r["backend"] == backend and r["trials"] >= 1000 and r["arm"] == "paper"]
@@ -104,7 +104,7 @@ def targets(rows: list[dict], ref: dict) -> list[str]:
             lines.append(f"{backend}: no run of 1000 trials, the size the target is set for")
             continue
         r = min(big, key=lambda r: r["trials"])
-        need = ISSUE_FILTERPY_US / us
+        need = TARGET_FILTERPY_US / us
         got = ref["us_per_trial_step"] / r["us_per_trial_step"]
         lines.append(
             f"{backend} at {r['trials']} trials: {got:.0f}x filterpy, target {need:.0f}x ({us:g} us at 1180 us); "
@@ -250,7 +250,7 @@ def main() -> None:
         )
         for b, d in ref["max_abs_diff"].items():
             print(f"largest |estimate difference| {b} vs filterpy on identical measurements: {d:.2e}")
-        print("targets (issue 6), as ratios over the filterpy loop measured in this run:")
+        print("speed targets (docs/performance.md), as ratios over the filterpy loop measured in this run:")
         for line in result["targets"]:
             print(f"  {line}")
 

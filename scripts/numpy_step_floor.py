@@ -15,7 +15,7 @@ time is set by how many array operations it makes. This script
    smallest the step uses);
 3. prints the sum of count x cost, a lower bound for any step that makes
    the same operations with no Python between them, next to the step's
-   measured time, and both as seconds per 100 s simulated (issue 6's
+   measured time, and both as seconds per 100 s simulated (the speed
    target for one trial: under 1 s).
 
 It prints figures; it asserts nothing (docs/performance.md quotes it).
@@ -196,7 +196,7 @@ def main() -> None:
     print(f"measured step: {step_s * 1e6:.1f} us ({floor / step_s:.0%} of it is the operations' own floor)")
     print(
         f"per 100 s simulated ({steps_per_100s} steps): floor {floor * steps_per_100s:.2f} s, "
-        f"measured {step_s * steps_per_100s:.2f} s (issue 6's target for one trial: < 1 s)"
+        f"measured {step_s * steps_per_100s:.2f} s (the target for one trial: < 1 s, docs/performance.md)"
     )
 
 

@@ -305,3 +305,73 @@ def test_plot_of_a_scenario_or_sweep_file_says_what_plot_takes(tmp_path: Path) -
         f"{f}: a sweep file is not a plot input; {takes} (robustrack sweep {f} writes a store to plot)",
     )
     assert not (tmp_path / "figs").exists()
+
+
+# --- small confusions ---------------------------------------------------------------------------------------
+
+
+def test_budget_help_and_error_say_the_same_least_budget(tmp_path: Path) -> None:
+    code, out, _ = cli("worst-case", "--help")
+    assert code == 0 and "4<=x" not in out
+    assert "at least 4 per uncertain parameter (20 for the 5 of configs/robustness)" in " ".join(out.split())
+    f = ROOT / "configs" / "robustness" / "both_sensors.yaml"
+    one_line_error(
+        ["worst-case", str(f), "--budget", "12", "--out", str(tmp_path / "o")],
+        "--budget: 12 points is less than two generations of the search for 5 parameters; give at least 20",
+    )
+    one_line_error(
+        ["worst-case", str(f), "--budget", "0", "--out", str(tmp_path / "o")],
+        "--budget: 0 is outside 1 .. 1000000 (at least 4 points per uncertain parameter)",
+    )
+
+
+def test_the_nees_mean_says_what_its_place_against_the_band_means() -> None:
+    from robustrack.metrics import nees_verdict
+
+    band = (8.74, 9.26)
+    assert nees_verdict(7.86, band).startswith("below the band: the filter is underconfident (conservative)")
+    assert nees_verdict(9.5, band).startswith("above the band: the filter is overconfident")
+    assert nees_verdict(8.74, band) == nees_verdict(9.26, band) == "inside the band: the filter is consistent"
+    code, out, _ = cli("run", "--duration", "0.5", "--trials", "2", "--no-log", "--backend", "numpy")
+    assert code == 0
+    text = " ".join(out.split())
+    start = text.index("NEES mean ")
+    mean = float(text[start:].split()[2])
+    lo, hi = (float(x) for x in text[start:].split("band ")[1].split(";")[0].split("-"))
+    assert f"band {text[start:].split('band ')[1].split(';')[0]}; {nees_verdict(mean, (lo, hi))})" in text
+
+
+def test_a_3_link_gain_table_gives_each_row_of_a_block_its_own_line(tmp_path: Path) -> None:
+    import numpy as np
+
+    from robustrack import control
+
+    out_file = tmp_path / "g3.yaml"
+    code, out, err = cli(
+        "synth-gain", str(ROOT / "configs" / "three_link.yaml"), "--check", "paper", "--samples", "200",
+        "--out", str(out_file), "--allow-uncertified",
+    )  # fmt: skip
+    assert code == 0, err
+    K = np.asarray(yaml.safe_load(out_file.read_text())["K"])
+    Kp = control.paper_gain(3)
+    lines = out.splitlines()
+    for b, name in enumerate(("K2", "K1", "K0")):
+        i = next(k for k, line in enumerate(lines) if line.split()[:1] == [name])
+        for row in range(3):
+            numbers = [float(x) for x in lines[i + row].split()[-6:]]
+            assert numbers[:3] == pytest.approx(K[row, 3 * b : 3 * b + 3], abs=1e-4)
+            assert numbers[3:] == pytest.approx(Kp[row, 3 * b : 3 * b + 3], rel=1e-3)
+
+
+def test_a_sweep_point_is_printed_under_a_header_naming_the_file_point_and_axis_values() -> None:
+    from robustrack import sweep
+
+    f = ROOT / "configs" / "sweeps" / "noise.yaml"
+    code, out, _ = cli("sweep", str(f), "--point", "7")
+    assert code == 0
+    seed = sweep.load_sweep(f).points[7].seed
+    assert out.splitlines()[:2] == [
+        f"# robustrack sweep {f}, point 7 (of 15, from 0): noise_scale = 1, sensor_group = position_only",
+        f"# (seed {seed}, 32 trials); robustrack run on this file gives the point's numbers in the sweep's store",
+    ]
+    assert Scenario.model_validate(yaml.safe_load(out)) == sweep.point_scenario(f, 7)
