@@ -51,6 +51,7 @@ __all__ = [
     "UncertainParam",
     "Uncertainty",
     "bare_type",
+    "closest",
     "did_you_mean",
     "file_kind",
     "known_fields",
@@ -182,15 +183,22 @@ class ScenarioError(Exception):
         super().__init__("\n".join(lines))
 
 
-def did_you_mean(name: str, known: Iterable[str]) -> str:
-    """The hint that follows an unknown name in every robustrack message: the closest known name, if one is
-    close (difflib), then every known name, e.g. "; did you mean 'enabled'? (known: enabled, rate_hz, std_m)"."""
+def closest(name: str, known: Iterable[str]) -> str | None:
+    """The known name closest to ``name`` (difflib, also ignoring case), or None where none is close."""
     known = [str(k) for k in known]
     close = difflib.get_close_matches(str(name), known, n=1, cutoff=0.6)
     if not close:  # a different case only ('l1_m' for 'L1_m') is close too
         folded = {k.lower(): k for k in known}
         close = [folded[m] for m in difflib.get_close_matches(str(name).lower(), list(folded), n=1, cutoff=0.6)]
-    hint = f"; did you mean '{close[0]}'?" if close else ""
+    return close[0] if close else None
+
+
+def did_you_mean(name: str, known: Iterable[str]) -> str:
+    """The hint that follows an unknown name in every robustrack message: the closest known name, if one is
+    close (difflib), then every known name, e.g. "; did you mean 'enabled'? (known: enabled, rate_hz, std_m)"."""
+    known = [str(k) for k in known]
+    close = closest(name, known)
+    hint = f"; did you mean '{close}'?" if close else ""
     return f"{hint} (known: {', '.join(known)})" if known else hint
 
 
@@ -640,13 +648,10 @@ class Arm(_Model):
                 if x not in names
             ]
         est = self.estimated_params or ()
-        out += [
-            f"estimated_params: '{x}' is not a parameter of a {n}-link arm" + did_you_mean(x, names)
-            for x in est
-            if x not in names
-        ]
-        if len(set(est)) != len(est):
-            out.append(f"estimated_params: must be distinct names of {', '.join(names)}; got {list(est)}")
+        bad = [x for x in est if x not in names]
+        if bad or len(set(est)) != len(est):
+            hints = "".join(f"; did you mean '{c}' for '{x}'?" for x in bad if (c := closest(x, names)))
+            out.append(f"estimated_params: must be distinct names of {', '.join(names)}; got {list(est)}{hints}")
         if out:
             raise ValueError("; ".join(out))
         return self

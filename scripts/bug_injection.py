@@ -216,6 +216,43 @@ BUGS = [
         '"full estimate covariance", "filter"),',
         "the full covariance P registered as returned by every filter run",
     ),
+    # Discoverable names and files given to the wrong command (helper 'discover').
+    Bug(
+        "robustrack/config.py",
+        'hint = f"; did you mean \'{close}\'?" if close else ""',
+        'hint = ""',
+        "the closest name dropped from every 'did you mean' hint",
+    ),
+    Bug(
+        "robustrack/config.py",
+        "node = get_args(node)[-1 if get_origin(node) is dict else 0]",
+        "node = get_args(node)[0]",
+        "the known fields under a mapping read from its key type, not its value type",
+    ),
+    Bug(
+        "robustrack/fields.py",
+        'lo = f"{side}{_number(v)}"',
+        'lo = f"[{_number(v)}"',
+        "every lower bound in the schema table shown as inclusive",
+    ),
+    Bug(
+        "robustrack/config.py",
+        'if "axes" in keys or (keys & set(SWEEP_ONLY_KEYS) and not keys & set(Scenario.model_fields)):',
+        'if "axes" in keys and (keys & set(SWEEP_ONLY_KEYS) and not keys & set(Scenario.model_fields)):',
+        "a sweep file with axes and a base not recognised as a sweep",
+    ),
+    Bug(
+        "robustrack/metrics.py",
+        "if mean < lo:",
+        "if mean <= hi:",
+        "every NEES mean up to the band's top called underconfident",
+    ),
+    Bug(
+        "robustrack/cli.py",
+        "if len(cells) == 2:",
+        "if len(cells) <= 3:",
+        "a 3-link gain's 3x3 blocks on one line again",
+    ),
 ]
 
 
