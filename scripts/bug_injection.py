@@ -239,7 +239,7 @@ BUGS = [
         "robustrack/config.py",
         'if "axes" in keys or (keys & set(SWEEP_ONLY_KEYS) and not keys & set(Scenario.model_fields)):',
         'if "axes" in keys and (keys & set(SWEEP_ONLY_KEYS) and not keys & set(Scenario.model_fields)):',
-        "a sweep file with axes and a base not recognised as a sweep",
+        "axes alone no longer make a sweep file (with a scenario section too it is read as neither)",
     ),
     Bug(
         "robustrack/metrics.py",

@@ -248,6 +248,17 @@ def test_a_sweep_file_given_to_a_scenario_command_names_robustrack_sweep() -> No
         one_line_error([*command, str(f)], line)
 
 
+def test_a_sweep_file_with_a_scenario_section_is_still_a_sweep_file(tmp_path: Path) -> None:
+    """Axes make a sweep file, whatever else it holds (here a section that belongs in its overrides)."""
+    f = tmp_path / "sweep.yaml"
+    f.write_text("simulation: {duration_s: 1}\naxes:\n  - path: sensors.position.std_m\n    values: [0.01]\n")
+    one_line_error(
+        ["run", str(f)],
+        f"{f}: this is a sweep file, not a scenario: robustrack sweep {f} runs it (--point I prints one point's "
+        "scenario)",
+    )
+
+
 def test_a_scenario_given_to_sweep_names_the_commands_that_take_it() -> None:
     f = ROOT / "configs" / "perfect.yaml"
     one_line_error(
