@@ -15,11 +15,14 @@ time, so that the formulas live in one place.
 
 from __future__ import annotations
 
+import difflib
 import math
 import os
 import re
+import types
+from collections.abc import Iterable, Sequence
 from pathlib import Path
-from typing import Annotated, Any, Literal
+from typing import Annotated, Any, Literal, Union, get_args, get_origin
 
 import numpy as np
 import yaml
@@ -49,9 +52,15 @@ __all__ = [
     "Simulation",
     "UncertainParam",
     "Uncertainty",
+    "bare_type",
+    "closest",
+    "did_you_mean",
+    "file_kind",
+    "known_fields",
     "load_gain_file",
     "load_scenario",
     "validate_scenario",
+    "wrong_kind",
 ]
 
 #: Version of the gain-file format written by ``robustrack synth-gain``.
@@ -69,17 +78,18 @@ def _not_bool(value: Any) -> Any:
     return value
 
 
+#: The bounds come before the bool check in each Annotated: so they sit on the number's own schema, and the JSON
+#: Schema says minimum / exclusiveMinimum / maximum (after a validator pydantic writes non-standard gt / le keys).
 #: Every float field is finite (ConfigDict(allow_inf_nan=False)) and bounded: no square overflows, and values
 #: far outside any physical arm are refused instead of simulated. BIG bounds the fields with no tighter limit.
 BIG = 1e6
-Num = Annotated[float, BeforeValidator(_not_bool), Field(ge=-BIG, le=BIG)]
-Int = Annotated[int, BeforeValidator(_not_bool)]
-Pos = Annotated[float, BeforeValidator(_not_bool), Field(gt=0.0, le=BIG)]
-NonNeg = Annotated[float, BeforeValidator(_not_bool), Field(ge=0.0, le=BIG)]
-Length = Annotated[float, BeforeValidator(_not_bool), Field(gt=0.0, le=1e3)]
-Angle = Annotated[float, BeforeValidator(_not_bool), Field(ge=-1e3, le=1e3)]
-AngleRate = Annotated[float, BeforeValidator(_not_bool), Field(ge=-1e3, le=1e3)]
-Std = Annotated[float, BeforeValidator(_not_bool), Field(gt=0.0, le=1e3)]
+Num = Annotated[float, Field(ge=-BIG, le=BIG), BeforeValidator(_not_bool)]
+Pos = Annotated[float, Field(gt=0.0, le=BIG), BeforeValidator(_not_bool)]
+NonNeg = Annotated[float, Field(ge=0.0, le=BIG), BeforeValidator(_not_bool)]
+Length = Annotated[float, Field(gt=0.0, le=1e3), BeforeValidator(_not_bool)]
+Angle = Annotated[float, Field(ge=-1e3, le=1e3), BeforeValidator(_not_bool)]
+AngleRate = Annotated[float, Field(ge=-1e3, le=1e3), BeforeValidator(_not_bool)]
+Std = Annotated[float, Field(gt=0.0, le=1e3), BeforeValidator(_not_bool)]
 Vec2 = tuple[Angle, Angle]
 RateVec2 = tuple[AngleRate, AngleRate]
 StdVec2 = tuple[Std, Std]
@@ -175,6 +185,59 @@ class ScenarioError(Exception):
         super().__init__("\n".join(lines))
 
 
+def closest(name: str, known: Iterable[str]) -> str | None:
+    """The known name closest to ``name`` (difflib, also ignoring case), or None where none is close."""
+    known = [str(k) for k in known]
+    close = difflib.get_close_matches(str(name), known, n=1, cutoff=0.6)
+    if not close:  # a different case only ('l1_m' for 'L1_m') is close too
+        folded = {k.lower(): k for k in known}
+        close = [folded[m] for m in difflib.get_close_matches(str(name).lower(), list(folded), n=1, cutoff=0.6)]
+    return close[0] if close else None
+
+
+def did_you_mean(name: str, known: Iterable[str]) -> str:
+    """The hint that follows an unknown name in every robustrack message: the closest known name, if one is
+    close (difflib), then every known name, e.g. "; did you mean 'enabled'? (known: enabled, rate_hz, std_m)"."""
+    known = [str(k) for k in known]
+    close = closest(name, known)
+    hint = f"; did you mean '{close}'?" if close else ""
+    return f"{hint} (known: {', '.join(known)})" if known else hint
+
+
+def bare_type(annotation: Any) -> Any:
+    """``Annotated[X, ...]`` and ``X | None`` reduced to ``X``."""
+    while True:
+        if get_origin(annotation) is Annotated:
+            annotation = get_args(annotation)[0]
+            continue
+        if get_origin(annotation) in (Union, types.UnionType):
+            args = [a for a in get_args(annotation) if a is not type(None)]
+            if len(args) == 1:
+                annotation = args[0]
+                continue
+        return annotation
+
+
+def known_fields(root: type[BaseModel], loc: Sequence[str | int]) -> list[str] | None:
+    """The field names of the section at ``loc`` (e.g. ``("sensors", "position")``, list indices and mapping
+    keys included) under the model ``root``; None where ``loc`` names no section."""
+    node: Any = root
+    for part in loc:
+        if str(part).startswith("function-"):  # a validator's step in pydantic's location, not a field
+            continue
+        node = bare_type(node)
+        if isinstance(node, type) and issubclass(node, BaseModel):
+            if part not in node.model_fields:
+                return None
+            node = node.model_fields[part].annotation
+        elif get_origin(node) in (dict, tuple, list) and get_args(node):
+            node = get_args(node)[-1 if get_origin(node) is dict else 0]
+        else:
+            return None
+    node = bare_type(node)
+    return list(node.model_fields) if isinstance(node, type) and issubclass(node, BaseModel) else None
+
+
 class _Model(BaseModel):
     model_config = ConfigDict(extra="forbid", frozen=True, validate_default=True, allow_inf_nan=False)
 
@@ -209,7 +272,7 @@ class ParamPrior(_Model):
     """Initial estimate of one parameter: an absolute value or an offset from the truth in percent."""
 
     estimate: Num | None = Field(None, description="initial estimate, in the parameter's unit (kg m^2 or m)")
-    offset_pct: Annotated[float, BeforeValidator(_not_bool), Field(gt=-100.0, le=1e4)] | None = Field(
+    offset_pct: Annotated[float, Field(gt=-100.0, le=1e4), BeforeValidator(_not_bool)] | None = Field(
         None, description="initial estimate as an offset from the true value [%], e.g. +10 or -10"
     )
     std: Pos = Field(
@@ -293,7 +356,7 @@ class Reference(_Model):
     """Reference path ``r = r0 + r_amp sin(phi)``, ``phi = phi0 + (omega0 + omega_dot cos(nu t)) t``."""
 
     r0_m: Length = Field(0.5, description="mean radius [m]")
-    r_amp_m: Annotated[float, BeforeValidator(_not_bool), Field(ge=0.0, le=1e3)] = Field(
+    r_amp_m: Annotated[float, Field(ge=0.0, le=1e3), BeforeValidator(_not_bool)] = Field(
         0.3, description="radius amplitude [m]"
     )
     omega0_rad_s: AngleRate = Field(0.1, description="base angular rate [rad/s]")
@@ -303,7 +366,7 @@ class Reference(_Model):
     theta0_rad: Angle = Field(
         0.0, description="pose task (a 3-link arm) only: mean end-effector orientation theta [rad]"
     )
-    theta_amp_rad: Annotated[float, BeforeValidator(_not_bool), Field(ge=0.0, le=10.0)] = Field(
+    theta_amp_rad: Annotated[float, Field(ge=0.0, le=10.0), BeforeValidator(_not_bool)] = Field(
         0.0, description="pose task only: orientation amplitude, theta = theta0 + theta_amp sin(theta_nu t) [rad]"
     )
     theta_nu_rad_s: AngleRate = Field(0.0, description="pose task only: orientation frequency theta_nu [rad/s]")
@@ -328,15 +391,16 @@ class Controller(_Model):
 
     K: tuple[tuple[Num, ...], ...] = Field(
         control.PAPER_K,
-        description="gain [K2 K1 K0] (n_task x 3 n_task: 2x6 for the paper's (x, y), 3x9 for a 3-link arm's "
-        "pose; units 1/s, 1/s^2, 1/s^3 by block), default the paper's (for 3 links its K2, K1, K0 per output)",
+        description="gain (K2 K1 K0), n_task x 3 n_task: 2x6 for the paper's (x, y), 3x9 for a 3-link arm's "
+        "pose; K2 in 1/s, K1 in 1/s^2, K0 in 1/s^3 [1/s .. 1/s^3]; default the paper's (for 3 links its K2, K1, K0 "
+        "per output)",
     )
     gain_file: Path | None = Field(
         None,
         description="YAML gain file written by 'robustrack synth-gain' (relative to the scenario file); "
         "when set, K is read from it",
     )
-    sin_elbow_min: Annotated[float, BeforeValidator(_not_bool), Field(gt=0.0, lt=1.0)] = Field(
+    sin_elbow_min: Annotated[float, Field(gt=0.0, lt=1.0), BeforeValidator(_not_bool)] = Field(
         0.05, description="|sin q2| below which the Jacobian counts as singular and the trial fails [-]"
     )
 
@@ -424,24 +488,24 @@ class FilterTuning(_Model):
         "(very precise sensors, wide priors); the same numbers otherwise, at a higher cost per step "
         "(docs/filter.md)",
     )
-    alpha: Annotated[float, BeforeValidator(_not_bool), Field(ge=1e-4, le=1.0)] = Field(
+    alpha: Annotated[float, Field(ge=1e-4, le=1.0), BeforeValidator(_not_bool)] = Field(
         1.0, description="sigma-point spread alpha [-] (1 with kappa = 0: every weight non-negative, any n)"
     )
-    beta: Annotated[float, BeforeValidator(_not_bool), Field(ge=0.0, le=100.0)] = Field(
+    beta: Annotated[float, Field(ge=0.0, le=100.0), BeforeValidator(_not_bool)] = Field(
         2.0, description="prior-distribution weight beta [-] (2 is optimal for Gaussians)"
     )
-    kappa: Annotated[float, BeforeValidator(_not_bool), Field(gt=-1e3, le=1e3)] = Field(
+    kappa: Annotated[float, Field(gt=-1e3, le=1e3), BeforeValidator(_not_bool)] = Field(
         0.0,
         description="secondary scaling kappa [-] (the paper: 0); n + kappa > 0 for the n estimated states "
         "(the paper: 9; a 3-link arm: 14)",
     )
-    rate_noise_std_rad_s: Annotated[float, BeforeValidator(_not_bool), Field(ge=0.0, le=1e3)] = Field(
+    rate_noise_std_rad_s: Annotated[float, Field(ge=0.0, le=1e3), BeforeValidator(_not_bool)] = Field(
         0.0, description="process-noise std per step on each joint rate [rad/s]"
     )
     param_noise_var: ParamNoise = Field(ParamNoise(), description="parameter random-walk variances per step")
     estimated_params: tuple[Literal["a", "b", "d", "L1", "L2"], ...] = Field(
         PARAM_NAMES,
-        description="model parameters the filter estimates, in state order after [q, w] (the paper: all five); "
+        description="model parameters the filter estimates, in state order after q and w (the paper: all five); "
         "the others are held at their prior estimate",
     )
     update_sigma_points: Literal["redraw", "propagated"] = Field(
@@ -450,20 +514,20 @@ class FilterTuning(_Model):
         "(exact on linear models whatever Q; one more Cholesky per step; as filterpy) or 'propagated' from the "
         "time update (the paper's Table 1; ignores Q in the measurement prediction)",
     )
-    divergence_sigma: Annotated[float, BeforeValidator(_not_bool), Field(gt=0.0, le=1e9)] = Field(
+    divergence_sigma: Annotated[float, Field(gt=0.0, le=1e9), BeforeValidator(_not_bool)] = Field(
         100.0,
         description="a trial fails when any state error exceeds this many prior stds, or is not finite [-]",
     )
 
 
-Pct = Annotated[float, BeforeValidator(_not_bool), Field(gt=0.0, lt=100.0)]
+Pct = Annotated[float, Field(gt=0.0, lt=100.0), BeforeValidator(_not_bool)]
 
 
 class UncertainParam(_Model):
     """The range of one uncertain true parameter and the distribution that samples it."""
 
     pct: Pct | None = Field(None, description="range: the nominal value +- this many percent [%], 0 < pct < 100")
-    range: tuple[Pos, Pos] | None = Field(None, description="range: [low, high] in the parameter's unit, 0 < low")
+    range: tuple[Pos, Pos] | None = Field(None, description="range: (low, high) in the parameter's unit, 0 < low")
     distribution: Literal["uniform", "truncnormal"] = Field(
         "uniform",
         description="'uniform' on the range, or 'truncnormal': normal about the range's midpoint with std 'std', "
@@ -581,12 +645,15 @@ class Arm(_Model):
             out.append(f"prior.params: give the prior of {', '.join(missing)} (the parameters: {', '.join(names)})")
         for where, given in (("prior.params", self.prior.params), ("param_noise_var", self.param_noise_var)):
             out += [
-                f"{where}.{x}: not a parameter of a {n}-link arm ({', '.join(names)})" for x in given if x not in names
+                f"{where}.{x}: not a parameter of a {n}-link arm" + did_you_mean(x, names)
+                for x in given
+                if x not in names
             ]
         est = self.estimated_params or ()
         bad = [x for x in est if x not in names]
         if bad or len(set(est)) != len(est):
-            out.append(f"estimated_params: must be distinct names of {', '.join(names)}; got {list(est)}")
+            hints = "".join(f"; did you mean '{c}' for '{x}'?" for x in bad if (c := closest(x, names)))
+            out.append(f"estimated_params: must be distinct names of {', '.join(names)}; got {list(est)}{hints}")
         if out:
             raise ValueError("; ".join(out))
         return self
@@ -595,17 +662,19 @@ class Arm(_Model):
 class Simulation(_Model):
     """Time grid, trials and logging."""
 
-    dt_s: Annotated[float, BeforeValidator(_not_bool), Field(ge=1e-6, le=10.0)] = Field(
+    dt_s: Annotated[float, Field(ge=1e-6, le=10.0), BeforeValidator(_not_bool)] = Field(
         0.01, description="control and filter step [s]"
     )
-    duration_s: Annotated[float, BeforeValidator(_not_bool), Field(gt=0.0, le=1e8)] = Field(
+    duration_s: Annotated[float, Field(gt=0.0, le=1e8), BeforeValidator(_not_bool)] = Field(
         100.0, description="simulated time [s]"
     )
-    substeps: Annotated[Int, Field(ge=1, le=1000)] = Field(
+    substeps: Annotated[int, Field(ge=1, le=1000), BeforeValidator(_not_bool)] = Field(
         2, description="RK4 substeps per step for the true plant [-]"
     )
-    trials: Annotated[Int, Field(ge=1, le=MAX_TRIALS)] = Field(1, description="Monte Carlo trials run as one batch [-]")
-    seed: Annotated[Int, Field(ge=0)] = Field(
+    trials: Annotated[int, Field(ge=1, le=MAX_TRIALS), BeforeValidator(_not_bool)] = Field(
+        1, description="Monte Carlo trials run as one batch [-]"
+    )
+    seed: Annotated[int, Field(ge=0), BeforeValidator(_not_bool)] = Field(
         0,
         description="base seed, 0 <= seed and seed + trials <= 2^63; trial k draws its noise from seed + k, so it "
         "equals a 1-trial run with that seed",
@@ -616,7 +685,9 @@ class Simulation(_Model):
         "trial draws its true parameters from the uncertainty section, or without one its true a, b, d, L1, L2 "
         "from N(prior estimate, prior std^2) clipped to 3 std",
     )
-    log_every: Annotated[Int, Field(ge=1, le=MAX_STEPS)] = Field(1, description="log every n-th step [-]")
+    log_every: Annotated[int, Field(ge=1, le=MAX_STEPS), BeforeValidator(_not_bool)] = Field(
+        1, description="log every n-th step [-]"
+    )
     log_float32: bool = Field(False, description="store logged time series as float32 (metrics use float64)")
     log_full_covariance: bool = Field(False, description="log the full 9x9 covariance, not only its diagonal")
 
@@ -847,7 +918,7 @@ class Scenario(_Model):
         unknown = [n for n in names if n not in UNCERTAIN_NAMES]
         if unknown:
             return [
-                f"uncertainty.parameters.{n}: not an uncertain parameter; use one of " + ", ".join(UNCERTAIN_NAMES)
+                f"uncertainty.parameters.{n}: not an uncertain parameter" + did_you_mean(n, UNCERTAIN_NAMES)
                 for n in unknown
             ]
         grouped = [n for n in names if n in UNCERTAIN_GROUPED]
@@ -859,6 +930,11 @@ class Scenario(_Model):
             ]
         out = []
         if unc.at is not None:
+            out += [
+                f"uncertainty.at.{n}: not an uncertain parameter of this scenario" + did_you_mean(n, names)
+                for n in unc.at
+                if n not in names
+            ]
             if set(unc.at) != set(names):
                 out.append(f"uncertainty.at: give a value for each uncertain parameter ({', '.join(names)})")
             for n, v in unc.at.items():
@@ -1000,6 +1076,21 @@ class Scenario(_Model):
         return yaml.safe_dump(data, sort_keys=False)
 
 
+def name_problem(root: type[BaseModel], err: Any, see: str) -> str | None:
+    """The message of an unknown field or a misspelt choice in pydantic's error ``err`` under the model ``root``,
+    with :func:`did_you_mean`'s hint (``see`` names the reference where no section is found); None for others."""
+    loc = [p for p in err["loc"] if not str(p).startswith("function-")]
+    if err["type"] == "extra_forbidden":
+        known = known_fields(root, loc[:-1])
+        if known is None:
+            return f"unknown field (misspelt?); see {see} for the valid names"
+        return "unknown field" + did_you_mean(str(loc[-1]), known)
+    if err["type"] == "literal_error" and isinstance(err.get("input"), str):
+        choices = re.findall(r"'([^']*)'", str((err.get("ctx") or {}).get("expected", "")))
+        return f"{_short(err['input'])} is not a valid choice" + did_you_mean(err["input"], choices)
+    return None
+
+
 def _problems(exc: ValidationError) -> list[tuple[str, str]]:
     out = []
     for err in exc.errors():
@@ -1007,8 +1098,9 @@ def _problems(exc: ValidationError) -> list[tuple[str, str]]:
         msg = err["msg"]
         if msg.startswith("Value error, "):
             msg = msg[len("Value error, ") :]
-        if err["type"] == "extra_forbidden":
-            msg = "unknown field (misspelt?); see 'robustrack config schema' for the valid names"
+        named = name_problem(Scenario, err, "'robustrack config schema'")
+        if named is not None:
+            msg = named
         elif err["type"] not in ("value_error",) and "input" in err and not isinstance(err["input"], dict):
             msg = f"{msg} (got {_short(err['input'])})"
         if not loc and "\n" in msg:
@@ -1088,6 +1180,16 @@ _Loader.add_implicit_resolver(
     list("-+0123456789."),
 )
 
+#: A Zarr store's root (v2, v3) and an HDF5 file's first bytes: results of robustrack, given where YAML is expected.
+ZARR_MARKERS = (".zgroup", ".zattrs", "zarr.json")
+ZARR_MESSAGE = (
+    "a Zarr store of results (a sweep's or a study's), not a YAML file: robustrack plot {source} draws a sweep's"
+)
+HDF5_SIGNATURE = b"\x89HDF\r\n\x1a\n"
+HDF5_MESSAGE = (
+    "an HDF5 file (a log of robustrack run or a pole cloud of synth-gain), not a YAML file: "
+    "robustrack plot {source} draws it"
+)
 #: Scenario and sweep files larger than this are refused before parsing [bytes].
 MAX_FILE_BYTES = 1 << 20
 
@@ -1096,6 +1198,8 @@ def read_text(path: Path) -> str:
     """A robustrack input file as text, or :class:`ScenarioError` (missing, too large, not UTF-8 text)."""
     source = str(path)
     if path.is_dir():
+        if any((path / marker).is_file() for marker in ZARR_MARKERS):
+            raise ScenarioError(source, [("", ZARR_MESSAGE.format(source=source))])
         raise ScenarioError(source, [("", "is a directory, not a YAML file")])
     if not path.is_file():
         raise ScenarioError(source, [("", "no such file")])
@@ -1106,6 +1210,8 @@ def read_text(path: Path) -> str:
         raw = path.read_bytes()
     except OSError as exc:
         raise ScenarioError(source, [("", f"cannot read it: {exc.strerror or exc}")]) from None
+    if raw.startswith(HDF5_SIGNATURE):
+        raise ScenarioError(source, [("", HDF5_MESSAGE.format(source=source))])
     if raw[:2] in (b"\xff\xfe", b"\xfe\xff") or raw[:4] in (b"\x00\x00\xfe\xff", b"\xff\xfe\x00\x00"):
         raise ScenarioError(source, [("", "the file is UTF-16 or UTF-32 text; save it as UTF-8")])
     try:
@@ -1139,10 +1245,51 @@ def parse_yaml(text: str, source: str) -> Any:
         raise ScenarioError(source, [("", f"a value YAML cannot read: {str(exc)[:100]}")]) from None
 
 
+#: Fields of a sweep file (robustrack.sweep.SweepSpec) that no scenario has: a mapping with one is a sweep file.
+SWEEP_ONLY_KEYS = ("axes", "base", "design", "overrides")
+
+
+def file_kind(data: Any) -> Literal["scenario", "sweep", "gain"] | None:
+    """What a parsed robustrack YAML file is: a sweep (it has axes, or a base and no scenario section), a gain
+    file of synth-gain, a scenario (only scenario sections), or None (none of these)."""
+    if not isinstance(data, dict):
+        return None
+    keys = set(map(str, data))
+    if "robustrack_gain" in keys:
+        return "gain"
+    if "axes" in keys or (keys & set(SWEEP_ONLY_KEYS) and not keys & set(Scenario.model_fields)):
+        return "sweep"
+    return "scenario" if keys and keys <= set(Scenario.model_fields) else None
+
+
+def wrong_kind(data: Any, source: str, want: Literal["scenario", "sweep"]) -> str | None:
+    """One line saying that a file given for a ``want`` is another robustrack file, and which command takes it;
+    None when it is not a different kind."""
+    kind = file_kind(data)
+    if kind is None or kind == want:
+        return None
+    if kind == "sweep":
+        return (
+            f"this is a sweep file, not a scenario: robustrack sweep {source} runs it "
+            "(--point I prints one point's scenario)"
+        )
+    if kind == "gain":
+        return (
+            f"this is a gain file of robustrack synth-gain, not a {want}: a scenario takes it as controller.gain_file, "
+            f"robustrack plot {source} draws its pole cloud"
+        )
+    study = isinstance(data.get("uncertainty"), dict)
+    takes = "robustrack run, worst-case or sensitivity take it" if study else f"robustrack run {source} runs it"
+    return f"this is a scenario file, not a sweep (a sweep file has axes, docs/sweeps.md): {takes}"
+
+
 def load_scenario(path: str | Path | None) -> Scenario:
     """Load a YAML scenario file (None: the paper's default) or raise :class:`ScenarioError`."""
     if path is None:
         return Scenario()
     path = Path(path)
     data = parse_yaml(read_text(path), str(path))
+    other = wrong_kind(data, str(path), "scenario")
+    if other is not None:
+        raise ScenarioError(str(path), [("", other)])
     return validate_scenario(data, source=str(path), base_dir=path.parent)

@@ -45,10 +45,13 @@ from robustrack.config import (
     SEED_LIMIT,
     Scenario,
     ScenarioError,
+    did_you_mean,
     load_scenario,
+    name_problem,
     parse_yaml,
     read_text,
     validate_scenario,
+    wrong_kind,
 )
 
 __all__ = [
@@ -64,6 +67,7 @@ __all__ = [
     "open_for_run",
     "open_store",
     "point_scenario",
+    "point_yaml",
     "run_sweep",
     "run_task",
 ]
@@ -241,8 +245,7 @@ class ResolvedSweep:
 def _field_of(model: Any, name: str) -> Any:
     fields = getattr(model, "model_fields", None)
     if fields is None or name not in fields:
-        known = ", ".join(sorted(fields)) if fields else "none"
-        return None, known
+        return None, did_you_mean(name, sorted(fields or ()))
     return fields[name].annotation, None
 
 
@@ -260,7 +263,7 @@ def check_path(path: str) -> str | None:
         annotation, known = _field_of(model, part)
         if annotation is None:
             where = ".".join(parts[:i]) or "the scenario"
-            return f"no field '{part}' in {where} (known: {known})"
+            return f"no field '{part}' in {where}{known}"
         model = _unwrap(annotation)
     return None
 
@@ -316,6 +319,9 @@ def load_sweep(path: str | Path) -> ResolvedSweep:
     data = parse_yaml(text, source)
     if not isinstance(data, dict):
         raise ScenarioError(source, [("", "the top level must be a mapping (base, trials, seed, design, axes)")])
+    other = wrong_kind(data, source, "sweep")
+    if other is not None:
+        raise ScenarioError(source, [("", other)])
     try:
         spec = SweepSpec.model_validate(data)
     except ValidationError as exc:
@@ -327,9 +333,7 @@ def _problems(exc: ValidationError) -> list[tuple[str, str]]:
     out = []
     for err in exc.errors():
         loc = ".".join(str(p) for p in err["loc"] if not str(p).startswith("function-"))
-        msg = err["msg"].removeprefix("Value error, ")
-        if err["type"] == "extra_forbidden":
-            msg = "unknown field (misspelt?); see docs/sweeps.md for the valid names"
+        msg = name_problem(SweepSpec, err, "docs/sweeps.md") or err["msg"].removeprefix("Value error, ")
         out.append((loc, msg))
     return out
 
@@ -343,7 +347,12 @@ def resolve(spec: SweepSpec, source: str, text: str, base_dir: Path) -> Resolved
             if why is not None:
                 problems.append((f"axes.{i}.{'path' if axis.path else 'paths'}", f"'{p}': {why}"))
     for key in spec.overrides:
-        why = check_path(key) if "." in key else (None if key in Scenario.model_fields else f"no section '{key}'")
+        sections = Scenario.model_fields
+        why = (
+            check_path(key)
+            if "." in key
+            else (None if key in sections else f"no section '{key}'{did_you_mean(key, sections)}")
+        )
         if why is not None:
             problems.append((f"overrides.{key}", why))
     if problems:
@@ -425,6 +434,18 @@ def _samples(spec: SweepSpec, axes: list[Axis]) -> list[tuple[float, ...]]:
         u = rng.random((n, d))
     cols = [a.range.from_unit(u[:, j]) for j, a in enumerate(axes)]  # type: ignore[union-attr]
     return [tuple(float(c[i]) for c in cols) for i in range(n)]
+
+
+def point_yaml(resolved: ResolvedSweep, index: int) -> str:
+    """Point ``index``'s scenario as YAML under a comment naming the sweep file, the point and its axis values."""
+    p = resolved.points[index]
+    coords = ", ".join(f"{k} = {_show(v)}" for k, v in p.coords.items())
+    head = (
+        f"# robustrack sweep {resolved.source}, point {index} (of {len(resolved.points)}, from 0): {coords}\n"
+        f"# (seed {p.seed}, {p.scenario.simulation.trials} trials); robustrack run on this file gives the point's "
+        "numbers in the sweep's store\n"
+    )
+    return head + p.scenario.to_yaml()
 
 
 def point_scenario(source: str | Path, index: int) -> Scenario:
