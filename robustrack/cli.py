@@ -20,11 +20,12 @@ from typing import Annotated, Any, TypeVar
 import typer
 from rich import box
 from rich.console import Console
-from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn, TimeRemainingColumn
+from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn
 from rich.table import Table
 
 from robustrack import __version__, interrupt, jsonout
 from robustrack.config import SEED_LIMIT, Scenario, ScenarioError, load_scenario
+from robustrack.eta import Eta, ScheduleEta, TimeLeftColumn
 from robustrack.outpath import OutputError, WriteError, printable
 
 T = TypeVar("T")
@@ -207,15 +208,17 @@ def _progress(name: str, sc: Scenario) -> tuple[Progress, Callable[[int], None]]
         TextColumn("{task.fields[simt]}", markup=False),
         TextColumn("{task.fields[rate]}", markup=False),
         TimeElapsedColumn(),
-        TimeRemainingColumn(),
+        TimeLeftColumn(),
         console=err_console,
         transient=True,
         disable=not err_console.is_terminal,  # no bar in logs and pipes (and no stray blank line)
     )
-    task = progress.add_task(name, total=n_records, simt="", rate="")
+    eta = Eta(n_records)  # from the first record on: JAX's start-up and compilation are not extrapolated
+    task = progress.add_task(name, total=n_records, simt="", rate="", eta=eta)
 
     def on_progress(done: int) -> None:
         elapsed = progress.tasks[0].elapsed or 1e-9
+        eta.update(done)
         progress.update(
             task,
             completed=done,
@@ -757,22 +760,28 @@ def sweep_command(
         TextColumn("{task.fields[points]}", markup=False),
         TextColumn("{task.fields[rate]}", markup=False),
         TimeElapsedColumn(),
-        TimeRemainingColumn(),
+        TimeLeftColumn(),
         console=err_console,
         transient=True,
         disable=not err_console.is_terminal,
     )
-    task = bar.add_task(file.stem, total=resolved.trial_steps, points="", rate="")
-    state: dict[str, Any] = {"prog": None, "where": ""}
+    task = bar.add_task(file.stem, total=resolved.trial_steps, points="", rate="", eta=None)
+    state: dict[str, Any] = {"prog": None, "where": "", "workers": 1}
 
     def on_progress(prog: Any) -> None:
         state["prog"] = prog
+        eta = bar.tasks[0].fields["eta"]
+        if eta is None:  # the first call: the tasks are being handed out to the workers
+            eta = ScheduleEta([(0, n) for n in prog.task_steps], state["workers"])
+            eta.begin()
+        eta.sync(prog.finished)
         elapsed = bar.tasks[0].elapsed or 1e-9
         bar.update(
             task,
             completed=prog.trial_steps_done,
             points=f"{prog.points_done}/{prog.points_total} points",
             rate=f"{prog.trials_done / elapsed:,.1f} trials/s",
+            eta=eta,
         )
 
     def work() -> Any:
@@ -786,7 +795,7 @@ def sweep_command(
         with contextlib.ExitStack() as stack:
             stack.callback(st.lock.discard)
             dask = stack.enter_context(dask_executor(scheduler, cluster, workers, dashboard, env))
-            state["where"] = dask.where
+            state["where"], state["workers"] = dask.where, dask.workers
             with bar, interrupt.on_hard_exit(bar.stop):
                 return sw.run_sweep(
                     resolved,

@@ -681,6 +681,10 @@ class SweepProgress:
     failed_points: list[int] = field(default_factory=list)
     #: Per finished task: (worker, wall time [s], JAX start-up and compilation [s], trials).
     tasks: list[tuple[str, float, float, int]] = field(default_factory=list)
+    #: Trial-steps of each task of this run, in the order they were handed out (robustrack.eta.ScheduleEta).
+    task_steps: list[int] = field(default_factory=list)
+    #: Per finished task, in the order they finished: (its index in task_steps, its worker's busy time [s]).
+    finished: list[tuple[int, float]] = field(default_factory=list)
 
 
 def open_for_run(
@@ -731,26 +735,27 @@ def run_sweep(
             points_done=len(resolved.points) - len(todo),
             trial_steps_total=resolved.trial_steps,
             trial_steps_done=resolved.trial_steps - sum(t.trial_steps for t in tasks),
+            task_steps=[t.trial_steps for t in tasks],
         )
         if progress is not None:
             progress(prog)
         remaining = {i: resolved.spec.trials for i in todo}
         errors: dict[int, str] = {}
-        pending: dict[Future[Any], Task] = {}
+        pending: dict[Future[Any], tuple[int, Task]] = {}
         log = None if log_dir is None else str(log_dir)
         if tasks and executor is None:
             raise ValueError("run_sweep: points are left to compute but no executor was given")
         try:
-            for task in tasks:
+            for i, task in enumerate(tasks):
                 interrupt.checkpoint()
                 fut = executor.submit(run_task, task, backend, log, fault, stop_event)  # type: ignore[union-attr]
-                pending[fut] = task
+                pending[fut] = (i, task)
             while pending:
                 done, _ = wait(list(pending), timeout=0.1, return_when=FIRST_COMPLETED)
                 interrupt.checkpoint()
                 for fut in done:
-                    task = pending.pop(fut)
-                    _collect(st, fut, task, remaining, errors, prog)
+                    i, task = pending.pop(fut)
+                    prog.finished.append((i, _collect(st, fut, task, remaining, errors, prog)))
                     if progress is not None:
                         progress(prog)
         finally:
@@ -761,8 +766,12 @@ def run_sweep(
 
 def _collect(
     st: Any, fut: Future[Any], task: Task, remaining: dict[int, int], errors: dict[int, str], prog: SweepProgress
-) -> None:
-    """Write one finished task's results (or its failure) and close the points it completes."""
+) -> float:
+    """Write one finished task's results (or its failure), close the points it completes; its busy time [s].
+
+    The busy time is the worker's wall time for the task less JAX's start-up and compilation (0 for a failed
+    task): what the task's work costs, for the time-left estimate.
+    """
     try:
         result: TaskResult = fut.result()
     except Exception as exc:  # the task raised, or its worker died too often (KilledWorker)
@@ -786,6 +795,7 @@ def _collect(
             else:
                 st.finish_point(point)
             prog.points_done += 1
+    return 0.0 if result is None else result.wall_time_s - result.compile_s
 
 
 def _failure_text(exc: BaseException) -> str:
