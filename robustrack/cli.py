@@ -912,6 +912,9 @@ def _study_executor(scheduler: str | None, workers: int | None, backend: str) ->
 
 
 #: Options sensitivity and worst-case share.
+StudyForce = Annotated[
+    bool, typer.Option("--force", help="replace a store that holds another study's results (other options)")
+]
 StudySeeds = Annotated[int, typer.Option(min=1, max=4096, help="noise seeds per point, the same for every point")]
 StudyWorkers = Annotated[
     int | None, typer.Option(min=1, max=4096, help="run on a local Dask cluster of this many processes")
@@ -945,11 +948,57 @@ def _is_robustrack_yaml(path: Path) -> bool:
         return False
 
 
-def _run_study(work: Callable[[], T], distributed: bool) -> T:
+def _run_study(work: Callable[[], T], distributed: bool, state: dict[str, Any]) -> T:
+    """Run a study's ``work``; interrupted, say what its store keeps (``state``: 'book', 'store')."""
+
     def message() -> str:
-        return "interrupted: nothing written (a study writes its outputs when it has finished)"
+        book = state.get("book")
+        if book is None or not book.points_done:
+            return "interrupted: no point done"
+        return (
+            f"interrupted: {book.points_done} of {book.points_total} points done and kept in {state['store']}; "
+            "run the same command again to go on from there"
+        )
 
     return _guarded_long(work, message) if distributed else _guarded(work, message)
+
+
+def _study_bar(name: str, state: dict[str, Any]) -> tuple[Progress, Any]:
+    """A study's progress bar (points, the search's generation, the worst value so far, time left) and its book."""
+    from robustrack.robust import FAILED_VALUE, Book
+
+    bar = Progress(
+        TextColumn("{task.description}", markup=False),
+        BarColumn(),
+        TextColumn("{task.fields[points]}", markup=False),
+        TextColumn("{task.fields[worst]}", markup=False),
+        TimeElapsedColumn(),
+        TimeLeftColumn(),
+        console=err_console,
+        transient=True,
+        disable=not err_console.is_terminal,
+    )
+    task = bar.add_task(name, total=None, points="", worst="", eta=None)
+
+    def on_progress(book: Any) -> None:
+        gen = f"generation {book.generation}/{book.generations}, " if book.generations else ""
+        worst = (
+            ""
+            if book.worst is None
+            else "worst so far " + ("failed" if book.worst >= FAILED_VALUE else fmt_number(book.worst))
+        )
+        bar.update(
+            task,
+            total=book.points_total,
+            completed=book.points_done,
+            points=f"{gen}{book.points_done}/{book.points_total} points",
+            worst=worst,
+            eta=book.eta,
+        )
+
+    book = Book(on_progress=on_progress)
+    state["book"] = book
+    return bar, book
 
 
 @app.command("sensitivity")
@@ -979,6 +1028,7 @@ def sensitivity_command(
     backend: Annotated[str, typer.Option(help="numpy or jax")] = "numpy",
     scheduler: Annotated[str | None, typer.Option(help="address of a running Dask scheduler")] = None,
     workers: StudyWorkers = None,
+    force: StudyForce = False,
 ) -> None:
     """Global sensitivity of closed-loop metrics to the uncertain parameters (Sobol or Morris, SALib).
 
@@ -1006,21 +1056,36 @@ def sensitivity_command(
     _check_out_dir(out_dir, ["sensitivity.png"], ["sensitivity.zarr"])
     command = shlex.join(["robustrack", *sys.argv[1:]])
 
-    def work() -> dict[str, Any]:
-        from robustrack import plot, plot_robust, robust, store
+    path = out_dir / "sensitivity.zarr"
+    state: dict[str, Any] = {"store": path}
+    bar, book = _study_bar(scenario.stem, state)
 
-        with _study_executor(scheduler, workers, backend) as run:
-            res = robust.sensitivity_study(sc, tuple(metrics), method, n, seeds, **run)
+    def work() -> dict[str, Any]:
+        from robustrack import plot, plot_robust, robust, store, study_store
+
+        settings = {"metrics": metrics, "method": method, "n": n, "seeds": seeds, "levels": 4, "backend": backend}
+        attrs = store.study_attrs("sensitivity", sc.to_yaml(), str(scenario), command, backend)
+        attrs["fingerprint"] = study_store.fingerprint("sensitivity", sc.to_yaml(), settings)
+        attrs["settings_json"] = json.dumps(settings, sort_keys=True)
+
+        def empty() -> Any:
+            return robust.sensitivity_empty(sc, tuple(metrics), method, n, seeds, 4, 0.95, attrs)
+
+        with study_store.open_study(path, empty, attrs["fingerprint"], tuple(metrics), force) as st:
+            book.store = st
+            with bar, interrupt.on_hard_exit(bar.stop), _study_executor(scheduler, workers, backend) as run:
+                res = robust.sensitivity_study(sc, tuple(metrics), method, n, seeds, book=book, **run)
+            robust.sensitivity_finish(st, res)
         report = robust.sensitivity_report(res)
         report["scenario"] = str(scenario)
-        attrs = store.study_attrs("sensitivity", sc.to_yaml(), str(scenario), command, backend)
-        store.write_study(robust.sensitivity_dataset(sc, res, attrs), out_dir / "sensitivity.zarr")
         plot.save_figure(plot_robust.fig_sensitivity(report), out_dir / "sensitivity.png", "png")
-        report["outputs"] = {"store": str(out_dir / "sensitivity.zarr"), "figure": str(out_dir / "sensitivity.png")}
+        report["outputs"] = {"store": str(path), "figure": str(out_dir / "sensitivity.png")}
         return report
 
     try:
-        report = _run_study(work, scheduler is not None or workers is not None)
+        report = _run_study(work, scheduler is not None or workers is not None, state)
+    except typer.Exit:  # a RuntimeError too: the one line is printed already
+        raise
     except RuntimeError as exc:
         _fail(str(exc), code=EXIT_FAILED)
     if json_out:
@@ -1056,6 +1121,7 @@ def worst_case_command(
     certificate: Annotated[
         bool, typer.Option(help="check whether synth-gain's LMI certificate of K covers the worst case")
     ] = True,
+    force: StudyForce = False,
 ) -> None:
     """Search the uncertainty box for the true parameters that maximise a metric (differential evolution).
 
@@ -1089,31 +1155,49 @@ def worst_case_command(
     _check_logs(out_dir)
     command = shlex.join(["robustrack", *sys.argv[1:]])
 
-    def work() -> dict[str, Any]:
-        from robustrack import plot, plot_robust, robust, store
+    path = out_dir / "worst_case.zarr"
+    state: dict[str, Any] = {"store": path}
+    bar, book = _study_bar(scenario.stem, state)
 
-        with _study_executor(scheduler, workers, backend) as run:
-            wc = robust.worst_case_search(sc, metric, seeds, budget, **run)
-        report = robust.worst_case_report(wc)
-        report["scenario"] = str(scenario)
-        worst_x = np.asarray([report["worst"]["parameters"][n] for n in wc.names])
-        if certificate:
-            report["certificate"] = robust.certificate_at(sc, worst_x, seed=sc.simulation.seed)
+    def work() -> dict[str, Any]:
+        from robustrack import plot, plot_robust, robust, store, study_store
+
+        settings = {"metric": metric, "seeds": seeds, "budget": budget, "backend": backend}
         attrs = store.study_attrs("worst-case", sc.to_yaml(), str(scenario), command, backend)
-        attrs["report_json"] = jsonout.dumps({k: v for k, v in report.items() if k != "history"})
-        store.write_study(robust.worst_case_dataset(sc, wc, attrs), out_dir / "worst_case.zarr")
+        attrs["fingerprint"] = study_store.fingerprint("worst-case", sc.to_yaml(), settings)
+        attrs["settings_json"] = json.dumps(settings, sort_keys=True)
+        plan = robust.worst_case_plan(sc, budget)
+
+        def empty() -> Any:
+            return robust.worst_case_empty(sc, plan, metric, seeds, attrs)
+
+        with study_store.open_study(path, empty, attrs["fingerprint"], (metric,), force) as st:
+            book.store = st
+            with bar, interrupt.on_hard_exit(bar.stop), _study_executor(scheduler, workers, backend) as run:
+                wc = robust.worst_case_search(sc, metric, seeds, budget, book=book, **run)
+            report = robust.worst_case_report(wc)
+            report["scenario"] = str(scenario)
+            worst_x = np.asarray([report["worst"]["parameters"][n] for n in wc.names])
+            if certificate:
+                report["certificate"] = robust.certificate_at(sc, worst_x, seed=sc.simulation.seed)
+            # The store holds what the command fixes; the timings (search.wall_time_s) are on stdout only.
+            stored = {k: v for k, v in report.items() if k != "history"}
+            stored["search"] = {k: v for k, v in report["search"].items() if k != "wall_time_s"}
+            robust.worst_case_finish(st, wc, jsonout.dumps(stored))
         _write_worst_yaml(sc, worst_x, report, seeds, out_dir / "worst.yaml")
         plot.save_figure(plot_robust.fig_convergence(report), out_dir / "convergence.png", "png")
         _tracking_figure(sc, worst_x, out_dir)
         report["outputs"] = {
             "scenario": str(out_dir / "worst.yaml"),
-            "store": str(out_dir / "worst_case.zarr"),
+            "store": str(path),
             "figures": [str(out_dir / "convergence.png"), str(out_dir / "tracking.png")],
         }
         return report
 
     try:
-        report = _run_study(work, scheduler is not None or workers is not None)
+        report = _run_study(work, scheduler is not None or workers is not None, state)
+    except typer.Exit:  # a RuntimeError too: the one line is printed already
+        raise
     except (RuntimeError, ValueError) as exc:
         _fail(str(exc), code=EXIT_FAILED)
     if json_out:

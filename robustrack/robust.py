@@ -24,6 +24,7 @@ import numpy as np
 
 from robustrack import interrupt, sensitivity, uncertainty
 from robustrack.config import PARAM_NAMES, Scenario
+from robustrack.eta import ScheduleEta
 from robustrack.metrics import METRICS, PARAM_METRICS, POSE_ONLY
 
 __all__ = [
@@ -46,6 +47,9 @@ FILTER_ONLY = (
 TASK_TRIALS = 2048
 #: Tasks are not cut below this many trials to give every worker two (numpy's cost per trial-step rises below).
 MIN_TASK_TRIALS = 64
+#: Largest task in this process [trials]: a write to the store and a progress step every minute or so at the
+#: default 100 s (numpy: 28 us per trial-step at 256 trials, 23 us at 1024, 49 us at 64, on this machine).
+PROGRESS_TASK_TRIALS = 256
 
 
 def metric_names(sc: Scenario) -> list[str]:
@@ -102,14 +106,69 @@ def members(sc: Scenario, X: np.ndarray, seeds: int) -> list[Scenario]:
     return [uncertainty.at_scenario(sc, x, trials=seeds, seed=sc.simulation.seed) for x in np.atleast_2d(X)]
 
 
-def _groups(n: int, seeds: int, workers: int) -> list[range]:
-    """Points 0 .. n - 1 in consecutive groups: at most TASK_TRIALS trials each, two per worker if possible."""
-    per = max(1, TASK_TRIALS // seeds)
+def _groups(n: int, seeds: int, workers: int, task_trials: int = TASK_TRIALS) -> list[range]:
+    """Points 0 .. n - 1 in consecutive groups: at most ``task_trials`` trials each, two per worker if possible."""
+    if n == 0:
+        return []
+    per = max(1, task_trials // seeds)
     count = math.ceil(n / per)
     while count < 2 * workers and math.ceil(n / (count + 1)) * seeds >= MIN_TASK_TRIALS and count < n:
         count += 1
     size = math.ceil(n / count)
     return [range(a, min(n, a + size)) for a in range(0, n, size)]
+
+
+def _task_trials(executor: Executor | None) -> int:
+    return TASK_TRIALS if executor is not None else PROGRESS_TASK_TRIALS
+
+
+@dataclass
+class Book:
+    """A study's record: its store (points done are read back, each finished task written), progress, time left.
+
+    ``on_progress(book)`` after each task; ``worst`` is the largest seed-averaged first metric so far
+    (:data:`FAILED_VALUE` for a point with a failed trial); ``plan`` maps a batch to its tasks in ``eta``.
+    """
+
+    store: Any = None  # robustrack.study_store.StudyStore
+    on_progress: Callable[[Book], None] | None = None
+    points_total: int = 0
+    points_done: int = 0
+    generation: int = 0
+    generations: int = 0
+    worst: float | None = None
+    eta: ScheduleEta | None = None
+    plan: dict[int, list[int]] = field(default_factory=dict)
+
+    def start(self, batches: list[tuple[int, np.ndarray]], seeds: int, executor: Executor | None, workers: int) -> None:
+        """Plan the time left: ``batches`` (batch, global point indices) in order, the points not done cut into
+        tasks as :func:`evaluate` will cut them."""
+        w = workers if executor is not None else 1
+        tasks: list[tuple[int, float]] = []
+        for b, index in batches:
+            todo = int(np.sum(~self._done(index)))
+            ids = []
+            for g in _groups(todo, seeds, w, _task_trials(executor)):
+                ids.append(len(tasks))
+                tasks.append((b, len(g) * seeds))
+            self.plan[b] = ids
+        self.points_done = int(sum(np.sum(self._done(index)) for _, index in batches))
+        self.eta = ScheduleEta(tasks, w)
+        self.eta.begin()
+        self.report()
+
+    def _done(self, index: np.ndarray) -> np.ndarray:
+        return self.store.done(index) if self.store is not None else np.zeros(len(index), bool)
+
+    def seen(self, values: np.ndarray) -> None:
+        """Points' values (n, K, m): the worst so far."""
+        if len(values):
+            v = np.where(np.isfinite(m := values[:, :, 0].mean(axis=1)), m, FAILED_VALUE)
+            self.worst = max(float(v.max()), self.worst if self.worst is not None else -np.inf)
+
+    def report(self) -> None:
+        if self.on_progress is not None:
+            self.on_progress(self)
 
 
 def evaluate(
@@ -121,48 +180,67 @@ def evaluate(
     executor: Executor | None = None,
     workers: int = 1,
     stop_event: str | None = None,
-    progress: Callable[[int], None] | None = None,
+    book: Book | None = None,
+    offset: int = 0,
+    batch: int = 0,
 ) -> Evaluation:
     """Run the box points ``X`` (N, k) with ``seeds`` common seeds each; see the module docstring.
 
     ``executor`` (robustrack.executor.dask_executor's): tasks run there, ``workers`` of them at once;
-    None: one task after another in this process. ``progress(points_done)`` after each task.
+    None: one task after another in this process (tasks of at most PROGRESS_TASK_TRIALS trials, so that
+    progress and the store move every few percent). ``book``: the points are the study's points
+    ``offset .. offset + N - 1``, batch ``batch`` of its plan; those done in its store are read back, the
+    others are written there as their tasks finish.
     """
     from robustrack import sweep
 
     X = np.atleast_2d(np.asarray(X, dtype=float))
     mem = members(sc, X, seeds)
-    groups = _groups(len(mem), seeds, workers if executor is not None else 1)
-    tasks = [sweep.Task(tuple((i, 0, seeds) for i in g), tuple(mem[i] for i in g)) for g in groups]
+    index = offset + np.arange(len(mem))
     values = np.full((len(mem), seeds, len(metrics)), np.nan)
     failure = np.zeros((len(mem), seeds), np.int8)
+    cached = book.store.done(index) if book is not None and book.store is not None else np.zeros(len(mem), bool)
+    if cached.any():
+        values[cached], failure[cached] = book.store.read(index[cached], X[cached])  # type: ignore[union-attr]
+        book.seen(values[cached])  # type: ignore[union-attr]
+    todo = np.flatnonzero(~cached)
+    groups = [
+        todo[g] for g in _groups(len(todo), seeds, workers if executor is not None else 1, _task_trials(executor))
+    ]
+    tasks = [sweep.Task(tuple((int(i), 0, seeds) for i in g), tuple(mem[i] for i in g)) for g in groups]
+    eta_ids = book.plan.get(batch, []) if book is not None else []
     ev = Evaluation(X, tuple(metrics), sc.simulation.seed + np.arange(seeds), values, failure, 0.0)
     t0 = time.perf_counter()
-    done = 0
 
-    def collect(res: Any) -> None:
-        nonlocal done
+    def collect(k: int, res: Any) -> None:
         for (i, _, _), r in zip(res.blocks, res.results, strict=True):
             for j, m in enumerate(metrics):
                 values[i, :, j] = _value(m, r.metrics[m])
             failure[i] = r.failure
         ev.tasks.append((res.worker, res.wall_time_s, res.compile_s, sum(b - a for _, a, b in res.blocks)))
-        done += len(res.blocks)
-        if progress is not None:
-            progress(done)
+        if book is None:
+            return
+        g = groups[k]
+        if book.store is not None:
+            book.store.write(index[g], X[g], values[g], failure[g], uncertainty.true_params_at(sc, X[g]))
+        book.points_done += len(g)
+        book.seen(values[g])
+        if book.eta is not None and len(eta_ids) == len(groups):
+            book.eta.finished(eta_ids[k], res.wall_time_s - res.compile_s)
+        book.report()
 
     if executor is None:
-        for task in tasks:
+        for k, task in enumerate(tasks):
             interrupt.checkpoint()
-            collect(sweep.run_task(task, backend))
+            collect(k, sweep.run_task(task, backend))
     else:
-        pending = {executor.submit(sweep.run_task, t, backend, None, None, stop_event) for t in tasks}
+        pending = {executor.submit(sweep.run_task, t, backend, None, None, stop_event): k for k, t in enumerate(tasks)}
         try:
             while pending:
-                finished, pending = wait(pending, timeout=0.1, return_when=FIRST_COMPLETED)
+                finished, _ = wait(list(pending), timeout=0.1, return_when=FIRST_COMPLETED)
                 interrupt.checkpoint()
                 for fut in finished:
-                    collect(fut.result())
+                    collect(pending.pop(fut), fut.result())
         finally:
             for fut in pending:
                 fut.cancel()
@@ -183,6 +261,19 @@ class SensitivityResult:
     filled: np.ndarray  # (m,) points whose failed trials were given the metric's largest value
 
 
+def sensitivity_design(sc: Scenario, method: str, n: int, levels: int = 4) -> tuple[np.ndarray, np.ndarray]:
+    """The design on the unit cube ``U`` (N, k) and in the box ``X`` (N, k), seeded by ``simulation.seed``."""
+    names = uncertainty.names(sc)
+    unit = sensitivity.Problem(names, np.tile([0.0, 1.0], (len(names), 1)))
+    if method == "sobol":
+        U = sensitivity.sobol_design(unit, n, seed=sc.simulation.seed)
+    elif method == "morris":
+        U = sensitivity.morris_design(unit, n, levels=levels, seed=sc.simulation.seed)
+    else:
+        raise ValueError(f"unknown method {method!r}: use sobol or morris")
+    return U, uncertainty.from_unit(sc, U)
+
+
 def sensitivity_study(
     sc: Scenario,
     metrics: tuple[str, ...],
@@ -192,23 +283,22 @@ def sensitivity_study(
     levels: int = 4,
     num_resamples: int = 1000,
     conf_level: float = 0.95,
+    book: Book | None = None,
     **run: Any,
 ) -> SensitivityResult:
     """Sobol (``n`` a power of two: n (k + 2) points) or Morris (``n`` trajectories: n (k + 1) points) indices.
 
     A point with a failed trial counts as the metric's largest value over the design (a broken loop is
-    at least as bad as the worst one that ran); how many were so filled is reported.
+    at least as bad as the worst one that ran); how many were so filled is reported. ``book``: the
+    design's points are the store's points 0 .. N - 1 (:func:`evaluate`).
     """
     names = uncertainty.names(sc)
     unit = sensitivity.Problem(names, np.tile([0.0, 1.0], (len(names), 1)))
-    if method == "sobol":
-        U = sensitivity.sobol_design(unit, n, seed=sc.simulation.seed)
-    elif method == "morris":
-        U = sensitivity.morris_design(unit, n, levels=levels, seed=sc.simulation.seed)
-    else:
-        raise ValueError(f"unknown method {method!r}: use sobol or morris")
-    X = uncertainty.from_unit(sc, U)
-    ev = evaluate(sc, X, metrics, seeds, **run)
+    U, X = sensitivity_design(sc, method, n, levels)
+    if book is not None:
+        book.points_total = len(X)
+        book.start([(0, np.arange(len(X)))], seeds, run.get("executor"), run.get("workers", 1))
+    ev = evaluate(sc, X, metrics, seeds, book=book, **run)
     Y = ev.mean.copy()
     bad = ~np.isfinite(Y)
     filled = bad.sum(axis=0)
@@ -271,29 +361,66 @@ def evaluation_vars(sc: Scenario, ev: Evaluation) -> tuple[dict[str, Any], dict[
     return data, coords
 
 
-def sensitivity_dataset(sc: Scenario, res: SensitivityResult, attrs: dict[str, Any]) -> Any:
-    """The study as an xarray Dataset: the design and its results, the indices (metric, param)."""
+SENSITIVITY_LONG_NAMES = {
+    "S1": "Sobol first-order index",
+    "ST": "Sobol total index",
+    "mu": "Morris mean elementary effect over the whole range",
+    "mu_star": "Morris mean absolute elementary effect over the whole range",
+    "sigma": "Morris std of the elementary effects",
+}
+SENSITIVITY_INDICES = {
+    "sobol": ("S1", "S1_conf", "ST", "ST_conf"),
+    "morris": ("mu", "mu_star", "mu_star_conf", "sigma"),
+}
+POINT_FLAGS = {0: "pending", 1: "done"}
+
+
+def _empty_evaluation(X: np.ndarray, metrics: tuple[str, ...], seeds: np.ndarray) -> Evaluation:
+    N, K = len(X), len(seeds)
+    return Evaluation(X, metrics, seeds, np.full((N, K, len(metrics)), np.nan), np.full((N, K), -1, np.int8), 0.0)
+
+
+def _status_var(n: int) -> tuple[tuple[str], np.ndarray, dict[str, Any]]:
+    return (
+        ("point",),
+        np.zeros(n, np.int8),
+        {"long_name": "whether the point was run", "flag_values": list(POINT_FLAGS), "flag_meanings": "pending done"},
+    )
+
+
+def sensitivity_empty(
+    sc: Scenario, metrics: tuple[str, ...], method: str, n: int, seeds: int, levels: int, conf: float, attrs: Any
+) -> Any:
+    """The study's store before any point has run: the design ``U``, ``X``, results NaN, indices NaN."""
     import xarray as xr
 
-    data, coords = evaluation_vars(sc, res.evaluation)
-    data["U"] = (("point", "param"), res.U, {"long_name": "the design on the unit cube (CDF of each parameter)"})
-    long = {
-        "S1": "Sobol first-order index",
-        "ST": "Sobol total index",
-        "mu": "Morris mean elementary effect over the whole range",
-        "mu_star": "Morris mean absolute elementary effect over the whole range",
-        "sigma": "Morris std of the elementary effects",
-    }
-    for k, v in res.indices.items():
-        name = long.get(k, f"{long[k.removesuffix('_conf')]}: bootstrap half-width at {res.conf_level:g}")
-        data[k] = (("metric", "param"), v, {"long_name": name})
+    U, X = sensitivity_design(sc, method, n, levels)
+    ev = _empty_evaluation(X, metrics, sc.simulation.seed + np.arange(seeds))
+    data, coords = evaluation_vars(sc, ev)
+    data["true_params"][1][:] = np.nan
+    data["U"] = (("point", "param"), U, {"long_name": "the design on the unit cube (CDF of each parameter)"})
+    data["point_status"] = _status_var(len(X))
+    k = len(uncertainty.names(sc))
+    for key in SENSITIVITY_INDICES[method]:
+        name = SENSITIVITY_LONG_NAMES.get(key) or (
+            f"{SENSITIVITY_LONG_NAMES[key.removesuffix('_conf')]}: bootstrap half-width at {conf:g}"
+        )
+        data[key] = (("metric", "param"), np.full((len(metrics), k), np.nan), {"long_name": name})
     data["failed_points_filled"] = (
         ("metric",),
-        res.filled,
+        np.full(len(metrics), -1, np.int64),
         {"long_name": "points with a failed trial, given the metric's largest value over the design"},
     )
-    coords["metric"] = list(res.evaluation.metrics)
-    return xr.Dataset(data, coords=coords, attrs={**attrs, "method": res.method, "conf_level": res.conf_level})
+    coords["metric"] = list(metrics)
+    return xr.Dataset(data, coords=coords, attrs={**attrs, "method": method, "conf_level": conf, "complete": False})
+
+
+def sensitivity_finish(st: Any, res: SensitivityResult) -> None:
+    """Write the indices into the study's store and mark it complete."""
+    for key, v in res.indices.items():
+        st.put(key, v)
+    st.put("failed_points_filled", res.filled)
+    st.finish()
 
 
 def sensitivity_report(res: SensitivityResult) -> dict[str, Any]:
@@ -403,6 +530,47 @@ def corners(bounds: np.ndarray, limit: int = 1024) -> np.ndarray:
     return np.stack(np.meshgrid(*bounds, indexing="ij"), axis=-1).reshape(-1, k)
 
 
+@dataclass(frozen=True)
+class WorstCasePlan:
+    """The points of a worst-case study, in the store's order: ``runs`` generations of ``pop`` search points,
+    then the reference points (nominal, the box's corners, a uniform random sample of the search's size)."""
+
+    pop: int
+    runs: int
+    reference: np.ndarray  # (1 + corners + random, k)
+    n_corners: int
+
+    @property
+    def search_points(self) -> int:
+        return self.pop * self.runs
+
+    @property
+    def n_random(self) -> int:
+        return self.search_points
+
+    @property
+    def points(self) -> int:
+        return self.search_points + len(self.reference)
+
+    def sources(self) -> list[str]:
+        """What evaluates each point: 'generation g', 'nominal', 'corner' or 'random'."""
+        out = [f"generation {g}" for g in range(self.runs) for _ in range(self.pop)]
+        return out + ["nominal"] + ["corner"] * self.n_corners + ["random"] * self.n_random
+
+
+def worst_case_plan(sc: Scenario, budget: int) -> WorstCasePlan:
+    """The study's points (:class:`WorstCasePlan`); the reference points are fixed by ``simulation.seed``."""
+    bounds = sc.uncertain_bounds()
+    k = bounds.shape[0]
+    pop = population_size(k, budget)
+    runs = budget // pop  # the initial population and budget // pop - 1 generations (de_search)
+    rng = np.random.default_rng([sc.simulation.seed, 14])
+    random = bounds[:, 0] + rng.random((pop * runs, k)) * (bounds[:, 1] - bounds[:, 0])
+    corner = corners(bounds)
+    reference = np.concatenate([sc.uncertain_nominal()[None, :], corner, random])
+    return WorstCasePlan(pop, runs, reference, len(corner))
+
+
 @dataclass
 class WorstCase:
     """The worst-case search on a scenario and what it is compared with."""
@@ -415,11 +583,11 @@ class WorstCase:
     reference: Evaluation  # nominal, corners, random sample, in that order
     n_corners: int
     seeds: int
+    n_random: int = 0
 
     def _slice(self, what: str) -> slice:
-        n_random = self.search.evaluations
         return {"nominal": slice(0, 1), "corners": slice(1, 1 + self.n_corners)}.get(
-            what, slice(1 + self.n_corners, 1 + self.n_corners + n_random)
+            what, slice(1 + self.n_corners, 1 + self.n_corners + self.n_random)
         )
 
     def values(self, what: str) -> np.ndarray:
@@ -431,28 +599,48 @@ class WorstCase:
         return self.reference.X[self._slice(what)]
 
 
-def worst_case_search(sc: Scenario, metric: str, seeds: int = 4, budget: int = 200, **run: Any) -> WorstCase:
+def worst_case_search(
+    sc: Scenario, metric: str, seeds: int = 4, budget: int = 200, book: Book | None = None, **run: Any
+) -> WorstCase:
     """The box point that maximises ``metric`` (seed-averaged, common seeds), by :func:`de_search`.
 
-    Also evaluates, in one batch, the nominal point, the box's corners (up to 2^10) and a uniform random
-    sample of the box with as many points as the search evaluated (the same closed-loop budget).
+    Then evaluates the nominal point, the box's corners (up to 2^10) and a uniform random sample of the
+    box with as many points as the search's budget (the same closed-loop budget). ``book``: the points are
+    the store's, in :class:`WorstCasePlan`'s order; a generation found in the store is read back, so that
+    the search replays to where it stopped (every generation is a function of the seed and the values
+    before it) and goes on from there.
     """
     names = uncertainty.names(sc)
     bounds = sc.uncertain_bounds()
+    plan = worst_case_plan(sc, budget)
     searched: list[Evaluation] = []
+    S = plan.search_points
+    if book is not None:
+        book.points_total, book.generations = plan.points, plan.runs
+        batches = [(g, g * plan.pop + np.arange(plan.pop)) for g in range(plan.runs)]
+        book.start(
+            [*batches, (plan.runs, S + np.arange(len(plan.reference)))],
+            seeds,
+            run.get("executor"),
+            run.get("workers", 1),
+        )
 
     def objective(X: np.ndarray) -> np.ndarray:
-        ev = evaluate(sc, X, (metric,), seeds, **run)
+        g = len(searched)
+        if len(X) != plan.pop or g >= plan.runs:
+            raise RuntimeError(
+                f"the search asked for {len(X)} points in call {g + 1}; the plan is {plan.runs} x {plan.pop}"
+            )
+        ev = evaluate(sc, X, (metric,), seeds, book=book, offset=g * plan.pop, batch=g, **run)
         searched.append(ev)
+        if book is not None:
+            book.generation = g + 1
+            book.report()
         return ev.mean[:, 0]
 
     search = de_search(objective, bounds, budget, seed=sc.simulation.seed)
-    rng = np.random.default_rng([sc.simulation.seed, 14])
-    random = bounds[:, 0] + rng.random((search.evaluations, len(names))) * (bounds[:, 1] - bounds[:, 0])
-    corner = corners(bounds)
-    nominal = sc.uncertain_nominal()[None, :]
-    reference = evaluate(sc, np.concatenate([nominal, corner, random]), (metric,), seeds, **run)
-    return WorstCase(metric, names, bounds, search, searched, reference, len(corner), seeds)
+    reference = evaluate(sc, plan.reference, (metric,), seeds, book=book, offset=S, batch=plan.runs, **run)
+    return WorstCase(metric, names, bounds, search, searched, reference, plan.n_corners, seeds, plan.n_random)
 
 
 def certificate_at(sc: Scenario, x: np.ndarray, n: int = 2000, seed: int = 0) -> dict[str, Any]:
@@ -535,28 +723,39 @@ def worst_case_report(wc: WorstCase) -> dict[str, Any]:
     return out
 
 
-def worst_case_dataset(sc: Scenario, wc: WorstCase, attrs: dict[str, Any]) -> Any:
-    """Every evaluated point (search generations, nominal, corners, random sample) as an xarray Dataset."""
+def worst_case_empty(sc: Scenario, plan: WorstCasePlan, metric: str, seeds: int, attrs: dict[str, Any]) -> Any:
+    """The study's store before any point has run: every point's place and source, results NaN."""
     import xarray as xr
 
-    parts = [*wc.searched, wc.reference]
-    X = np.concatenate([e.X for e in parts])
-    merged = Evaluation(
-        X,
-        parts[0].metrics,
-        parts[0].seeds,
-        np.concatenate([e.values for e in parts]),
-        np.concatenate([e.failure for e in parts]),
-        sum(e.wall_time_s for e in parts),
-    )
-    data, coords = evaluation_vars(sc, merged)
-    source = [f"generation {g}" for g, e in enumerate(wc.searched) for _ in range(len(e.X))]
-    source += ["nominal"] + ["corner"] * wc.n_corners + ["random"] * int(wc.search.evaluations)
-    coords["source"] = (("point",), np.asarray(source, dtype=object), {"long_name": "what evaluated the point"})
+    k = len(uncertainty.names(sc))
+    X = np.full((plan.points, k), np.nan)
+    data, coords = evaluation_vars(sc, _empty_evaluation(X, (metric,), sc.simulation.seed + np.arange(seeds)))
+    data["true_params"][1][:] = np.nan
+    data["point_status"] = _status_var(plan.points)
+    sources = np.asarray(plan.sources(), dtype=object)
+    coords["source"] = (("point",), sources, {"long_name": "what evaluated the point"})
+    G = plan.runs
+    data["history_best"] = (("generation",), np.full(G, np.nan), {"long_name": f"best {metric} so far"})
+    data["history_best_x"] = (("generation", "param"), np.full((G, k), np.nan), {"long_name": "best point so far"})
+    data["history_evaluations"] = (("generation",), np.zeros(G, np.int64), {"long_name": "points so far"})
+    data["worst_x"] = (("param",), np.full(k, np.nan), {"long_name": f"the point that maximises {metric}"})
+    coords["generation"] = np.arange(G)
+    return xr.Dataset(data, coords=coords, attrs={**attrs, "metric": metric, "complete": False})
+
+
+def worst_case_finish(st: Any, wc: WorstCase, report_json: str) -> None:
+    """Write the search's history and result into the study's store and mark it complete."""
     h = wc.search.history
-    data["history_best"] = (("generation",), np.asarray(h["best"]), {"long_name": f"best {wc.metric} so far"})
-    data["history_best_x"] = (("generation", "param"), np.asarray(h["best_x"]), {"long_name": "best point so far"})
-    data["history_evaluations"] = (("generation",), np.asarray(h["evaluations"]), {"long_name": "points so far"})
-    data["worst_x"] = (("param",), wc.search.x, {"long_name": f"the point that maximises {wc.metric}"})
-    coords["generation"] = np.asarray(h["generation"])
-    return xr.Dataset(data, coords=coords, attrs={**attrs, "metric": wc.metric, "search_best_value": wc.search.value})
+    n = len(h["best"])
+    G = st.arrays["history_best"].shape[0]
+    best = np.full(G, np.nan)
+    best[:n] = h["best"]
+    best_x = np.full((G, len(wc.names)), np.nan)
+    best_x[:n] = np.asarray(h["best_x"])
+    evals = np.zeros(G, np.int64)
+    evals[:n] = h["evaluations"]
+    st.put("history_best", best)
+    st.put("history_best_x", best_x)
+    st.put("history_evaluations", evals)
+    st.put("worst_x", wc.search.x)
+    st.finish(search_best_value=wc.search.value, report_json=report_json)

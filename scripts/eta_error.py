@@ -53,9 +53,11 @@ def measure(workers: int, duration: float, trials: int, task_trials: int) -> lis
     """Per third: (points done, actual time left [s], rich's estimate [s], Eta's estimate [s])."""
     with tempfile.TemporaryDirectory() as tmp:
         path = Path(tmp) / "eta.yaml"
-        path.write_text(SWEEP.format(
+        path.write_text(
+            SWEEP.format(
                 base=ROOT / "configs" / "both_sensors.yaml", duration=duration, trials=trials, task_trials=task_trials
-            ))
+            )
+        )
         resolved = sweep.load_sweep(path)
         bar = Progress(disable=True)
         task = bar.add_task("eta", total=resolved.trial_steps)

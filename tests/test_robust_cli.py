@@ -217,7 +217,9 @@ def test_both_commands_on_jax_agree_with_numpy(tmp_path: Path) -> None:
 
 
 @pytest.mark.parametrize("command", ["sensitivity", "worst-case"])
-def test_sigint_stops_a_study_with_exit_130_and_writes_nothing(tmp_path: Path, command: str) -> None:
+def test_sigint_stops_a_study_with_exit_130_and_keeps_only_its_store(tmp_path: Path, command: str) -> None:
+    """The store holds the finished tasks, marked incomplete (tests/test_study_resume.py resumes it); no figure
+    or worst.yaml is written before the study has finished."""
     import signal
     import time
 
@@ -236,7 +238,11 @@ def test_sigint_stops_a_study_with_exit_130_and_writes_nothing(tmp_path: Path, c
     _, err = proc.communicate(timeout=60)
     assert proc.returncode == 130, err
     assert "Traceback" not in err and "interrupted" in err, err
-    assert not any(out.glob("*.zarr")) and not any(out.glob("*.yaml"))
+    assert not any(out.glob("*.yaml")) and not any(out.glob("*.png"))
+    import xarray as xr
+
+    for store in out.glob("*.zarr"):
+        assert xr.open_zarr(store).attrs["complete"] is False
 
 
 def test_failed_points_are_counted_filled_and_a_failed_worst_case_replays_as_failed(tmp_path: Path) -> None:
