@@ -31,8 +31,7 @@ class Eta:
     """The time left of ``total`` units of work [s], from the updates of the units done.
 
     The first :meth:`update` is the baseline (work done before it, e.g. points of a resumed sweep, and
-    its time are not extrapolated; the first units done may move its time on, see ``busy_s``); each later
-    one sets the estimated finish time
+    its time are not extrapolated); each later one sets the estimated finish time
     ``t0 + (t - t0) (total - done0) / (done - done0)``, which :meth:`remaining` counts down to.
     """
 
@@ -44,21 +43,14 @@ class Eta:
         self.done = 0.0
         self.finish: float | None = None
 
-    def update(self, done: float, busy_s: float | None = None) -> None:
-        """``done`` units are finished now (cumulative, including those before the first update).
-
-        ``busy_s``: with the first units done since the baseline, how long they took to compute [s] (a
-        task's wall time on its worker): the time before that (workers starting, imports, JAX compiling
-        on the first task) is then left out, as it is not spent again per unit.
-        """
+    def update(self, done: float) -> None:
+        """``done`` units are finished now (cumulative, including those before the first update)."""
         now = self.clock()
         self.done = float(done)
         if self.t0 is None:
             self.t0, self.done0 = now, self.done
             return
         work = self.done - self.done0
-        if work > 0 and self.finish is None and busy_s is not None:
-            self.t0 = max(self.t0, now - busy_s)
         if work > 0:
             self.finish = self.t0 + (now - self.t0) * (self.total - self.done0) / work
 

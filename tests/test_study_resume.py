@@ -9,7 +9,6 @@ attribute but the provenance of the run: when and by which command line it was c
 from __future__ import annotations
 
 import json
-import os
 import signal
 import subprocess
 import sys
