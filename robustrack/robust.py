@@ -562,8 +562,11 @@ def worst_case_plan(sc: Scenario, budget: int) -> WorstCasePlan:
     """The study's points (:class:`WorstCasePlan`); the reference points are fixed by ``simulation.seed``."""
     bounds = sc.uncertain_bounds()
     k = bounds.shape[0]
+    # de_search: the initial population and budget // pop - 1 generations, each of scipy's population size,
+    # which is at least 5 (differential_evolution's num_population_members = max(5, popsize k)).
     pop = population_size(k, budget)
-    runs = budget // pop  # the initial population and budget // pop - 1 generations (de_search)
+    runs = budget // pop
+    pop = max(5, (pop // k) * k)
     rng = np.random.default_rng([sc.simulation.seed, 14])
     random = bounds[:, 0] + rng.random((pop * runs, k)) * (bounds[:, 1] - bounds[:, 0])
     corner = corners(bounds)
