@@ -1033,6 +1033,11 @@ def sensitivity_command(
     """Global sensitivity of closed-loop metrics to the uncertain parameters (Sobol or Morris, SALib).
 
     Writes DIR/sensitivity.zarr (the design, every trial's metrics, the indices) and DIR/sensitivity.png.
+    The store is written as tasks finish; after Ctrl-C the same command goes on from there.
+
+    Run time of the defaults (Sobol n = 64, 5 parameters: 448 points x 4 seeds x 100 s), numpy in one
+    process: about 9 min on 2 idle cores, 26 min with them shared (extrapolated from measured parts,
+    docs/robustness.md).
 
     Examples:
 
@@ -1128,6 +1133,11 @@ def worst_case_command(
     Each generation is one batched closed-loop run; the same budget of random points and the box's corners
     are evaluated beside it. Writes DIR/worst.yaml (replay: robustrack run DIR/worst.yaml), DIR/worst_case.zarr
     (every point evaluated), DIR/convergence.png and DIR/tracking.png (worst case against nominal).
+    The store is written as tasks finish; after Ctrl-C the same command goes on from there.
+
+    Run time of the defaults (--seeds 4 --budget 200, 5 parameters, 100 s: 1732 closed-loop trials),
+    numpy in one process: about 15 min on 2 idle cores, 37 min with them shared (extrapolated from
+    measured parts, docs/robustness.md); --duration 20 --seeds 2 --budget 100 takes about a minute.
 
     Examples:
 
