@@ -4,10 +4,11 @@
 
 Runs configs/sweeps/noise.yaml (the paper's three sensor groups x 5 noise levels = 15 points) shortened to
 ``--duration`` seconds, by default as robustrack cuts it into tasks (4 tasks of 80 to 160 trials on 2
-workers: the case of issue 19), or ``--task-trials 16 --trials 16`` (one point a task), on a local Dask
-cluster, feeding every progress update of robustrack.sweep.run_sweep
-both to a rich progress task (its TimeRemainingColumn's estimate, ``task.time_remaining``) and to
-robustrack.eta.Eta (the bars' estimate now). At the first update with at least 1/3 and 2/3 of the
+workers: the case of issue 19), or ``--task-trials 16 --trials 16`` (one point a task), or with
+``--one-group`` 15 noise levels of the both-sensor group (tasks of equal cost), on a local Dask cluster,
+feeding every progress update of robustrack.sweep.run_sweep both to a rich progress task (its
+TimeRemainingColumn's estimate, ``task.time_remaining``) and to robustrack.eta.ScheduleEta (the bars'
+estimate now, as the CLI feeds it). At the first update with at least 1/3 and 2/3 of the
 points done it prints both estimates beside the time the sweep then actually took to finish.
 """
 
@@ -38,25 +39,32 @@ axes:
     paths:
       sensors.position.std_m: 0.05
       sensors.joint.std_rad: 0.01
-  - name: sensor_group
+{groups}"""
+GROUPS = """  - name: sensor_group
     values: [both, position_only, joint_only]
     paths:
       sensors.joint.enabled: [true, false, true]
       sensors.position.enabled: [true, true, false]
 """
+#: --one-group: 15 noise levels of the both-sensor group, tasks of equal cost.
+ONE_GROUP = ("[0.25, 0.5, 1.0, 2.0, 4.0]", "[0.25, 0.35, 0.5, 0.7, 1.0, 1.4, 2.0, 2.8, 4.0, 5.6, 8, 11, 16, 22, 32]")
 
 
 Row = tuple[str, float, float | None, float | None]
 
 
-def measure(workers: int, duration: float, trials: int, task_trials: int) -> list[Row]:
+def measure(workers: int, duration: float, trials: int, task_trials: int, one_group: bool = False) -> list[Row]:
     """Per third: (points done, actual time left [s], rich's estimate [s], Eta's estimate [s])."""
     with tempfile.TemporaryDirectory() as tmp:
         path = Path(tmp) / "eta.yaml"
         path.write_text(
             SWEEP.format(
-                base=ROOT / "configs" / "both_sensors.yaml", duration=duration, trials=trials, task_trials=task_trials
-            )
+                base=ROOT / "configs" / "both_sensors.yaml",
+                duration=duration,
+                trials=trials,
+                task_trials=task_trials,
+                groups="" if one_group else GROUPS,
+            ).replace(*ONE_GROUP if one_group else ("", ""))
         )
         resolved = sweep.load_sweep(path)
         bar = Progress(disable=True)
@@ -90,10 +98,13 @@ def main() -> None:
     parser.add_argument("--trials", type=int, default=32, help="trials per point")
     parser.add_argument("--task-trials", type=int, default=1024, help="most trials in a task")
     parser.add_argument("--repeat", type=int, default=1)
+    parser.add_argument("--one-group", action="store_true", help="15 noise levels of one sensor group")
     args = parser.parse_args()
     print("points  actual left [s]  rich (before) [s]  robustrack.eta (after) [s]")
     for _ in range(args.repeat):
-        for done, actual, before, after in measure(args.workers, args.duration, args.trials, args.task_trials):
+        for done, actual, before, after in measure(
+            args.workers, args.duration, args.trials, args.task_trials, args.one_group
+        ):
             b = "-" if before is None else f"{before:.1f}"
             a = "-" if after is None else f"{after:.1f}"
             print(f"{done:>6}  {actual:15.1f}  {b:>17}  {a:>26}")
