@@ -277,6 +277,28 @@ def test_task_order_does_not_change_the_dataset(small: sweep.ResolvedSweep, tmp_
     assert_same_results(sweep.open_store(tmp_path / "a.zarr"), sweep.open_store(tmp_path / "b.zarr"))
 
 
+def test_progress_names_each_task_once_with_its_busy_time_for_the_time_left(
+    small: sweep.ResolvedSweep, tmp_path: Path
+) -> None:
+    """The bar's ScheduleEta is fed (task index, busy time) per finished task: every task once, times > 0."""
+    from robustrack.eta import ScheduleEta
+
+    counts: list[int] = []
+    with ThreadPoolExecutor(2) as ex:
+        prog = sweep.run_sweep(
+            small, tmp_path / "a.zarr", ex, progress=lambda p: counts.append(len(p.finished)), workers=2
+        )
+    assert sum(prog.task_steps) == small.trial_steps and len(prog.task_steps) > 1
+    assert sorted(i for i, _ in prog.finished) == list(range(len(prog.task_steps)))
+    assert all(busy > 0 for _, busy in prog.finished) and counts == sorted(counts) and counts[-1] == len(prog.finished)
+    eta = ScheduleEta([(0, n) for n in prog.task_steps], 2)
+    eta.begin()
+    eta.sync(prog.finished[:1])
+    assert eta.remaining() is not None and eta.remaining() > 0
+    eta.sync(prog.finished)
+    assert eta.remaining() == 0.0
+
+
 def test_interrupted_sweep_resumes_with_only_the_missing_points(small: sweep.ResolvedSweep, tmp_path: Path) -> None:
     with ThreadPoolExecutor(1) as ex:
         sweep.run_sweep(small, tmp_path / "whole.zarr", ex)
