@@ -216,6 +216,31 @@ BUGS = [
         '"full estimate covariance", "filter"),',
         "the full covariance P registered as returned by every filter run",
     ),
+    # Studies that resume and time left that is right (issue 19 item 3, problem 6).
+    Bug(
+        "robustrack/eta.py",
+        "if running >= self.workers:",
+        "if running > self.workers:",
+        "the time left lays out one task more than there are workers",
+    ),
+    Bug(
+        "robustrack/sweep.py",
+        "prog.finished.append((i, _collect(",
+        "prog.finished.append((0, _collect(",
+        "the sweep reports every finished task as its first to the time left",
+    ),
+    Bug(
+        "robustrack/robust.py",
+        "values[cached], failure[cached] = book.store.read(index[cached], X[cached])",
+        "book.store.read(index[cached], X[cached])",
+        "a resumed study does not read back the values its store holds",
+    ),
+    Bug(
+        "robustrack/robust.py",
+        "book.store.write(index[g], X[g], values[g], failure[g],",
+        "book.store.write(g, X[g], values[g], failure[g],",
+        "a study writes a batch's points at the batch's own indices, not the study's",
+    ),
 ]
 
 
