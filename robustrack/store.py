@@ -44,7 +44,6 @@ __all__ = [
     "open_dataset",
     "open_for",
     "sweep_text",
-    "write_study",
 ]
 
 STORE_FORMAT = 1
@@ -347,17 +346,3 @@ def study_attrs(kind: str, scenario_yaml: str, source: str, command: str, backen
         "command": command,
         "history": f"{now}: {command}",
     }
-
-
-def write_study(ds: Any, path: Path) -> None:
-    """Write a study's Dataset whole (Zarr v2, consolidated) via ``PATH.partial``; replaces only a study store."""
-    path = Path(path)
-    check_study(path)
-    partial = path.with_name(path.name + ".partial")
-    if partial.exists():
-        shutil.rmtree(partial)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    ds.to_zarr(str(partial), mode="w", zarr_format=2, consolidated=True)
-    if path.exists():
-        shutil.rmtree(path)
-    partial.rename(path)
