@@ -23,7 +23,7 @@ from rich.console import Console
 from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn, TimeRemainingColumn
 from rich.table import Table
 
-from robustrack import __version__, interrupt, jsonout
+from robustrack import __version__, interrupt, jsonout, outnames
 from robustrack.config import SEED_LIMIT, Scenario, ScenarioError, load_scenario
 from robustrack.outpath import OutputError, WriteError, printable
 
@@ -230,7 +230,10 @@ def _progress(name: str, sc: Scenario) -> tuple[Progress, Callable[[int], None]]
 @app.command()
 def run(
     scenario: Annotated[Path | None, typer.Argument(help="scenario YAML file; none: the paper's default")] = None,
-    out: Annotated[Path | None, typer.Option(help="HDF5 log path [default: results/<scenario>.h5]")] = None,
+    out: Annotated[
+        Path | None,
+        typer.Option(help="HDF5 log path [default: results/<scenario>.h5 for configs/<scenario>.yaml, else beside it]"),
+    ] = None,
     duration: Annotated[float | None, typer.Option(help="override simulation.duration_s [s]")] = None,
     trials: Annotated[int | None, typer.Option(help="override simulation.trials")] = None,
     seed: Annotated[int | None, typer.Option(help="override simulation.seed")] = None,
@@ -280,13 +283,17 @@ def run(
         except ScenarioError as exc:
             _fail(str(exc).replace("<overrides>", f"{scenario or '<default>'} with command-line overrides"))
     name = scenario.stem if scenario is not None else "paper"
-    log_path = None if no_log else (out or Path("results") / f"{name}.h5")
+    log_path = None if no_log else (out or outnames.log_path(scenario))
     progress, on_progress = _progress(name, sc)
     state = {"committed": False}
 
     def work() -> dict[str, Any]:
-        from robustrack.runner import execute  # scipy's import in the work thread: signals seen at once
+        # scipy's import in the work thread: signals seen at once
+        from robustrack.runner import execute, large_log_warning
 
+        warning = large_log_warning(sc, log_path)
+        if warning is not None:  # before any simulation: Ctrl-C now costs nothing
+            err_console.print(warning, markup=False, soft_wrap=True)
         with progress, interrupt.on_hard_exit(progress.stop):
             report = execute(
                 sc,
@@ -340,7 +347,10 @@ def _print_run(report: dict[str, Any], log_path: Path | None) -> None:
     if r.get("xla_flags_skipped"):
         show("XLA flags not set: " + ", ".join(r["xla_flags_skipped"]))
     if log_path is not None:
-        show(f"log: {log_path}")
+        from robustrack.runner import fmt_bytes
+
+        size = log_path.stat().st_size if log_path.is_file() else None
+        show(f"log: {log_path}" + (f" ({fmt_bytes(size)})" if size is not None else ""))
     for i, s in enumerate(report["per_trial"]):
         if s["status"] != "ok":
             err_console.print(f"trial {i} failed: {s['status']}", markup=False)
@@ -426,15 +436,15 @@ def _check_gain_options(
         _fail(f"--min-damping: {min_damping} must be a damping ratio strictly between 0 and 1")
 
 
-def _check_out(check: str | None, out: Path | None) -> Path:
-    """The gain file to write: --out, else results/gain.yaml, or for --check a name that is not the synthesis's."""
+def _check_out(check: str | None, out: Path | None, scenario: Path | None) -> Path:
+    """The gain file to write: --out, else :func:`robustrack.outnames.gain_path` (--check never the synthesis's)."""
     from robustrack.log import is_gain_file
 
     if out is not None:
         return out
+    default = outnames.gain_path(scenario, check)
     if check is None:
-        return Path("results/gain.yaml")
-    default = Path("results") / ("paper_gain.yaml" if check == "paper" else f"{Path(check).stem}_check.yaml")
+        return default
     if default.is_file() and is_gain_file(default) and "kind: synthesised" in default.read_text(errors="replace"):
         _fail(f"{default} holds a synthesised gain; --check does not replace it unless --out names it")
     return default
@@ -447,7 +457,8 @@ def synth_gain(
         Path | None,
         typer.Option(
             help="gain file to write (YAML); the pole cloud goes beside it [default: results/gain.yaml; with "
-            "--check: results/paper_gain.yaml or results/<FILE>_check.yaml]"
+            "--check: results/paper_gain.yaml or results/<FILE>_check.yaml; for a SCENARIO the same names after "
+            "'<SCENARIO>_', e.g. results/three_link_gain.yaml for configs/three_link.yaml]"
         ),
     ] = None,
     samples: Annotated[int, typer.Option(help="Monte Carlo samples of the uncertain input matrix, 10 .. 1e6")] = 10_000,
@@ -525,7 +536,7 @@ def synth_gain(
                 given = np.asarray(load_gain_file(Path(check))["K"])
             except ValueError as exc:
                 _fail(f"--check: {exc}")
-        gain_path = paths["out"] = _check_out(check, out)
+        gain_path = paths["out"] = _check_out(check, out, scenario)
         poles_path = paths["poles"] = gain_path.with_name(gain_path.stem + ".poles.h5")
         # Both outputs checked before the synthesis; written (locked partial, rename) only when certified.
         check_path(gain_path, is_gain_file, "gain file")
@@ -640,15 +651,22 @@ def plot(
 
 @app.command()
 def reproduce(
-    out: Annotated[Path, typer.Option(help="output directory (logs, figures, report.md)")] = Path("results"),
+    out: Annotated[Path, typer.Option(help="output directory (logs, figures, report.md)")] = Path(
+        "results/reproduction"
+    ),
     trials: Annotated[int, typer.Option(min=1, max=100_000, help="Monte Carlo trials per sensor case")] = 20,
     duration: Annotated[float, typer.Option(help="simulated time per run [s]")] = 100.0,
     configs: Annotated[Path, typer.Option(help="directory holding the four case files")] = Path("configs"),
     backend: Annotated[str, typer.Option(help="auto, numpy or jax, as for 'run'")] = "auto",
+    force: Annotated[
+        bool, typer.Option("--force", help="replace the files of an earlier reproduction in --out")
+    ] = False,
 ) -> None:
     """Reproduce the whole paper: gain, the four studies, every figure and a claims report.
 
-    Example: robustrack reproduce --duration 100 --trials 20   # writes results/report.md
+    It never replaces a file already in --out without --force (a second reproduction is refused at once).
+
+    Example: robustrack reproduce --duration 100 --trials 20   # writes results/reproduction/report.md
     """
     if backend not in ("auto", "numpy", "jax"):
         _fail(f"--backend: '{backend}' is not one of auto, numpy, jax")
@@ -667,7 +685,14 @@ def reproduce(
             names = ", ".join(m + ".yaml" for m in missing)
             _fail(f"{printable(configs)}: missing case file(s) {names} (run from the repository)")
         return run_all(
-            out, configs, trials, duration, say=lambda m: err_console.print(m, markup=False), done=done, backend=backend
+            out,
+            configs,
+            trials,
+            duration,
+            say=lambda m: err_console.print(m, markup=False),
+            done=done,
+            backend=backend,
+            force=force,
         )
 
     def message() -> str:

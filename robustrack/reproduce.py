@@ -16,7 +16,7 @@ from robustrack import control, gain, reference
 from robustrack.config import PARAM_NAMES, Scenario, ScenarioError, load_scenario
 from robustrack.layout import StateLayout
 from robustrack.log import write_gain_file, write_pole_cloud, write_text_atomic
-from robustrack.outpath import check, claim, looks_like
+from robustrack.outpath import OutputError, check, claim, looks_like, printable
 from robustrack.plot import plot_files
 from robustrack.runner import execute
 
@@ -27,6 +27,7 @@ CASES = ("perfect", "both_sensors", "position_only", "joint_only")
 NOTES_NOMINAL = (-2.958, -0.436, -0.322)
 
 Row = tuple[str, str, str, str]
+_is_report = looks_like(b"# robustrack: reproduction of the paper")
 
 
 def _med(report: dict[str, Any], key: str) -> float:
@@ -355,16 +356,17 @@ def reproduce(
     say: Callable[[str], None] = print,
     done: list[Path] | None = None,
     backend: str = "numpy",
+    force: bool = False,
 ) -> tuple[Path, list[Row]]:
     """Synthesise the gain, run the four cases, plot everything, write ``out/report.md``.
 
     Every output is checked and locked before the work (robustrack.outpath);
-    ``done`` collects the outputs completed so far, so an interrupted call can
-    say which they are.
+    one that exists already is an OutputError unless ``force`` (an earlier
+    reproduction is never replaced unasked). ``done`` collects the outputs
+    completed so far, so an interrupted call can say which they are.
     """
     done = [] if done is None else done
     report = out / "report.md"
-    is_report = looks_like(b"# robustrack: reproduction of the paper")
     # Every case's scenario validated, and every output checked, before anything is written or run.
     scenarios = {}
     for case in CASES:
@@ -379,8 +381,8 @@ def reproduce(
             scenarios[case] = (path, sc.with_overrides(simulation={"trials": n, "duration_s": duration}))
         except ScenarioError as exc:
             raise ScenarioError(str(path), [(f"--trials/--duration: {f}", r) for f, r in exc.problems]) from None
-    _check_outputs(out, scenarios)
-    with claim(report, is_report, "report"):  # held for the whole run: a second reproduce here is refused
+    _check_outputs(out, scenarios, force)
+    with claim(report, _is_report, "report"):  # held for the whole run: a second reproduce here is refused
         base = Scenario()
         say("synth-gain: default synthesis and the paper's K")
         synth, synth_poles = gain.design(base)
@@ -399,31 +401,43 @@ def reproduce(
         figures = plot_files([*logs, out / "gain.yaml", out / "paper_gain.yaml"], out / "figures", written=done)
         rows = claims(runs, paper, base.prior_std()[StateLayout.from_scenario(base).n_joint_state :], duration, base)
         text = _report_md(rows, runs, figures, out, trials, duration, synth)
-    write_text_atomic(report, text, is_report, "report")
+    write_text_atomic(report, text, _is_report, "report")
     done.append(report)
     return report, rows
 
 
-def _check_outputs(out: Path, scenarios: dict[str, tuple[Path, Scenario]]) -> None:
-    """Every file reproduce will write, checked first: a foreign file anywhere costs no work."""
+def _check_outputs(out: Path, scenarios: dict[str, tuple[Path, Scenario]], force: bool = False) -> None:
+    """Every file reproduce will write, checked first: a foreign file anywhere, or without ``force`` any file, costs
+    no work."""
     from robustrack.log import is_gain_file, is_log
     from robustrack.plot import _is_figure
 
+    outputs: list[tuple[Path, Callable[[Path], bool], str]] = [(out / "report.md", _is_report, "report")]
     for name in ("gain", "paper_gain"):
-        check(out / f"{name}.yaml", is_gain_file, "gain file")
-        check(out / f"{name}.poles.h5", is_log, "pole-cloud file")
-        check(out / "figures" / f"{name}_pole_cloud.png", _is_figure, "figure")
+        outputs += [
+            (out / f"{name}.yaml", is_gain_file, "gain file"),
+            (out / f"{name}.poles.h5", is_log, "pole-cloud file"),
+            (out / "figures" / f"{name}_pole_cloud.png", _is_figure, "figure"),
+        ]
     for case, (_, sc) in scenarios.items():
-        check(out / f"{case}.h5", is_log, "log")
+        outputs.append((out / f"{case}.h5", is_log, "log"))
         stems = ["tracking"] + (
             ["position_errors", "joint_estimation_errors", "parameters", "nees"]
             + (["spread"] if sc.simulation.trials > 1 else [])
             if sc.mode == "filter"
             else []
         )
-        for stem in stems:
-            check(out / "figures" / f"{case}_{stem}.png", _is_figure, "figure")
-    check(out / "figures" / "comparison.png", _is_figure, "figure")
+        outputs += [(out / "figures" / f"{case}_{stem}.png", _is_figure, "figure") for stem in stems]
+    outputs.append((out / "figures" / "comparison.png", _is_figure, "figure"))
+    for path, ours, what in outputs:
+        check(path, ours, what)
+    there = [p for p, _, _ in outputs if p.is_file()]
+    if there and not force:
+        names = ", ".join(str(p.relative_to(out)) for p in there[:3]) + f" and {len(there) - 3} more" * (len(there) > 3)
+        raise OutputError(
+            f"{printable(out)}: holds {len(there)} file(s) of an earlier reproduction ({names}); --force "
+            "replaces them, --out DIR writes elsewhere"
+        )
 
 
 def _write_gain(out: Path, name: str, report: dict[str, Any], poles: np.ndarray, done: list[Path]) -> None:

@@ -21,7 +21,15 @@ from robustrack.log import LogWriter
 from robustrack.metrics import MetricsAccumulator, summarise, to_arrays
 from robustrack.outpath import OutputError, free_bytes
 
-__all__ = ["MemberResult", "choose_backend", "execute", "log_size_estimate_bytes", "metrics_batch"]
+__all__ = [
+    "MemberResult",
+    "choose_backend",
+    "execute",
+    "fmt_bytes",
+    "large_log_warning",
+    "log_size_estimate_bytes",
+    "metrics_batch",
+]
 
 #: Cost model of the backend choice, measured on this project's 2-core VM (docs/performance.md): numpy's per-step
 #: floor and per-trial-step cost, JAX's start-up with a warm compilation cache and its per-trial-step cost [s].
@@ -65,6 +73,60 @@ def log_size_estimate_bytes(scenario: Scenario) -> int:
 
 #: A log is refused before the run only when even this compression ratio would not let it fit.
 BEST_COMPRESSION = 0.25
+#: Written size over :func:`log_size_estimate_bytes` as measured: 0.75 for the paper's both-sensor case
+#: (1000 trials x 100 s at stride 1: 2.15 GB of 2.88), 0.87 for the 3-link arm (20 trials: 64.5 of 74.2 MB).
+TYPICAL_COMPRESSION = 0.8
+#: A run whose log would be larger than this [bytes] says so, with the options that shrink it, before it starts.
+LARGE_LOG_BYTES = 1e9
+
+
+def fmt_bytes(n: float) -> str:
+    """A size for people: '2.3 GB', '210 MB', '35 kB' (powers of 1000, as disks are sold)."""
+    for unit, scale in (("GB", 1e9), ("MB", 1e6), ("kB", 1e3)):
+        if n >= scale:
+            return f"{n / scale:.2g} {unit}" if n < 10 * scale else f"{n / scale:.0f} {unit}"
+    return f"{n:.0f} B"
+
+
+def _stride_under(scenario: Scenario, limit: float) -> int:
+    """The smallest stride of 1, 2, 5 x 10^k that takes the log below ``limit`` [bytes] (at least twice the current)."""
+    sim = scenario.simulation
+    for k in range(12):
+        for m in (1, 2, 5):
+            stride = m * 10**k
+            if stride <= sim.log_every or stride > max(sim.n_steps, 1):
+                continue
+            smaller = scenario.with_overrides(simulation={"log_every": stride})
+            if log_size_estimate_bytes(smaller) * TYPICAL_COMPRESSION <= limit:
+                return stride
+    return max(sim.n_steps, 1)
+
+
+def large_log_warning(scenario: Scenario, out: Path | None, limit: float | None = None) -> str | None:
+    """One line when the run's log would exceed ``limit`` [bytes] (:data:`LARGE_LOG_BYTES`): its predicted size and
+    what shrinks it, else None.
+
+    A warning, not a refusal: the run asked for this log (the disk check refuses one that cannot fit), and
+    the line comes before any simulation, so Ctrl-C then costs nothing.
+    """
+    if out is None:
+        return None
+    sim = scenario.simulation
+    limit = LARGE_LOG_BYTES if limit is None else limit
+    size = log_size_estimate_bytes(scenario) * TYPICAL_COMPRESSION
+    if size <= limit:
+        return None
+    stride = _stride_under(scenario, limit)
+    smaller = log_size_estimate_bytes(scenario.with_overrides(simulation={"log_every": stride})) * TYPICAL_COMPRESSION
+    ways = [f"--log-every {stride} makes it about {fmt_bytes(smaller)}", "--no-log writes none"]
+    if not sim.log_float32:
+        ways.append("simulation.log_float32: true halves it")
+    if sim.log_full_covariance and scenario.mode == "filter":
+        ways.append("simulation.log_full_covariance: false drops the covariances")
+    return (
+        f"warning: the log {out} will take about {fmt_bytes(size)} ({sim.trials} trials x "
+        f"{(sim.n_steps + sim.log_every) // sim.log_every} records at stride {sim.log_every}); " + ", ".join(ways)
+    )
 
 
 def _check_disk(scenario: Scenario, out: Path) -> None:

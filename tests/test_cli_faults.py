@@ -660,7 +660,7 @@ def test_every_trial_failing_stops_the_run_early(tmp_path: Path) -> None:
 def test_help_shows_brackets_units_and_defaults() -> None:
     res = rr("run", "--help")
     assert res.returncode == 0
-    for text in ("[s]", "pip install 'robustrack[jax]'", "[default: results/<scenario>.h5]", "[default: auto]"):
+    for text in ("[s]", "pip install 'robustrack[jax]'", "[default: results/<scenario>.h5 for", "[default: auto]"):
         assert text in res.stdout, text
     version = rr("--version")
     assert version.returncode == 0 and version.stdout.startswith("robustrack ")
