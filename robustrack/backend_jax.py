@@ -36,7 +36,7 @@ from typing import Any
 
 import numpy as np
 
-from robustrack import closed_loop, driver, primitives, reference, ukf
+from robustrack import backend_costs, closed_loop, driver, primitives, reference, ukf
 from robustrack.config import Scenario
 from robustrack.trials_last import TrialsLast, unwrap
 
@@ -76,6 +76,14 @@ def host_devices() -> int:
 def cache_dir() -> Path:
     """The persistent compilation cache's folder (``ROBUSTRACK_JAX_CACHE`` overrides it)."""
     return Path(os.environ.get("ROBUSTRACK_JAX_CACHE", str(Path.home() / ".cache" / "robustrack" / "jax")))
+
+
+def _cache_files() -> set[str]:
+    """The chunk programs in the persistent compilation cache (JAX names each file after the jitted function)."""
+    try:
+        return {n for n in os.listdir(cache_dir()) if n.startswith("jit_run_chunk")}
+    except OSError:
+        return set()
 
 
 def _backend_started() -> bool:
@@ -218,7 +226,7 @@ def run_jax(
     per_device = BLOCK_PER_DEVICE if devs[0].platform == "cpu" else 1 << 20  # a GPU takes them all at once
     # Trials per device rounded up to a power of two: a new trial count seldom means a new shape,
     # so the persistent cache serves it instead of a fresh compilation (several seconds).
-    B = min(1 << (-(-T // D) - 1).bit_length(), per_device) * D
+    B = backend_costs.block_size(T, D, per_device)
     n_blocks = -(-T // B)
     Tp = n_blocks * B
     mesh = Mesh(np.asarray(devs), ("t",))
@@ -282,6 +290,8 @@ def run_jax(
 
     compiled = None
     compile_s = 0.0
+    # Where the program came from: compiled (a new file in the persistent cache), the cache, or this process.
+    program: dict[str, Any] = {"source": "process", "cache_file": None}
     # The primitives' forms are chosen when the step is traced (robustrack.primitives.PLATFORM_FORMS).
     forms = repr(primitives.forms()[primitives.platform(jnp)])
 
@@ -318,7 +328,12 @@ def run_jax(
                 # Everything the program depends on: chunk length, block size, devices, argument structure.
                 key = (S, B, tuple(str(d) for d in devs), jax.tree.structure(args), _avals(jax, args), forms)
                 t0 = time.perf_counter()
-                compiled = _COMPILED.get(key) or _COMPILED.setdefault(key, run_chunk.lower(*args).compile())
+                compiled = _COMPILED.get(key)
+                if compiled is None:
+                    before = _cache_files()
+                    compiled = _COMPILED.setdefault(key, run_chunk.lower(*args).compile())
+                    new = sorted(_cache_files() - before)
+                    program.update(source="compiled" if new else "cache", cache_file=new[0] if new else None)
                 compile_s = time.perf_counter() - t0
             carries[i], recs = compiled(params, carries[i], trial_blocks[i], xs, n_steps)
             parts.append(recs)
@@ -355,6 +370,10 @@ def run_jax(
         failure_step,
         {
             "compile_s": startup_s + compile_s,
+            "startup_s": startup_s,
+            "program_s": compile_s,
+            "program_source": program["source"],
+            "program_cache_file": program["cache_file"],
             "device": device_description(),
             "records_run": records_run,
             "xla_flags_skipped": list(FLAG_REPORT["skipped"]),

@@ -332,13 +332,20 @@ def run(
         _fail(f"every trial failed (see {see}){where}", code=EXIT_FAILED)
 
 
+def _jax_once(r: dict[str, Any]) -> str:
+    """JAX's one-off costs in words: its start-up, and where the program came from."""
+    how = {"compiled": "compiling the program", "cache": "loading the program from the compilation cache"}
+    if r.get("jax_program") not in how:
+        return f"JAX start-up and compile {r['compile_s']:.1f} s"
+    return f"JAX start-up {r['jax_startup_s']:.1f} s, {how[r['jax_program']]} {r['jax_program_s']:.1f} s"
+
+
 def _print_run(report: dict[str, Any], log_path: Path | None) -> None:
     show(summary_table(report))
     r = report["run"]
     line = (
         f"backend {r['backend']} ({r['backend_reason']}) on {r['device']}: wall time {r['wall_time_s']:.2f} s, "
-        f"{r['us_per_trial_step']:.3g} us per trial-step"
-        + (f" (JAX start-up and compile {r['compile_s']:.1f} s)" if r["compile_s"] else "")
+        f"{r['us_per_trial_step']:.3g} us per trial-step" + (f" ({_jax_once(r)})" if r["compile_s"] else "")
     )
     if r.get("nees_mean") is not None:
         lo, hi = r["nees_band_95"]

@@ -14,7 +14,7 @@ from typing import Any
 
 import numpy as np
 
-from robustrack import __version__, simulate
+from robustrack import __version__, backend_costs, simulate
 from robustrack.config import Scenario, ScenarioError, available_memory_bytes
 from robustrack.layout import StateLayout
 from robustrack.log import LogWriter
@@ -24,6 +24,7 @@ from robustrack.outpath import OutputError, free_bytes
 __all__ = [
     "MemberResult",
     "choose_backend",
+    "decide",
     "execute",
     "fmt_bytes",
     "large_log_warning",
@@ -31,34 +32,94 @@ __all__ = [
     "metrics_batch",
 ]
 
-#: Cost model of the backend choice, measured on this project's 2-core VM (docs/performance.md): numpy's per-step
-#: floor and per-trial-step cost, JAX's start-up with a warm compilation cache and its per-trial-step cost [s].
-NUMPY_STEP_FLOOR_S = 650e-6
-NUMPY_TRIAL_STEP_S = 10e-6
-JAX_STARTUP_S = 2.5
-JAX_STEP_FLOOR_S = 50e-6
-JAX_TRIAL_STEP_S = 3e-6
 #: auto takes JAX only when numpy would need at least this long [s]: below it the difference is not worth a
 #: second implementation's start-up.
 AUTO_MIN_NUMPY_S = 5.0
 
 
+def decide(numpy_s: float, jax_s: float) -> str:
+    """'jax' when numpy would take at least :data:`AUTO_MIN_NUMPY_S` and JAX (one-offs included) less; pure."""
+    return "jax" if numpy_s >= AUTO_MIN_NUMPY_S and jax_s < numpy_s else "numpy"
+
+
+def _model(scenario: Scenario) -> tuple[str, str]:
+    """(key, label) of the scenario's compiled program structure: robustrack.backend_jax's static fields."""
+    from robustrack import closed_loop
+    from robustrack.backend_jax import STATIC_FIELDS
+
+    params = closed_loop.LoopParams.from_scenario(scenario)
+    static = tuple(getattr(params, f) for f in STATIC_FIELDS[closed_loop.LoopParams])
+    label = "the paper's arm" if scenario.arm is None else f"the {scenario.n_joints}-link arm"
+    return backend_costs.model_key(static), label
+
+
 def choose_backend(scenario: Scenario, backend: str, workers: int | None = None) -> tuple[str, str]:
-    """``(backend, why)``: 'auto' resolved to numpy or jax from the run's size; other names kept."""
+    """``(backend, why)``: 'auto' resolved to numpy or jax from the run's size and its model's costs on this machine.
+
+    The costs are :data:`robustrack.backend_costs.DEFAULTS` scaled by what earlier runs of the same model measured
+    here, and JAX's one-off cost is its compilation unless the persistent cache holds the program
+    (:func:`robustrack.backend_costs.predict`, pure; this function reads the record).
+    """
     if backend != "auto":
         return backend, "as asked"
     if workers is not None:
         return "numpy", "auto: --workers is a numpy option"
     if importlib.util.find_spec("jax") is None:
         return "numpy", "auto: JAX is not installed (pip install 'robustrack[jax]')"
+    from robustrack.backend_jax import cache_dir, host_devices
+
     sim = scenario.simulation
-    steps, T = sim.n_steps, sim.trials
-    numpy_s = steps * max(NUMPY_STEP_FLOOR_S, T * NUMPY_TRIAL_STEP_S)
-    jax_s = JAX_STARTUP_S + steps * max(JAX_STEP_FLOOR_S, T * JAX_TRIAL_STEP_S)
-    size = f"{steps * T:.3g} trial-steps, about {numpy_s:.2g} s on numpy, {jax_s:.2g} s on JAX with its start-up"
-    if numpy_s >= AUTO_MIN_NUMPY_S and jax_s < numpy_s:
-        return "jax", f"auto: {size}"
-    return "numpy", f"auto: {size}"
+    steps, T, D = sim.n_steps, sim.trials, host_devices()
+    key, label = _model(scenario)
+    data = backend_costs.read(cache_dir())
+    cached = backend_costs.in_cache(data, cache_dir(), backend_costs.program_key(key, T, D))
+    mine = backend_costs.measured(data, key)
+    costs = backend_costs.DEFAULTS["paper" if scenario.arm is None else "chain"]
+    numpy_s, jax_s = backend_costs.predict(steps, T, D, costs, cached, mine)
+    once = "loading its program from the compilation cache" if cached else "compiling its program"
+    basis = "measured here before" if mine != backend_costs.Measured() else "this project's VM's figures"
+    why = (
+        f"auto: {steps * T:.3g} trial-steps of {label}, about {numpy_s:.2g} s on numpy, {jax_s:.2g} s on JAX "
+        f"{once} ({basis})"
+    )
+    return decide(numpy_s, jax_s), why
+
+
+#: A run is recorded for the backend choice only with at least this many steps and seconds of simulation.
+RECORD_MIN_STEPS = 500
+RECORD_MIN_S = 1.0
+
+
+def _record_costs(scenario: Scenario, result: simulate.RunResult) -> None:
+    """Add the run's per-step time and JAX's one-offs to the cost record beside JAX's cache (robustrack.backend_costs).
+
+    JAX's one-offs from every JAX run that compiled or loaded its program; the time per step only from runs that
+    went to the end (one stopped early by failed trials measured a share of another kind) and long enough
+    (:data:`RECORD_MIN_STEPS`, :data:`RECORD_MIN_S`) for it not to be their set-up's. The caller records only
+    runs with numpy's own choice of workers, as auto's estimate assumes.
+    """
+    ex = result.extras
+    if importlib.util.find_spec("jax") is None:
+        return
+    from robustrack.backend_jax import cache_dir, host_devices
+
+    steps = result.records_run - 1
+    run_s = result.wall_time_s - ex.get("compile_s", 0.0)
+    long_enough = not result.stopped_early and steps >= RECORD_MIN_STEPS and run_s >= RECORD_MIN_S
+    backend = ex.get("backend", "numpy")
+    trials = scenario.simulation.trials
+    key = _model(scenario)[0]
+    once = None
+    if backend == "jax" and ex.get("program_source") in ("compiled", "cache"):
+        once = {
+            "startup_s": ex["startup_s"],
+            "compile_s": ex["program_s"],
+            "cold": ex["program_source"] == "compiled",
+            "cache_file": ex.get("program_cache_file"),
+            "program": backend_costs.program_key(key, trials, host_devices()),
+        }
+    if long_enough or once is not None:
+        backend_costs.record(cache_dir(), key, backend, trials, run_s / steps if long_enough else None, once)
 
 
 def log_size_estimate_bytes(scenario: Scenario) -> int:
@@ -217,6 +278,8 @@ def execute(
         truth = simulate.sample_truth(scenario)
         acc.set_truth(truth)
         result = simulate.run(scenario, sinks, progress=progress, truth=truth, backend=backend, **run_options)
+        if "workers" not in run_options:  # numpy's own choice of processes, as auto's estimate assumes
+            _record_costs(scenario, result)
         report = _report(scenario, scenario_source, out, acc, result, why)
         if writer is not None:
             writer.finish(
@@ -254,6 +317,10 @@ def _report(
         "backend_reason": why,
         "device": result.extras.get("device", "cpu") + f" ({platform.machine()})",
         "compile_s": result.extras.get("compile_s", 0.0),
+        # Its parts: JAX's start-up, and the program compiled, loaded from the persistent cache, or reused in-process.
+        "jax_startup_s": result.extras.get("startup_s"),
+        "jax_program_s": result.extras.get("program_s"),
+        "jax_program": result.extras.get("program_source"),
         # XLA flags the JAX backend wanted but did not set (unknown to the installed jaxlib, or XLA already up).
         "xla_flags_skipped": result.extras.get("xla_flags_skipped", []),
         # The form each primitive took (robustrack.primitives.PLATFORM_FORMS, ROBUSTRACK_PRIMITIVES).
