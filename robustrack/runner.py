@@ -108,8 +108,10 @@ def _record_costs(scenario: Scenario, result: simulate.RunResult) -> None:
     long_enough = not result.stopped_early and steps >= RECORD_MIN_STEPS and run_s >= RECORD_MIN_S
     backend = ex.get("backend", "numpy")
     trials = scenario.simulation.trials
-    key = _model(scenario)[0]
     once = None
+    if not long_enough and not (backend == "jax" and ex.get("program_source") in ("compiled", "cache")):
+        return
+    key = _model(scenario)[0]
     if backend == "jax" and ex.get("program_source") in ("compiled", "cache"):
         once = {
             "startup_s": ex["startup_s"],
@@ -118,8 +120,7 @@ def _record_costs(scenario: Scenario, result: simulate.RunResult) -> None:
             "cache_file": ex.get("program_cache_file"),
             "program": backend_costs.program_key(key, trials, host_devices()),
         }
-    if long_enough or once is not None:
-        backend_costs.record(cache_dir(), key, backend, trials, run_s / steps if long_enough else None, once)
+    backend_costs.record(cache_dir(), key, backend, trials, run_s / steps if long_enough else None, once)
 
 
 def log_size_estimate_bytes(scenario: Scenario) -> int:

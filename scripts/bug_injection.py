@@ -216,6 +216,55 @@ BUGS = [
         '"full estimate covariance", "filter"),',
         "the full covariance P registered as returned by every filter run",
     ),
+    # Outputs that never collide or surprise, and the backend choice (issue 19 items 4 and 5).
+    Bug(
+        "robustrack/outnames.py",
+        "rel = Path(*parts[inside[-1] + 1 :])",
+        "rel = Path(parts[-1])",
+        "default names drop the folders below configs/ (configs/robustness/x.yaml and configs/x.yaml collide)",
+    ),
+    Bug(
+        "robustrack/outnames.py",
+        'return stem.with_name(f"{stem.name}_{name}")',
+        "return RESULTS / name",
+        "a scenario's gain written to the paper's results/gain.yaml",
+    ),
+    Bug(
+        "robustrack/runner.py",
+        "size = log_size_estimate_bytes(scenario) * TYPICAL_COMPRESSION",
+        "size = log_size_estimate_bytes(scenario)",
+        "the large-log warning compares the uncompressed size with the threshold",
+    ),
+    Bug(
+        "robustrack/reproduce.py",
+        "if there and not force:",
+        "if there and force:",
+        "reproduce replaces an earlier reproduction without --force",
+    ),
+    Bug(
+        "robustrack/cli.py",
+        'show(f"log: {log_path}" + (f" ({fmt_bytes(size)})" if size is not None else ""))',
+        'show(f"log: {log_path}")',
+        "the final log line without the size written",
+    ),
+    Bug(
+        "robustrack/backend_costs.py",
+        "once = m.jax_load_s if m.jax_load_s is not None else c.jax_load_s",
+        "once = m.jax_compile_s if m.jax_compile_s is not None else c.jax_compile_s",
+        "auto prices a cached JAX program as a compilation",
+    ),
+    Bug(
+        "robustrack/backend_costs.py",
+        "return max(c.jax_step_floor_s, padded_trials(t, devices) * c.jax_trial_step_s)",
+        "return max(c.jax_step_floor_s, t * c.jax_trial_step_s)",
+        "auto prices JAX's steps for the trials asked, not the padded trials it computes",
+    ),
+    Bug(
+        "robustrack/backend_jax.py",
+        'program.update(source="compiled" if new else "cache", cache_file=new[0] if new else None)',
+        'program.update(source="cache" if new else "compiled", cache_file=new[0] if new else None)',
+        "a compiled JAX program reported (and recorded) as loaded from the cache",
+    ),
 ]
 
 

@@ -78,8 +78,8 @@ def test_run_logs_beside_a_scenario_outside_configs(tmp_path: Path, monkeypatch:
     assert res.exit_code == 0, res.output
     log = study / "worst.h5"
     assert log.is_file() and not (tmp_path / "results" / "worst.h5").exists()
-    line = next(x for x in res.output.splitlines() if x.startswith("log: "))
-    assert line == f"log: results/s_worst_case/worst.h5 ({runner.fmt_bytes(log.stat().st_size)})"
+    flat = " ".join(res.output.split())  # the console may wrap a long line
+    assert flat.endswith(f"log: results/s_worst_case/worst.h5 ({runner.fmt_bytes(log.stat().st_size)})"), res.output
 
 
 # --- a large log ----------------------------------------------------------------------------------------------------
@@ -128,7 +128,8 @@ def test_run_warns_before_simulating_and_not_with_no_log(tmp_path: Path, monkeyp
     lines = res.output.splitlines()
     warn = [i for i, x in enumerate(lines) if x.startswith("warning: the log ")]
     assert len(warn) == 1 and "--log-every 2 makes it about" in lines[warn[0]], res.output
-    assert lines[-1] == f"log: {out} ({runner.fmt_bytes(out.stat().st_size)})"
+    flat = " ".join(res.output.split())  # the console may wrap a long line
+    assert flat.endswith(f"log: {out} ({runner.fmt_bytes(out.stat().st_size)})"), res.output
     assert steps == [0]
     res = cli.invoke(app, [*args, "--no-log"])
     assert res.exit_code == 0 and "warning:" not in res.output
