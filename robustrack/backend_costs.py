@@ -45,6 +45,9 @@ __all__ = [
 ]
 
 RECORD_NAME = "robustrack_backend_costs.json"
+#: The record's name for a program JAX loaded from its cache whose file the record never saw written (a cache
+#: filled by an earlier robustrack).
+LOADED = "loaded"
 #: Trials per device per block on an XLA CPU (robustrack.backend_jax pads to these shapes).
 BLOCK_PER_DEVICE = 512
 #: Measurements kept per model and backend (the newest); a few trial counts are enough to scale from.
@@ -96,12 +99,12 @@ def padded_trials(trials: int, devices: int, per_device: int = BLOCK_PER_DEVICE)
     return -(-trials // B) * B
 
 
-def _scaled(model: Callable[[int], float], measured: tuple[tuple[int, float], ...], trials: int) -> float:
-    """``model(trials)`` [s per step], times measured/model at the measured trial count nearest ``trials``."""
+def _factor(model: Callable[[int], float], measured: tuple[tuple[int, float], ...], trials: int) -> float | None:
+    """Measured over ``model`` at the measured trial count nearest ``trials`` (in log), None with no measurement."""
     if not measured:
-        return model(trials)
+        return None
     t0, s0 = min(measured, key=lambda m: abs(math.log(m[0]) - math.log(trials)))
-    return model(trials) * min(max(s0 / model(t0), 0.05), 20.0)
+    return min(max(s0 / model(t0), 0.05), 20.0)
 
 
 def predict(
@@ -110,7 +113,10 @@ def predict(
     """Seconds on numpy and on JAX (its one-offs included) for ``steps`` x ``trials``; pure.
 
     ``cached``: JAX's persistent cache holds this run's program (its load, not its compilation, is paid).
-    ``measured`` (this machine's figures for the model) overrides ``costs`` where it has them.
+    ``measured`` (this machine's figures for the model) overrides ``costs`` where it has them: a backend's
+    time per step is its model's scaled by measured/model at the nearest trial count; a backend not yet
+    measured takes the other's factor (the machine's speed against the project's VM's, a loaded hour
+    included), so the two are never compared at two different speeds.
     """
     c, m = costs, measured or Measured()
 
@@ -120,12 +126,14 @@ def predict(
     def jax_step(t: int) -> float:
         return max(c.jax_step_floor_s, padded_trials(t, devices) * c.jax_trial_step_s)
 
+    f_numpy, f_jax = _factor(numpy_step, m.numpy, trials), _factor(jax_step, m.jax, trials)
+    f_numpy, f_jax = (f_numpy or f_jax or 1.0), (f_jax or f_numpy or 1.0)
     startup = m.jax_startup_s if m.jax_startup_s is not None else c.jax_startup_s
     if cached:
         once = m.jax_load_s if m.jax_load_s is not None else c.jax_load_s
     else:
         once = m.jax_compile_s if m.jax_compile_s is not None else c.jax_compile_s
-    return steps * _scaled(numpy_step, m.numpy, trials), startup + once + steps * _scaled(jax_step, m.jax, trials)
+    return steps * numpy_step(trials) * f_numpy, startup + once + steps * jax_step(trials) * f_jax
 
 
 def model_key(static: Any) -> str:
@@ -186,6 +194,10 @@ def measured(data: dict[str, Any], model: str) -> Measured:
 def in_cache(data: dict[str, Any], folder: Path, program: str) -> bool:
     """Whether JAX's persistent cache in ``folder`` holds ``program``: the file its compilation wrote still exists."""
     name = data["programs"].get(program)
+    if name == LOADED:  # loaded before, from a file the record never saw written: any chunk program will do
+        with contextlib.suppress(OSError):
+            return any(n.startswith("jit_run_chunk") for n in os.listdir(folder))
+        return False
     return isinstance(name, str) and "/" not in name and (Path(folder) / name).is_file()
 
 
@@ -217,6 +229,8 @@ def record(
             m["jax_compile_s" if jax_once["cold"] else "jax_load_s"] = jax_once["compile_s"]
             if jax_once.get("cache_file"):
                 data["programs"][jax_once["program"]] = jax_once["cache_file"]
+            elif not jax_once["cold"] and jax_once["program"] not in data["programs"]:
+                data["programs"][jax_once["program"]] = LOADED
         fd, tmp = tempfile.mkstemp(dir=folder, prefix=".costs-", suffix=".json")
         try:
             with os.fdopen(fd, "w") as f:

@@ -60,6 +60,11 @@ def test_measured_figures_replace_the_defaults() -> None:
     base_200, _ = bc.predict(1000, 200, 2, CHAIN, cached=False)
     assert bc.predict(1000, 20, 2, CHAIN, False, slow)[0] == pytest.approx(2 * base_20)
     assert bc.predict(1000, 200, 2, CHAIN, False, slow)[0] == pytest.approx(2 * base_200)
+    # JAX not measured yet: its steps take numpy's factor (the machine's speed), its one-offs stay the defaults'.
+    jax_steps = 1000 * max(CHAIN.jax_step_floor_s, 32 * CHAIN.jax_trial_step_s)
+    once_s = CHAIN.jax_startup_s + CHAIN.jax_compile_s
+    assert bc.predict(1000, 20, 2, CHAIN, False, slow)[1] == pytest.approx(once_s + 2 * jax_steps)
+    assert bc.predict(1000, 20, 2, CHAIN, False)[1] == pytest.approx(once_s + jax_steps)
     # The nearest measured trial count (in log) is the one used.
     two = bc.Measured(numpy=((1, 10 * CHAIN.numpy_step_floor_s), (200, 200 * CHAIN.numpy_trial_step_s)))
     assert bc.predict(1000, 150, 2, CHAIN, False, two)[0] == pytest.approx(bc.predict(1000, 150, 2, CHAIN, False)[0])
@@ -95,6 +100,14 @@ def test_the_record_round_trip_and_the_cache_file_it_trusts(tmp_path: Path) -> N
     (cache / "jit_run_chunk-abc-cache").write_bytes(b"x")
     assert bc.in_cache(data, cache, program)
     assert not bc.in_cache(data, cache, bc.program_key("m1", 40, 2))  # another padded shape: another program
+    # A program loaded from a cache the record did not see written: cached while the cache holds chunk programs.
+    other = bc.program_key("m2", 20, 2)
+    bc.record(cache, "m2", "jax", 20, None, {**once, "program": other, "cold": False, "cache_file": None})
+    data = bc.read(cache)
+    assert data["programs"][other] == bc.LOADED and data["programs"][program] == "jit_run_chunk-abc-cache"
+    assert bc.in_cache(data, cache, other)
+    (cache / "jit_run_chunk-abc-cache").unlink()
+    assert not bc.in_cache(data, cache, other) and not bc.in_cache(data, cache, program)
     (cache / bc.RECORD_NAME).write_text("{not json")
     assert bc.read(cache) == {"models": {}, "programs": {}}
 
