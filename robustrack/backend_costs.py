@@ -212,8 +212,9 @@ def record(
     """Add one run's measurements to the record in ``folder`` (best effort: a failure to write is ignored).
 
     ``step_s``: seconds per step of the run, one-offs excluded (None: not measured). ``jax_once``:
-    ``startup_s``, ``compile_s``, ``cold`` (a new cache file was written), ``cache_file`` and ``program`` for a
-    JAX run that compiled or loaded its program (none when it reused one compiled earlier in the process).
+    ``startup_s`` (None: not a new process's), ``compile_s``, ``cold`` (a new cache file was written),
+    ``cache_file`` and ``program`` for a JAX run that compiled or loaded its program (none when it reused one
+    compiled earlier in the process).
     """
     folder = Path(folder)
     with contextlib.suppress(OSError):
@@ -225,7 +226,8 @@ def record(
             points = [p for p in m.get(backend, []) if p[0] != trials] + [[trials, step_s]]
             m[backend] = points[-KEEP:]
         if jax_once is not None:
-            m["jax_startup_s"] = jax_once["startup_s"]
+            if jax_once.get("startup_s") is not None:
+                m["jax_startup_s"] = jax_once["startup_s"]
             m["jax_compile_s" if jax_once["cold"] else "jax_load_s"] = jax_once["compile_s"]
             if jax_once.get("cache_file"):
                 data["programs"][jax_once["program"]] = jax_once["cache_file"]

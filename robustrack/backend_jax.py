@@ -207,6 +207,7 @@ def run_jax(
 ) -> tuple[np.ndarray, np.ndarray, dict[str, Any]]:
     """Run every chunk on JAX; return (failure, failure_step, extras with compile time and device)."""
     t_start = time.perf_counter()
+    first_setup = not _configured  # this process's start-up of JAX is in startup_s (later runs: the warm-up only)
     jax = setup()  # the first call imports JAX: a one-off start-up cost
     import jax.numpy as jnp
     from jax.sharding import Mesh, NamedSharding
@@ -371,6 +372,7 @@ def run_jax(
         {
             "compile_s": startup_s + compile_s,
             "startup_s": startup_s,
+            "first_setup": first_setup,
             "program_s": compile_s,
             "program_source": program["source"],
             "program_cache_file": program["cache_file"],

@@ -114,7 +114,8 @@ def _record_costs(scenario: Scenario, result: simulate.RunResult) -> None:
     key = _model(scenario)[0]
     if backend == "jax" and ex.get("program_source") in ("compiled", "cache"):
         once = {
-            "startup_s": ex["startup_s"],
+            # A later JAX run of the same process had no import to pay: not a figure for a new process.
+            "startup_s": ex["startup_s"] if ex.get("first_setup", True) else None,
             "compile_s": ex["program_s"],
             "cold": ex["program_source"] == "compiled",
             "cache_file": ex.get("program_cache_file"),
