@@ -25,6 +25,7 @@ from rich.table import Table
 
 from robustrack import __version__, interrupt, jsonout
 from robustrack.config import SEED_LIMIT, Scenario, ScenarioError, load_scenario
+from robustrack.executor import WORKER_TIMEOUT_S, EngineError
 from robustrack.outpath import OutputError, WriteError, printable
 
 T = TypeVar("T")
@@ -704,6 +705,12 @@ def sweep_command(
     logs: Annotated[Path | None, typer.Option(help="also write each task block's HDF5 log into this folder")] = None,
     force: Annotated[bool, typer.Option("--force", help="replace a store that holds another sweep's results")] = False,
     dashboard: Annotated[bool, typer.Option("--dashboard", help="serve Dask's dashboard (local cluster)")] = False,
+    worker_timeout: Annotated[
+        float,
+        typer.Option(
+            min=1, help="with --cluster: give up (exit 2) if no job has started a Dask worker after this long [s]"
+        ),
+    ] = WORKER_TIMEOUT_S,
     point: Annotated[
         int | None, typer.Option(help="only print point K's scenario as YAML (robustrack run it alone)")
     ] = None,
@@ -719,6 +726,8 @@ def sweep_command(
       robustrack sweep configs/sweeps/noise.yaml --point 7 > point7.yaml && robustrack run point7.yaml
 
       robustrack sweep study.yaml --scheduler tcp://head:8786      # a running cluster
+
+      robustrack sweep study.yaml --cluster slurm --workers 8      # 8 Slurm jobs (jobqueue.yaml, docs/sweeps.md)
     """
     import shlex
 
@@ -731,6 +740,8 @@ def sweep_command(
         _fail(f"--cluster: '{cluster}' is not one of slurm, pbs")
     if scheduler and cluster:
         _fail("--scheduler and --cluster exclude each other: give one")
+    if cluster is not None:
+        _prepare_cluster(cluster)
     try:
         resolved = sw.load_sweep(file)
     except ScenarioError as exc:
@@ -785,7 +796,13 @@ def sweep_command(
             return sw.run_sweep(resolved, st, None, backend=backend, progress=on_progress)
         with contextlib.ExitStack() as stack:
             stack.callback(st.lock.discard)
-            dask = stack.enter_context(dask_executor(scheduler, cluster, workers, dashboard, env))
+            try:
+                dask = stack.enter_context(
+                    dask_executor(scheduler, cluster, workers, dashboard, env, worker_timeout, say=_say)
+                )
+            except EngineError:
+                sw.discard_if_empty(st)  # nothing computed: no empty store left behind
+                raise
             state["where"] = dask.where
             with bar, interrupt.on_hard_exit(bar.stop):
                 return sw.run_sweep(
@@ -841,10 +858,28 @@ def _guarded_long(work: Callable[[], T], message: Callable[[], str]) -> T:
         raise
     except (OutputError, ScenarioError) as exc:
         _fail(str(exc))
+    except EngineError as exc:
+        _fail(str(exc), exc.code)
     raise AssertionError("unreachable")
 
 
 SWEEP_GRACE_S = 5.0
+
+
+def _say(line: str) -> None:
+    err_console.print(line, markup=False)
+
+
+def _prepare_cluster(kind: str) -> None:
+    """``--cluster``: its submit command on PATH, and dask-jobqueue imported here, in the main thread
+    (robustrack.executor.import_jobqueue: it sets a signal handler when imported), before the work thread."""
+    from robustrack import executor
+
+    try:
+        executor.check_cluster(kind)
+        executor.import_jobqueue()
+    except EngineError as exc:
+        _fail(str(exc), exc.code)
 
 
 # --- studies of the uncertainty box -----------------------------------------------------------------------
@@ -1012,6 +1047,8 @@ def sensitivity_command(
 
     try:
         report = _run_study(work, scheduler is not None or workers is not None)
+    except typer.Exit:  # a RuntimeError too (click's): an engine's one line, already printed
+        raise
     except RuntimeError as exc:
         _fail(str(exc), code=EXIT_FAILED)
     if json_out:
@@ -1105,6 +1142,8 @@ def worst_case_command(
 
     try:
         report = _run_study(work, scheduler is not None or workers is not None)
+    except typer.Exit:  # a RuntimeError too (click's): an engine's one line, already printed
+        raise
     except (RuntimeError, ValueError) as exc:
         _fail(str(exc), code=EXIT_FAILED)
     if json_out:

@@ -696,6 +696,14 @@ def open_for_run(
     return store.open_for(store_path, resolved, force=force, command=command, backend=backend)
 
 
+def discard_if_empty(st: Any) -> None:
+    """Remove the store of :func:`open_for_run` if no point is done in it (its engine never started)."""
+    import shutil
+
+    if not st.done_points():
+        shutil.rmtree(st.path, ignore_errors=True)
+
+
 def run_sweep(
     resolved: ResolvedSweep,
     store_path: Path | Any,
