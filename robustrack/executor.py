@@ -26,6 +26,7 @@ from __future__ import annotations
 
 import contextlib
 import dataclasses
+import logging
 import multiprocessing
 import os
 import select
@@ -225,7 +226,8 @@ def jobqueue_options(kind: str, dashboard: bool = False) -> dict[str, Any]:
 
     :data:`JOBQUEUE_DEFAULTS`; the scheduler on :data:`LOOPBACK` with its HTTP server (the dashboard) on a
     free port there, or 8787 with ``dashboard``, unless ``interface`` or ``scheduler-options`` say where;
-    and the workers on the same loopback address when the scheduler is there. The job's Python is
+    and the workers (their nanny, worker and HTTP server) on the same loopback address when the scheduler is
+    there. The job's Python is
     dask-jobqueue's default, the interpreter running robustrack (``sys.executable``), unless ``python`` is set.
     """
     import dask
@@ -242,7 +244,8 @@ def jobqueue_options(kind: str, dashboard: bool = False) -> dict[str, Any]:
         scheduler.setdefault("dashboard_address", f"{host}:{8787 if dashboard else 0}")
     options["scheduler_options"] = scheduler
     if host == LOOPBACK and get("interface") is None and not get("worker-extra-args"):
-        options["worker_extra_args"] = ["--host", LOOPBACK]
+        # --host alone leaves the worker's HTTP server on every address (dask worker's --dashboard-address :0).
+        options["worker_extra_args"] = ["--host", LOOPBACK, "--dashboard-address", f"{LOOPBACK}:0"]
     return options
 
 
@@ -255,7 +258,9 @@ def jobqueue_cluster(kind: str, dashboard: bool = False, **kwargs: Any) -> Any:
     """
     dask_jobqueue = import_jobqueue()
     cls = {"slurm": dask_jobqueue.SLURMCluster, "pbs": dask_jobqueue.PBSCluster}[kind]
-    return cls(**{**jobqueue_options(kind, dashboard), **kwargs})
+    # The scheduler runs in this process: its log lines hidden as a local cluster's (robustrack reports errors).
+    quiet = {"silence_logs": logging.CRITICAL}
+    return cls(**{**quiet, **jobqueue_options(kind, dashboard), **kwargs})
 
 
 def _test_job(kind: str, script: str) -> None:
@@ -277,17 +282,19 @@ def _test_job(kind: str, script: str) -> None:
         )
 
 
-def connect(address: str, timeout_s: float = CONNECT_TIMEOUT_S) -> Any:
+def connect(address: str, timeout_s: float | None = None) -> Any:
     """A ``distributed.Client`` of the running scheduler at ``address``, or :class:`EngineError` in one line.
 
     A TCP address is tried with a plain socket first: a refused connection (nothing listens) fails at once,
-    an address that never answers within ``timeout_s``.
+    an address that never answers within ``timeout_s`` (default :data:`CONNECT_TIMEOUT_S`).
     """
+    import asyncio
     import socket
 
     from distributed import Client
     from distributed.comm.addressing import parse_address, parse_host_port
 
+    timeout_s = CONNECT_TIMEOUT_S if timeout_s is None else timeout_s
     advice = "start one (dask scheduler --host 127.0.0.1) or give the address it prints"
     try:
         scheme, location = parse_address(address)
@@ -309,13 +316,25 @@ def connect(address: str, timeout_s: float = CONNECT_TIMEOUT_S) -> Any:
                 f"--scheduler {address}: cannot connect ({why} within {timeout_s:g} s); {advice}"
             ) from None
     try:
+        # Dask's own handshake first, bounded: Client() waits forever for a listener that never answers.
+        asyncio.run(asyncio.wait_for(_handshake(address, timeout_s), timeout_s))
         return Client(address, timeout=f"{timeout_s}s")
     except Exception as exc:  # whatever answers there is no scheduler (met here: a "frame" of 3 EiB)
-        if isinstance(exc, OSError | TimeoutError):
+        if isinstance(exc, TimeoutError):
+            why = f"no Dask handshake within {timeout_s:g} s"
+        elif isinstance(exc, OSError):
             why = str(exc).splitlines()[0] if str(exc) else type(exc).__name__
         else:
             why = f"it answers, but not as a Dask scheduler: {type(exc).__name__}"
         raise EngineError(f"--scheduler {address}: no Dask scheduler ({why}); {advice}") from None
+
+
+async def _handshake(address: str, timeout_s: float) -> None:
+    """Connect to ``address`` as Dask does (its handshake included), then hang up."""
+    from distributed.comm import connect as dask_connect
+
+    comm = await dask_connect(address, timeout=timeout_s)
+    await comm.close()
 
 
 def _job_states(kind: str, cluster: Any) -> str:
@@ -413,7 +432,6 @@ def dask_executor(
     prints a progress line (waiting for the batch system). A scheduler that cannot be reached, a missing
     ``sbatch``/``qsub``, a job the batch system refuses or never starts: :class:`EngineError`.
     """
-    import logging
     import uuid
 
     import dask
