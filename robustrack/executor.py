@@ -134,6 +134,8 @@ ALLOWED_FAILURES = 3
 #: numpy's calls, so the worker's sampling profiler (every 10 ms) and system monitor cost it time: off.
 WORKER_CONFIG = {
     "distributed.scheduler.allowed-failures": ALLOWED_FAILURES,
+    # A batch job's worker gone this long is forgotten and its job replaced (_replacing_lost_jobs): 15 s by default.
+    "distributed.deploy.lost-worker-timeout": "5s",
     # One task per worker thread, none queued behind it: when a task kills its worker, Dask counts every task
     # the worker held as suspicious, so with the default 1.1 (two tasks on a one-thread worker) an innocent
     # task queued behind a killer is recorded as failed too.
@@ -165,7 +167,7 @@ CONNECT_TIMEOUT_S = 10.0
 #: (``robustrack sweep --worker-timeout``).
 WORKER_TIMEOUT_S = 300.0
 #: How often lost worker jobs (cancelled, past their walltime) are replaced by new ones [s].
-REPLACE_INTERVAL_S = 5.0
+REPLACE_INTERVAL_S = 2.0
 #: The batch system's submit command, per ``--cluster``.
 SUBMIT_COMMAND = {"slurm": "sbatch", "pbs": "qsub"}
 BATCH_NAME = {"slurm": "Slurm", "pbs": "PBS"}
@@ -375,7 +377,8 @@ def _wait_for_worker(kind: str, cluster: Any, client: Any, timeout_s: float) -> 
 def _replacing_lost_jobs(cluster: Any, jobs: int) -> Iterator[None]:
     """Keep ``jobs`` worker jobs: one cancelled or past its walltime is replaced by a new one.
 
-    dask-jobqueue forgets a lost job's worker (after ``distributed.deploy.lost-worker-timeout``) but submits
+    dask-jobqueue forgets a lost job's worker (after ``distributed.deploy.lost-worker-timeout``, 5 s in
+    :data:`WORKER_CONFIG`) but submits
     no new job until the cluster is scaled again, so this scales it to ``jobs`` every
     :data:`REPLACE_INTERVAL_S`.
     """

@@ -281,7 +281,8 @@ def test_a_sweep_through_slurm_equals_the_local_run_and_survives_a_cancelled_wor
     assert "waiting for Slurm to start 2 Dask worker jobs" in err and "Traceback" not in err, err
     # Every listener of the sweep (scheduler, its HTTP server; each job's nanny, worker, worker's HTTP server)
     # is on 127.0.0.1 only.
-    assert len(opened) >= 2 + 3 * len(jobs) and all(addr.startswith("127.0.0.1:") for addr, _ in opened), opened
+    if shutil.which("ss") is not None:  # iproute2
+        assert len(opened) >= 2 + 3 * len(jobs) and all(addr.startswith("127.0.0.1:") for addr, _ in opened), opened
     # The cancelled job's points were rerun on the other worker: the store equals one process's run.
     with ThreadPoolExecutor(1) as ex:
         sweep.run_sweep(sweep.load_sweep(path), tmp_path / "local.zarr", ex)
@@ -320,3 +321,36 @@ def test_a_job_slurm_refuses_is_one_line_and_exit_2(tmp_path: Path, job_name: st
     line = _one_error_line(res)
     assert "Slurm refuses robustrack's worker job (allocation failure: Invalid partition name" in line, line
     assert not store.exists() and _jobs(job_name) == []
+
+
+@needs_slurm
+def test_the_only_worker_job_cancelled_is_replaced_and_the_sweep_completes(tmp_path: Path, job_name: str) -> None:
+    path = _sweep_file(tmp_path, E2E.replace("[0.01, 0.02, 0.04, 0.08]", "[0.01, 0.08]"))  # 6 points
+    store = tmp_path / "one.zarr"
+    env = {**os.environ, "DASK_JOBQUEUE__SLURM__NAME": job_name}
+    args = ["--cluster", "slurm", "--workers", "1", "--worker-timeout", "120"]
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "robustrack", "sweep", str(path), "--out", str(store), *args],
+        cwd=tmp_path,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+        env=env,
+    )
+    try:
+        deadline = time.monotonic() + 150
+        while not (0 < _done_points(store) < 6 and _jobs(job_name)):
+            assert proc.poll() is None and time.monotonic() < deadline, "no point done while the job ran"
+            time.sleep(0.2)
+        (first, _), *_ = _jobs(job_name)
+        subprocess.run(["scancel", first], check=True)
+        out, err = proc.communicate(timeout=max(1.0, deadline - time.monotonic()))
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.communicate()
+    assert proc.returncode == 0 and "6 of 6 points done (0 failed)" in " ".join(out.split()), out + err
+    outputs = {p.name: p.read_text() for p in tmp_path.glob("slurm-*.out")}
+    assert f"JOB {first} ON localhost CANCELLED" in outputs.pop(f"slurm-{first}.out")
+    assert any("Start worker at" in text for text in outputs.values()), outputs  # a new job's worker finished it
+    assert np.all(sweep.open_store(store)["point_status"].values == 1)
