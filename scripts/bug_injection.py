@@ -216,6 +216,43 @@ BUGS = [
         '"full estimate covariance", "filter"),',
         "the full covariance P registered as returned by every filter run",
     ),
+    # Cluster engines (issue 19 items 1 and 2; helper "slurm").
+    Bug(
+        "robustrack/executor.py",
+        "            signal.signal(signal.SIGINT, previous)",
+        "            pass",
+        "importing dask-jobqueue leaves its SIGINT handler in place of robustrack's",
+    ),
+    Bug(
+        "robustrack/cli.py",
+        "        _prepare_cluster(cluster)",
+        "        pass",
+        "dask-jobqueue first imported in the work thread (issue 19's traceback)",
+    ),
+    Bug(
+        "robustrack/executor.py",
+        'options["worker_extra_args"] = ["--host", LOOPBACK, "--dashboard-address", f"{LOOPBACK}:0"]',
+        'options["worker_extra_args"] = ["--host", LOOPBACK]',
+        "the workers' HTTP server listens on every address",
+    ),
+    Bug(
+        "robustrack/sweep.py",
+        "        shutil.rmtree(st.path, ignore_errors=True)",
+        "        pass",
+        "an engine that fails leaves an empty store",
+    ),
+    Bug(
+        "robustrack/executor.py",
+        '["squeue", "-h", "-j", ",".join(ids), "-o", "%i %T %r"]',
+        '["squeue", "-h", "-j", ",".join(ids), "-o", "%i %T"]',
+        "the timeout's line without the jobs' pending reasons",
+    ),
+    Bug(
+        "robustrack/executor.py",
+        "                cluster.scale(jobs=jobs)",
+        "                pass",
+        "a lost worker job is not replaced",
+    ),
 ]
 
 
