@@ -61,15 +61,16 @@ def _sweep_file(tmp: Path, text: str = TINY) -> Path:
 
 def _slurm_up() -> str | None:
     """None when the local Slurm answers, else why the Slurm tests are skipped."""
-    if shutil.which("sbatch") is None:
+    if shutil.which("sbatch") is None or shutil.which("scontrol") is None:
         return "sbatch is not on PATH (start a local Slurm: scripts/slurm_local.sh start)"
-    ping = subprocess.run(["scontrol", "ping"], capture_output=True, text=True)
+    ping = subprocess.run(["scontrol", "ping"], capture_output=True, text=True, timeout=60)
     if ping.returncode != 0 or "UP" not in ping.stdout:
         return "Slurm's controller does not answer (scripts/slurm_local.sh start)"
     return None
 
 
-needs_slurm = pytest.mark.skipif(_slurm_up() is not None, reason=str(_slurm_up()))
+SLURM_MISSING = _slurm_up()
+needs_slurm = pytest.mark.skipif(SLURM_MISSING is not None, reason=str(SLURM_MISSING))
 
 
 def _free_port() -> int:
