@@ -591,7 +591,8 @@ def plot(
         list[Path], typer.Argument(help="HDF5 logs of 'run', gain files or .poles.h5 of 'synth-gain', sweep stores")
     ],
     out: Annotated[Path, typer.Option(help="directory for the figures")] = Path("results/figures"),
-    fmt: Annotated[str, typer.Option("--format", help="png, pdf or svg")] = "png",
+    fmt: Annotated[str, typer.Option("--format", help="png, pdf or svg (pdf, svg: vector, for a paper)")] = "png",
+    dpi: Annotated[int, typer.Option(min=50, max=2400, help="dots per inch of a png (pdf, svg: vector)")] = 300,
     trial: Annotated[int, typer.Option(help="trial shown in the single-trial figures")] = 0,
     metric: Annotated[
         str | None, typer.Option(help="sweep stores: the metric to draw [default: tracking errors]")
@@ -621,7 +622,7 @@ def plot(
 
         try:
             return plot_files(
-                files, out, fmt, trial, written=written, sweep_options={"metric": metric, "x": x, "hue": hue}
+                files, out, fmt, trial, written=written, sweep_options={"metric": metric, "x": x, "hue": hue}, dpi=dpi
             )
         except LogError as exc:
             _fail(str(exc))

@@ -4,7 +4,10 @@ Every ``fig_*`` function takes what was read from files and returns a
 matplotlib Figure, so tests can compare the plotted line data with the log;
 :func:`plot_files` writes them. Colours follow the paper: first joint or
 parameter blue, second red (a third, d, green). Sizes suit a two-column paper:
-single panels 3.5 in wide, 2x2 grids 7 in, 8 pt text.
+single panels 3.5 in wide (one column), 2x2 grids 7 in (the page), 8 pt text;
+raster files at :data:`DPI` (300) dots per inch. Every text is in words with
+units (:mod:`robustrack.labels`), and :func:`save_figure` moves any legend
+that would cover data (:func:`robustrack.legends.clear_legends`).
 """
 
 from __future__ import annotations
@@ -20,9 +23,10 @@ import matplotlib.pyplot as plt
 import numpy as np
 from matplotlib.figure import Figure
 
-from robustrack import __version__, interrupt, records
+from robustrack import __version__, interrupt, labels, records
+from robustrack.legends import below, clear_legends
 from robustrack.log import LogError, RunLog, read_log, read_pole_cloud
-from robustrack.metrics import nees_band, true_states
+from robustrack.metrics import nees_band, param_unit, true_states
 from robustrack.model import POSITION
 from robustrack.outpath import DiskFullError, OutputError, check, claim, looks_like, printable, write_failure
 
@@ -51,13 +55,14 @@ STYLE = {
     "axes.grid": True,
     "grid.alpha": 0.3,
     "legend.framealpha": 0.85,
-    "savefig.dpi": 200,
 }
-UNITS = {"a": "kg m$^2$", "b": "kg m$^2$", "d": "kg m$^2$", "L1": "m", "L2": "m"}
+#: Dots per inch of a raster (PNG) figure: print quality.
+DPI = 300
 
 
 def _grid(rows: int, cols: int, height: float) -> tuple[Figure, np.ndarray]:
-    fig, axes = plt.subplots(rows, cols, figsize=(3.5 * cols, height), squeeze=False, layout="constrained")
+    # One column (3.5 in) per panel column, at most the page's width (7 in).
+    fig, axes = plt.subplots(rows, cols, figsize=(min(7.0, 3.5 * cols), height), squeeze=False, layout="constrained")
     return fig, axes
 
 
@@ -76,9 +81,7 @@ def _param_columns(log: RunLog, name: str) -> np.ndarray:
     return out
 
 
-def _tex(name: str) -> str:
-    """A parameter's name as TeX: 'a' -> '$a$', 'L1' -> '$L_1$'."""
-    return f"${name[0]}_{name[1:]}$" if name[1:].isdigit() else f"${name}$"
+_tex = labels.param
 
 
 def fig_tracking(log: RunLog, trial: int = 0) -> Figure:
@@ -97,15 +100,17 @@ def fig_tracking(log: RunLog, trial: int = 0) -> Figure:
             title="(a) end-effector path",
             aspect="equal",
         )
-        a.legend(loc="best")
+        # Beside the axes, where the equal-aspect panel leaves room: a path fills its panel, and the inside of
+        # the paper's circle is the figure's centre, not empty space.
+        a.legend(loc="upper left", bbox_to_anchor=(1.03, 1.0), borderaxespad=0.0)
         b, c = ax[0, 1], ax[1, 0]
         for i in range(s["q"].shape[-1]):
             b.plot(t, s["q"][:, trial, i], color=COLOURS[i % len(COLOURS)], label=f"$q_{i + 1}$")
             c.plot(t, s["u"][:, trial, i], color=COLOURS[i % len(COLOURS)], label=f"$u_{i + 1}$")
         b.set(xlabel="time [s]", ylabel=records.label("q", "angle"), title="(b) joint angles")
-        b.legend(loc="best")
+        b.legend(loc="upper right")
         c.set(xlabel="time [s]", ylabel=records.label("u", "torque"), title="(c) joint torques")
-        c.legend(loc="best")
+        c.legend(loc="upper right")
         d = ax[1, 1]
         err = s["z_ref"] - s["z"][:, trial]
         d.plot(t, err[:, 0], color=BLUE, label="$x_{ref} - x$")
@@ -113,11 +118,15 @@ def fig_tracking(log: RunLog, trial: int = 0) -> Figure:
         d.set(xlabel="time [s]", ylabel=records.label("z", "error"), title="(d) tracking error")
         if err.shape[-1] == 3:  # the pose task's orientation, on its own axis [rad]
             d2 = d.twinx()
-            d2.plot(t, err[:, 2], color=GREEN, lw=0.8, label="$\\theta_{ref} - \\theta$ (right) [rad]")
+            d2.plot(t, err[:, 2], color=GREEN, lw=0.8, label="$\\theta_{ref} - \\theta$ (right axis)")
             d2.set_ylabel("orientation error [rad]")
-            d2.legend(loc="lower right")
-        d.legend(loc="best")
-        fig.suptitle(f"{log.path.stem}: trajectory tracking (trial {trial})")
+            d2.grid(False)
+            h1, l1 = d.get_legend_handles_labels()
+            h2, l2 = d2.get_legend_handles_labels()
+            d2.legend(h1 + h2, l1 + l2, loc="upper right")  # one legend, on top of both axes' lines
+        else:
+            d.legend(loc="upper right")
+        fig.suptitle(f"{labels.case(log.path.stem)}: trajectory tracking (trial {trial})")
     return fig
 
 
@@ -137,7 +146,7 @@ def fig_position_errors(log: RunLog, trial: int = 0) -> Figure:
             a.plot(t, e[:, 1], color=RED, label="y")
             a.set(xlabel="time [s]", ylabel=records.label("z", "error"), title=title)
             a.legend(loc="upper right")
-        fig.suptitle(f"{log.path.stem}: position errors (trial {trial})")
+        fig.suptitle(f"{labels.case(log.path.stem)}: position errors (trial {trial})")
     return fig
 
 
@@ -157,15 +166,15 @@ def fig_joint_estimation(log: RunLog, trial: int = 0) -> Figure:
     n = lay.n_joints
     with plt.rc_context(STYLE):
         fig, ax = _grid(2, n, 4.6)
-        labels = [f"$q_{i}$" for i in range(1, n + 1)] + [f"$\\omega_{i}$" for i in range(1, n + 1)]
+        symbols = [f"$q_{i}$" for i in range(1, n + 1)] + [f"$\\omega_{i}$" for i in range(1, n + 1)]
         units = [records.unit("q")] * n + [records.unit("w")] * n
         for i in range(lay.n_joint_state):
             a = ax[i // n, i % n]
-            _err_band(a, t, err[:, i], sd[:, i], COLOURS[i % n % len(COLOURS)], labels[i])
-            a.set(xlabel="time [s]", ylabel=f"error [{units[i]}]", title=f"{labels[i]} estimation error")
+            _err_band(a, t, err[:, i], sd[:, i], COLOURS[i % n % len(COLOURS)], symbols[i])
+            a.set(xlabel="time [s]", ylabel=f"error [{units[i]}]", title=f"{symbols[i]} estimation error")
             a.legend(loc="upper right")
             a.set_ylim(-6 * np.nanmedian(sd[:, i]) - 1e-12, 6 * np.nanmedian(sd[:, i]) + 1e-12)
-        fig.suptitle(f"{log.path.stem}: joint estimation errors (trial {trial}, $\\pm 3\\sigma$ dashed)")
+        fig.suptitle(f"{labels.case(log.path.stem)}: joint estimation errors (trial {trial}, $\\pm 3\\sigma$ dashed)")
     return fig
 
 
@@ -203,7 +212,7 @@ def fig_parameters(log: RunLog, trial: int = 0) -> Figure:
         c.set(
             xlabel="time [s]",
             ylabel="error [kg m$^2$]",
-            title=f"(c) errors of {', '.join(names[j] for j in dyn)} ($\\pm 3\\sigma$ dashed)",
+            title=f"(c) errors of {', '.join(_tex(names[j]) for j in dyn)} ($\\pm 3\\sigma$ dashed)",
         )
         c.legend(loc="upper right", ncol=2, fontsize=6)
         d = ax[1, 1]
@@ -221,7 +230,7 @@ def fig_parameters(log: RunLog, trial: int = 0) -> Figure:
             lim = max(lim, 1.2 * np.nanmax(np.abs(err[len(t) // 10 :, cols])))
             if np.isfinite(lim):  # NaN: none of the group is estimated
                 axis.set_ylim(-lim, lim)
-        fig.suptitle(f"{log.path.stem}: parameter estimates (trial {trial})")
+        fig.suptitle(f"{labels.case(log.path.stem)}: parameter estimates (trial {trial})")
     return fig
 
 
@@ -243,32 +252,32 @@ def fig_spread(log: RunLog) -> Figure:
         fig, ax = _grid(2, 2, 5.0)
         a = ax[0, 0]
         pos = POSITION
-        _spread(a, t, np.linalg.norm(s["z_ref"][:, None, pos] - s["z"][..., pos], axis=-1), BLUE, "|z_ref - z|")
-        _spread(a, t, np.linalg.norm(s["z_hat"][..., pos] - s["z"][..., pos], axis=-1), RED, "|z^ - z|")
+        _spread(a, t, np.linalg.norm(s["z_ref"][:, None, pos] - s["z"][..., pos], axis=-1), BLUE, "$|z_{ref} - z|$")
+        _spread(a, t, np.linalg.norm(s["z_hat"][..., pos] - s["z"][..., pos], axis=-1), RED, "$|\\hat z - z|$")
         a.set_yscale("log")
         a.set(
             xlabel="time [s]", ylabel=records.label("z", "error"), title="(a) position tracking and estimation errors"
         )
-        a.legend(loc="upper right")
+        a.legend(loc="upper right", ncol=2, fontsize=6)
         b = ax[0, 1]
         for j, p in enumerate(dyn):
-            _spread(b, t, np.abs(err[..., lay.index(p)]), COLOURS[j % len(COLOURS)], f"|{p} err|")
+            _spread(b, t, np.abs(err[..., lay.index(p)]), COLOURS[j % len(COLOURS)], _tex(p))
         b.set_yscale("log")
-        b.set(xlabel="time [s]", ylabel="|error| [kg m$^2$]", title=f"(b) errors of {', '.join(dyn)}")
+        b.set(xlabel="time [s]", ylabel="|error| [kg m$^2$]", title=f"(b) errors of {', '.join(map(_tex, dyn))}")
         b.legend(loc="lower left", ncol=2, fontsize=6)
         c = ax[1, 0]
         for j, p in enumerate(lengths):
-            _spread(c, t, np.abs(err[..., lay.index(p)]), COLOURS[j % len(COLOURS)], f"|{p} err|")
+            _spread(c, t, np.abs(err[..., lay.index(p)]), COLOURS[j % len(COLOURS)], _tex(p))
         c.set_yscale("log")
         c.set(xlabel="time [s]", ylabel="|error| [m]", title=f"(c) errors of {', '.join(map(_tex, lengths))}")
-        c.legend(loc="lower left", fontsize=6)
+        c.legend(loc="lower left", ncol=2, fontsize=6)
         d = ax[1, 1]
         for i in range(lay.n_joints):
-            _spread(d, t, np.abs(err[..., i]), COLOURS[i % len(COLOURS)], f"|{lay.names[i]} err|")
+            _spread(d, t, np.abs(err[..., i]), COLOURS[i % len(COLOURS)], f"$q_{{{i + 1}}}$")
         d.set_yscale("log")
         d.set(xlabel="time [s]", ylabel=records.label("q", "|error|"), title="(d) joint angle errors")
-        d.legend(loc="lower left", fontsize=6)
-        fig.suptitle(f"{log.path.stem}: spread over {T} trials")
+        d.legend(loc="lower left", ncol=2, fontsize=6)
+        fig.suptitle(f"{labels.case(log.path.stem)}: spread over {T} trials")
     return fig
 
 
@@ -284,7 +293,11 @@ def fig_nees(log: RunLog) -> Figure:
         a.axhline(n, color=GREY, ls=":", label=f"expected ({n})")
         a.axhspan(lo, hi, color=GREY, alpha=0.2, label=f"95 % band [{lo:.2f}, {hi:.2f}]")
         a.set_yscale("log")
-        a.set(xlabel="time [s]", ylabel=records.label("nees", "NEES"), title=f"{log.path.stem}: filter consistency")
+        a.set(
+            xlabel="time [s]",
+            ylabel=records.label("nees", "NEES"),
+            title=f"{labels.case(log.path.stem)}: filter consistency",
+        )
         a.legend(loc="upper right")
     return fig
 
@@ -319,7 +332,7 @@ def fig_pole_cloud(poles: np.ndarray, report: dict, name: str = "gain") -> Figur
             inside = flat[np.abs(flat) <= r]
             span = max(np.abs(inside.imag).max() if inside.size else 0.0, 0.1 * r) * 1.4
             a.set(xlim=(-r, 0.05 * r), ylim=(-span, span), xlabel="real part [1/s]", ylabel="imaginary part [1/s]")
-        ax[0, 0].set_title(f"{name}: all poles of $A + B_i K$")
+        ax[0, 0].set_title(f"{labels.case(name)}: all poles of $A + B_i K$")
         ax[0, 1].set_title("zoom on the slow poles")
         ax[0, 0].legend(loc="upper left")
     return fig
@@ -341,12 +354,12 @@ def fig_comparison(logs: Sequence[RunLog]) -> Figure:
         names = logs[0].layout.model_params
         rows = -(-(1 + len(names)) // 2)
         fig, ax = plt.subplots(rows, 2, figsize=(7.0, 2.13 * rows), layout="constrained", sharex=True, squeeze=False)
-        panels = [(records.label("z", "position tracking error |z_ref - z|"), None)] + [
-            (f"{n} error, 1 s RMS [{UNITS.get(n, 'm' if n[0] == 'L' else 'kg m$^2$')}]", j) for j, n in enumerate(names)
+        panels = [("position tracking error $|z_{ref} - z|$", None, records.unit("z"))] + [
+            (f"{_tex(n)} error, 1 s RMS", j, param_unit(n)) for j, n in enumerate(names)
         ]
         for a in ax.ravel()[len(panels) :]:
             a.set_visible(False)
-        for (title, col), a in zip(panels, ax.ravel(), strict=False):
+        for (title, col, unit), a in zip(panels, ax.ravel(), strict=False):
             for k, log in enumerate(logs):
                 s = log.series
                 if col is None:
@@ -364,13 +377,15 @@ def fig_comparison(logs: Sequence[RunLog]) -> Figure:
                     np.maximum(y, 1e-12),
                     ls=styles[k % 4],
                     color=COLOURS[k % 3] if k < 3 else GREY,
-                    label=log.path.stem,
+                    label=labels.case(log.path.stem),
                 )
             a.set_title(title)
-            a.set_ylabel("|error|")
-        for a in ax[-1]:
+            a.set_ylabel(labels.with_unit("|error|", unit))
+        for a in ax.ravel()[len(panels) - 2 :]:  # the lowest visible panel of each column
             a.set_xlabel("time [s]")
-        ax[0, 0].legend(loc="lower left")
+            a.xaxis.set_tick_params(labelbottom=True)
+        handles, names_ = ax[0, 0].get_legend_handles_labels()
+        below(fig, handles, names_)  # clear of every panel
         fig.suptitle("sensor sets compared (trial 0)")
     return fig
 
@@ -380,12 +395,17 @@ MARKER = f"robustrack {__version__}"
 _is_figure = looks_like(b"robustrack", limit=1 << 26)
 
 
-def save_figure(fig: Figure, path: Path, fmt: str) -> None:
-    """Write ``fig`` to ``path`` via a locked partial file (never replaces a file robustrack did not write)."""
+def save_figure(fig: Figure, path: Path, fmt: str, dpi: int = DPI) -> None:
+    """Write ``fig`` to ``path`` via a locked partial file (never replaces a file robustrack did not write).
+
+    Legends that would cover data are moved first (:func:`~robustrack.legends.clear_legends`); a PNG has
+    ``dpi`` dots per inch (written in its pHYs chunk), PDF and SVG are vector files.
+    """
     key = "Software" if fmt == "png" else "Creator"
     with claim(path, _is_figure, "figure") as c, interrupt.on_hard_exit(c.discard):
         try:
-            fig.savefig(c.partial, format=fmt, metadata={key: MARKER})
+            clear_legends(fig)
+            fig.savefig(c.partial, format=fmt, dpi=dpi, metadata={key: MARKER})
         except OSError as exc:
             reason = write_failure(exc)
             if reason is None:
@@ -422,6 +442,7 @@ def plot_files(
     trial: int = 0,
     written: list[Path] | None = None,
     sweep_options: dict[str, str | None] | None = None,
+    dpi: int = DPI,
 ) -> list[Path]:
     """Write every figure of every file; return the written paths (also appended to ``written`` as they go).
 
@@ -467,7 +488,7 @@ def plot_files(
     for name, make in jobs:
         interrupt.checkpoint()
         path = out / f"{name}.{fmt}"
-        save_figure(make(), path, fmt)
+        save_figure(make(), path, fmt, dpi)
         written.append(path)
     return written
 

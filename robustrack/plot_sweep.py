@@ -22,6 +22,7 @@ from typing import Any
 import numpy as np
 from matplotlib.figure import Figure
 
+from robustrack import labels, legends
 from robustrack.plot import COLOURS, GREY, STYLE, _grid, plt
 
 __all__ = ["DEFAULT_METRICS", "fig_failures", "fig_heatmap", "fig_lines", "fig_scatter", "jobs_for_store"]
@@ -57,9 +58,29 @@ class _quiet:  # noqa: N801 - numpy's "All-NaN slice" warning is the expected ca
 
 
 def _label(ds: Any, name: str) -> str:
+    """An axis label in words with units: a metric's from the store's ``units``, a sweep axis's from its path."""
     var = ds[name]
-    units = var.attrs.get("units")
-    return f"{name} [{units}]" if units else name
+    if name in ds.coords and name not in ("point", "trial"):
+        return labels.axis(name, var.attrs.get("path"))
+    return labels.metric(name, var.attrs.get("units"))
+
+
+def _hue_label(ds: Any, hue: str | None, g: Any) -> str | None:
+    """A legend entry for one value of the hue axis: a sensor group in words, a number with its axis."""
+    if g is None or hue is None:
+        return None
+    return labels.value(g) if isinstance(g, str) else f"{_label(ds, hue)} = {labels.value(g)}"
+
+
+def _title(ds: Any, what: str) -> str:
+    """'sweep noise.yaml: final tracking error' (the store's title names the sweep file)."""
+    return f"{ds.attrs.get('title', 'sweep').removeprefix('robustrack ')}: {what}"
+
+
+def _legend_below(fig: Figure, a: Any, n: int) -> None:
+    """The hue legend under the axes, across the figure: never over the data, and the axes keep the width."""
+    handles, names = a.get_legend_handles_labels()
+    legends.below(fig, handles, names, most=n)
 
 
 def _log_axis(values: np.ndarray) -> bool:
@@ -118,15 +139,13 @@ def fig_lines(ds: Any, metric: str, x: str, hue: str | None = None) -> Figure:
     values = np.asarray(ds[metric].values, dtype=float)
     curves = _curves(ds, values, x, hue)
     with plt.rc_context(STYLE):
-        fig, ax = _grid(1, 1, 2.8)
-        if hue is not None:
-            fig.set_figwidth(5.4)  # room for the legend beside the axes
+        fig, ax = _grid(1, 1, 2.8 if hue is None else 3.1)
         a = ax[0, 0]
         lows, highs = [], []
         for k, (g, ux, pooled) in enumerate(curves):
             med, lo, hi = _stats(pooled)
             style = _style(k)
-            a.plot(ux, med, label=None if g is None else f"{hue} = {g}", **style)
+            a.plot(ux, med, label=_hue_label(ds, hue, g), **style)
             a.fill_between(ux, lo, hi, color=style["color"], alpha=0.15, lw=0)
             lows.append(lo)
             highs.append(hi)
@@ -137,9 +156,9 @@ def fig_lines(ds: Any, metric: str, x: str, hue: str | None = None) -> Figure:
             if np.nanmin(lo_all) > 0 and np.nanmax(hi_all) / np.nanmin(lo_all) > 30:
                 a.set_yscale("log")
         if hue is not None:
-            a.legend(loc="upper left", bbox_to_anchor=(1.01, 1.0), borderaxespad=0.0)  # never over the data
+            _legend_below(fig, a, len(curves))
         a.set_title(f"median and 5-95 % band, {ds.sizes['trial']} trials per point")
-        fig.suptitle(f"{ds.attrs.get('title', 'sweep')}: {metric}")
+        fig.suptitle(_title(ds, labels.metric_text(metric)))
     return fig
 
 
@@ -147,17 +166,16 @@ def fig_failures(ds: Any, x: str, hue: str | None = None) -> Figure:
     """Fraction of trials that failed (diverged, lost positive definiteness, hit a singularity) against ``x``."""
     failed = (np.asarray(ds["failure"].values) != 0).astype(float)
     with plt.rc_context(STYLE):
-        fig, ax = _grid(1, 1, 2.6)
-        if hue is not None:
-            fig.set_figwidth(5.4)  # room for the legend beside the axes
+        fig, ax = _grid(1, 1, 2.6 if hue is None else 2.9)
         a = ax[0, 0]
-        for k, (g, ux, pooled) in enumerate(_curves(ds, failed, x, hue)):
-            a.plot(ux, [v.mean() for v in pooled], label=None if g is None else f"{hue} = {g}", **_style(k))
-        a.set(xlabel=_label(ds, x), ylabel="failed trials [-]", ylim=(-0.02, 1.02))
+        curves = _curves(ds, failed, x, hue)
+        for k, (g, ux, pooled) in enumerate(curves):
+            a.plot(ux, [v.mean() for v in pooled], label=_hue_label(ds, hue, g), **_style(k))
+        a.set(xlabel=_label(ds, x), ylabel="fraction of trials failed [-]", ylim=(-0.02, 1.02))
         _x_axis(a, np.asarray(ds[x].values))
         if hue is not None:
-            a.legend(loc="upper left", bbox_to_anchor=(1.01, 1.0), borderaxespad=0.0)  # never over the data
-        fig.suptitle(f"{ds.attrs.get('title', 'sweep')}: failed trials")
+            _legend_below(fig, a, len(curves))
+        fig.suptitle(_title(ds, "failed trials"))
     return fig
 
 
@@ -177,7 +195,7 @@ def fig_heatmap(ds: Any, metric: str, x: str, y: str) -> Figure:
         a.set(xlabel=_label(ds, x), ylabel=_label(ds, y))
         a.grid(False)
         fig.colorbar(mesh, ax=a, label=f"median {_label(ds, metric)}")
-        fig.suptitle(f"{ds.attrs.get('title', 'sweep')}: {metric}")
+        fig.suptitle(_title(ds, labels.metric_text(metric)))
     return fig
 
 
@@ -187,10 +205,11 @@ def fig_scatter(ds: Any, metric: str) -> Figure:
     med, _, _ = _per_point(ds, metric)
     with plt.rc_context(STYLE):
         fig, ax = _grid(1, len(axes), 2.6)
+        fig.set_figwidth(min(7.0, 3.5 * len(axes)))  # at most the page's width
         for a, name in zip(ax[0], axes, strict=True):
             a.scatter(np.asarray(ds[name].values), med, s=6, color=COLOURS[0])
             a.set(xlabel=_label(ds, name), ylabel=f"median {_label(ds, metric)}")
-        fig.suptitle(f"{ds.attrs.get('title', 'sweep')}: {metric} per point")
+        fig.suptitle(_title(ds, f"{labels.metric_text(metric)} per point"))
     return fig
 
 
