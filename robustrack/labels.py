@@ -159,6 +159,8 @@ def axis(name: str, path: str | None = None) -> str:
     stem, _, suffix = field.rpartition("_")
     unit = _SUFFIX_UNITS.get(suffix.lower()) if stem else None
     words = (stem if unit else field).replace("_", " ")
+    if parts[0] == "sensors" and words == "std":
+        words = "noise std"  # sensors.position.std_m: the sensor's noise
     if len(parts) >= 3 and parts[0] in _SECTIONS:
         owner = param(parts[1]) if parts[0] == "prior" else parts[1].replace("_", " ")
         words = f"{owner} {_SECTIONS[parts[0]]} {words}" if parts[0] == "sensors" else f"{owner} {words}"

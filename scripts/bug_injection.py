@@ -216,6 +216,44 @@ BUGS = [
         '"full estimate covariance", "filter"),',
         "the full covariance P registered as returned by every filter run",
     ),
+    # Figures fit for a paper (issue 19, item 8).
+    Bug(
+        "robustrack/plot.py",
+        "fig.savefig(c.partial, format=fmt, dpi=dpi, metadata={key: MARKER})",
+        "fig.savefig(c.partial, format=fmt, metadata={key: MARKER})",
+        "a figure saved at matplotlib's default dpi (100), not --dpi",
+    ),
+    Bug("robustrack/plot.py", "clear_legends(fig)", "None", "save_figure leaves legends where they cover data"),
+    Bug(
+        "robustrack/legends.py",
+        "if line.get_visible() and _line_hits(line, box):",
+        "if False and line.get_visible() and _line_hits(line, box):",
+        "a legend over a line does not count as covering data",
+    ),
+    Bug(
+        "robustrack/labels.py",
+        'return CASES.get(name, name.replace("_", " "))',
+        "return name",
+        "a run's name in a title as its file's code name (both_sensors)",
+    ),
+    Bug(
+        "robustrack/plot_sweep.py",
+        'return labels.metric(name, var.attrs.get("units"))',
+        "return f\"{name} [{var.attrs.get('units')}]\"",
+        "a sweep figure's metric label as its code name (tracking_error_final_m [m])",
+    ),
+    Bug(
+        "robustrack/plot_robust.py",
+        'a.set_ylabel(labels.metric(report["metric"]))',
+        'a.set_ylabel(report["metric"])',
+        "the convergence figure's y axis as the metric's code name, without a unit",
+    ),
+    Bug(
+        "robustrack/plot.py",
+        'a.legend(loc="upper left", bbox_to_anchor=(1.03, 1.0), borderaxespad=0.0)',
+        'a.legend(loc="best")',
+        "the end-effector path's legend inside the path's panel",
+    ),
 ]
 
 
