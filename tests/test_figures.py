@@ -97,8 +97,9 @@ def _figures(inputs: dict[str, Path]) -> Iterator[tuple[str, Callable[[], Figure
     ds = store.open_dataset(inputs["s"]).load()
     yield from plot_sweep.jobs_for_store(ds, "s", None, None, None)
     two = ds.assign_coords(noise_scale=("point", np.where(ds["sensor_group"].values == "both", 1.0, 2.0)))
-    yield "heatmap", lambda: plot_sweep.fig_heatmap(two, "tracking_error_final_m", "sensors.position.std_m", "noise_scale")
-    yield "scatter", lambda: plot_sweep.fig_scatter(ds.assign_attrs(axes='["sensors.position.std_m"]'), "nees_mean")
+    std = "sensors.position.std_m"
+    yield "heatmap", lambda: plot_sweep.fig_heatmap(two, "tracking_error_final_m", std, "noise_scale")
+    yield "scatter", lambda: plot_sweep.fig_scatter(ds.assign_attrs(axes=f'["{std}"]'), "nees_mean")
     yield "convergence", lambda: plot_robust.fig_convergence(_convergence_report())
     for method in ("sobol", "morris"):
         yield f"sensitivity_{method}", lambda m=method: plot_robust.fig_sensitivity(_sensitivity_report(m))
@@ -130,11 +131,7 @@ def _texts(fig: Figure) -> Iterator[tuple[str, str]]:
             yield "title", a.get_title(where)
         yield "xlabel", a.get_xlabel()
         yield "ylabel", a.get_ylabel()
-        yield from (
-            ("tick", t.get_text())
-            for t in a.get_xticklabels()
-            if not re.fullmatch(r"[-\d.e+$^{}\\mathrm ]*", t.get_text())
-        )
+        yield from (("tick", t.get_text()) for t in a.get_xticklabels())  # categories: parameters, groups
     for leg in _legends(fig):
         yield from (("legend", t.get_text()) for t in leg.get_texts())
 
