@@ -588,7 +588,11 @@ def synth_gain(
 @app.command()
 def plot(
     files: Annotated[
-        list[Path], typer.Argument(help="HDF5 logs of 'run', gain files or .poles.h5 of 'synth-gain', sweep stores")
+        list[Path],
+        typer.Argument(
+            help="HDF5 logs of 'run', gain files or .poles.h5 of 'synth-gain', sweep stores, worst-case or "
+            "sensitivity stores"
+        ),
     ],
     out: Annotated[Path, typer.Option(help="directory for the figures")] = Path("results/figures"),
     fmt: Annotated[str, typer.Option("--format", help="png, pdf or svg (pdf, svg: vector, for a paper)")] = "png",
@@ -611,6 +615,8 @@ def plot(
       robustrack plot results/gain.yaml --format pdf     # Fig. 2, the pole cloud
 
       robustrack plot results/noise.zarr                 # a sweep: metric against its axes
+
+      robustrack plot DIR/worst_case.zarr --format pdf --out DIR   # a study's figure, redrawn
     """
     if fmt not in ("png", "pdf", "svg"):
         _fail(f"--format: '{fmt}' is not one of png, pdf, svg")

@@ -416,9 +416,27 @@ def save_figure(fig: Figure, path: Path, fmt: str, dpi: int = DPI) -> None:
         c.commit()
 
 
+def _study_figure(path: Path) -> list[tuple[str, Callable[[], Figure]]]:
+    """A worst-case or sensitivity store's figure, redrawn from the store (named as the study names it)."""
+    import xarray as xr
+
+    from robustrack import plot_robust
+
+    try:
+        kind, report = plot_robust.report_from_store(xr.open_zarr(path).load())
+    except Exception as exc:  # a damaged store: any reader error
+        raise LogError(f"{path}: damaged or unreadable study store ({type(exc).__name__}: {exc})") from None
+    draw = plot_robust.fig_convergence if kind == "convergence" else plot_robust.fig_sensitivity
+    stem = path.name.removesuffix(".zarr")
+    name = kind if stem in ("worst_case", "sensitivity") else f"{stem}_{kind}"
+    return [(name, lambda: draw(report))]
+
+
 def _store_figures(path: Path, options: dict[str, str | None]) -> list[tuple[str, Callable[[], Figure]]]:
     from robustrack import plot_sweep, store
 
+    if store.is_study(path):
+        return _study_figure(path)
     if not store.is_store(path):
         raise LogError(f"{path}: a directory, and not a robustrack sweep store")
     try:

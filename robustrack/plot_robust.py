@@ -1,7 +1,12 @@
-"""Figures of the uncertainty-box studies: sensitivity indices with their intervals, a worst-case search."""
+"""Figures of the uncertainty-box studies: sensitivity indices with their intervals, a worst-case search.
+
+Each figure is drawn from the study's report; :func:`report_from_store` rebuilds that report from the
+study's Zarr store, so ``robustrack plot DIR/worst_case.zarr --format pdf`` redraws it without a rerun.
+"""
 
 from __future__ import annotations
 
+import json
 from typing import Any
 
 import numpy as np
@@ -18,7 +23,7 @@ INDEX_TEXT = {
     "sigma": "$\\sigma$ (spread of effects)",
 }
 
-__all__ = ["fig_convergence", "fig_sensitivity"]
+__all__ = ["fig_convergence", "fig_sensitivity", "report_from_store"]
 
 
 def fig_sensitivity(report: dict[str, Any]) -> Figure:
@@ -85,8 +90,50 @@ def fig_convergence(report: dict[str, Any]) -> Figure:
             a.axhline(report["corners"]["metric"], color=GREY, linestyle="--", label="best box corner")
         if report["nominal"]["metric"] is not None:
             a.axhline(report["nominal"]["metric"], color=GREY, linestyle=":", label="nominal")
+        # The limits hold the reference lines too (axhline does not widen them): none on the frame.
+        ys = [*h["best"], *r] + [ln.get_ydata()[0] for ln in a.get_lines()[2:]]
+        ys = [y for y in ys if y is not None and np.isfinite(y)]
+        if ys:
+            lo, hi = min(ys), max(ys)
+            pad = 0.06 * (hi - lo) if hi > lo else 0.05 * abs(hi) + 1e-12
+            a.set_ylim(lo - pad, hi + pad)
         a.set_xlabel("points evaluated (each with every seed) [-]")
         a.set_ylabel(labels.metric(report["metric"]))
         a.set_title(f"worst-case search: mean over {len(report['seeds'])} seeds")
         a.legend(loc="lower right")
     return fig
+
+
+#: The indices a sensitivity store may hold (robust.sensitivity_dataset), as in its report.
+_INDEX_VARS = ("S1", "S1_conf", "ST", "ST_conf", "mu", "mu_star", "mu_star_conf", "sigma")
+
+
+def report_from_store(ds: Any) -> tuple[str, dict[str, Any]]:
+    """A study store's figure kind and the report it is drawn from: ('convergence', the worst-case report)
+    or ('sensitivity', the sensitivity report), as the study command drew them."""
+    if ds.attrs.get("robustrack_study") == "worst-case":
+        report = json.loads(ds.attrs["report_json"])
+        report["history"] = {
+            "evaluations": np.asarray(ds["history_evaluations"].values).tolist(),
+            "best": np.asarray(ds["history_best"].values).tolist(),
+        }
+        return "convergence", report
+    names = [str(p) for p in ds["param"].values]
+    keys = [k for k in _INDEX_VARS if k in ds]
+    filled = np.asarray(ds["failed_points_filled"].values)
+    indices = {
+        str(m): {
+            "failed_points_filled": int(filled[i]),
+            **{p: {k: float(ds[k].values[i, j]) for k in keys} for j, p in enumerate(names)},
+        }
+        for i, m in enumerate(ds["metric"].values)
+    }
+    report = {
+        "method": ds.attrs["method"],
+        "parameters": names,
+        "conf_level": float(ds.attrs["conf_level"]),
+        "points": int(ds.sizes["point"]),
+        "seeds": np.asarray(ds["seed"].values).tolist(),
+        "indices": indices,
+    }
+    return "sensitivity", report

@@ -239,3 +239,46 @@ def test_labels_in_words_with_units() -> None:
         assert name in labels.METRIC_TEXT and labels.metric_unit(name) == METRICS[name][0]
     for name in UNCERTAIN_NAMES:
         assert not CODE_NAME.search(_words(labels.uncertain(name))), name
+
+
+def test_a_studys_store_redraws_its_figure_in_every_format(tmp_path: Path) -> None:
+    """worst-case and sensitivity write their figures at 300 dpi; `plot STORE` redraws them from the store alone
+    (the convergence history and the indices equal the study's JSON report), also as PDF and SVG."""
+    study = str(ROOT / "configs" / "robustness" / "both_sensors.yaml")
+    common = ["--metric", "torque_max_Nm", "--seeds", "1", "--duration", "1", "--json"]
+    wc = runner.invoke(
+        app, ["worst-case", study, *common, "--budget", "20", "--no-certificate", "--out", str(tmp_path / "wc")]
+    )
+    assert wc.exit_code == 0, wc.output
+    sens = runner.invoke(app, ["sensitivity", study, *common, "--n", "2", "--out", str(tmp_path / "sens")])
+    assert sens.exit_code == 0, sens.output
+    for written in (tmp_path / "wc" / "convergence.png", tmp_path / "sens" / "sensitivity.png"):
+        with Image.open(written) as im:
+            assert min(im.info["dpi"]) == pytest.approx(plot.DPI, abs=0.05), written
+    import json
+
+    import xarray as xr
+
+    kind, report = plot_robust.report_from_store(xr.open_zarr(tmp_path / "wc" / "worst_case.zarr"))
+    original = json.loads(wc.output[wc.output.index("{") :])
+    assert kind == "convergence" and report["history"]["best"] == original["history"]["best"]
+    assert report["random"]["running_max"] == original["random"]["running_max"]
+    kind, report = plot_robust.report_from_store(xr.open_zarr(tmp_path / "sens" / "sensitivity.zarr"))
+    original = json.loads(sens.output[sens.output.index("{") :])
+    assert kind == "sensitivity" and report["indices"] == original["indices"]
+    for fmt in ("png", "pdf", "svg"):
+        out = tmp_path / fmt
+        res = runner.invoke(
+            app,
+            [
+                "plot",
+                str(tmp_path / "wc" / "worst_case.zarr"),
+                str(tmp_path / "sens" / "sensitivity.zarr"),
+                "--format",
+                fmt,
+                "--out",
+                str(out),
+            ],
+        )
+        assert res.exit_code == 0, res.output
+        assert {p.name for p in out.iterdir()} == {f"convergence.{fmt}", f"sensitivity.{fmt}"}
