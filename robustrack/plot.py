@@ -264,7 +264,7 @@ def fig_spread(log: RunLog) -> Figure:
             _spread(b, t, np.abs(err[..., lay.index(p)]), COLOURS[j % len(COLOURS)], _tex(p))
         b.set_yscale("log")
         b.set(xlabel="time [s]", ylabel="|error| [kg m$^2$]", title=f"(b) errors of {', '.join(map(_tex, dyn))}")
-        b.legend(loc="lower left", ncol=2, fontsize=6)
+        b.legend(loc="lower left", ncol=2 if len(dyn) <= 3 else 3, fontsize=6)  # a 3-link arm: 5 parameters
         c = ax[1, 0]
         for j, p in enumerate(lengths):
             _spread(c, t, np.abs(err[..., lay.index(p)]), COLOURS[j % len(COLOURS)], _tex(p))
