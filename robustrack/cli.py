@@ -1165,9 +1165,13 @@ def sensitivity_command(
         def empty() -> Any:
             return robust.sensitivity_empty(sc, tuple(metrics), method, n, seeds, 4, 0.95, attrs)
 
-        with study_store.open_study(path, empty, attrs["fingerprint"], tuple(metrics), force) as st:
+        # The engine before the store: one that cannot be used leaves nothing on disk.
+        with (
+            _study_executor(scheduler, workers, backend) as run,
+            study_store.open_study(path, empty, attrs["fingerprint"], tuple(metrics), force) as st,
+        ):
             book.store = st
-            with bar, interrupt.on_hard_exit(bar.stop), _study_executor(scheduler, workers, backend) as run:
+            with bar, interrupt.on_hard_exit(bar.stop):
                 res = robust.sensitivity_study(sc, tuple(metrics), method, n, seeds, book=book, **run)
             robust.sensitivity_finish(st, res)
         report = robust.sensitivity_report(res)
@@ -1276,9 +1280,13 @@ def worst_case_command(
         def empty() -> Any:
             return robust.worst_case_empty(sc, plan, metric, seeds, attrs)
 
-        with study_store.open_study(path, empty, attrs["fingerprint"], (metric,), force) as st:
+        # The engine before the store: one that cannot be used leaves nothing on disk.
+        with (
+            _study_executor(scheduler, workers, backend) as run,
+            study_store.open_study(path, empty, attrs["fingerprint"], (metric,), force) as st,
+        ):
             book.store = st
-            with bar, interrupt.on_hard_exit(bar.stop), _study_executor(scheduler, workers, backend) as run:
+            with bar, interrupt.on_hard_exit(bar.stop):
                 wc = robust.worst_case_search(sc, metric, seeds, budget, book=book, **run)
             report = robust.worst_case_report(wc)
             report["scenario"] = str(scenario)
