@@ -82,6 +82,7 @@ start_munge() {
     mkdir -p /run/munge && chown munge:munge /run/munge && chmod 0755 /run/munge
     [ -s /etc/munge/munge.key ] || runuser -u munge -- mungekey --create
     runuser -u munge -- /usr/sbin/munged
+    mkdir -p "$STATE" && touch "$STATE/munge.ours"  # stop ends a munged only if this script started it
     wait_for "munged" test -S "$MUNGE_SOCKET"
 }
 
@@ -111,7 +112,9 @@ start() {
 
 stop() {
     local f
-    for f in "$STATE/slurmd.pid" "$STATE/slurmctld.pid" "$MUNGE_PID"; do
+    local pids=("$STATE/slurmd.pid" "$STATE/slurmctld.pid")
+    [ -e "$STATE/munge.ours" ] && pids+=("$MUNGE_PID")
+    for f in "${pids[@]}"; do
         if alive "$f"; then
             local pid
             pid="$(cat "$f")"
@@ -119,6 +122,7 @@ stop() {
             for _ in $(seq 100); do kill -0 "$pid" 2> /dev/null || break; sleep 0.1; done
         fi
     done
+    rm -f "$STATE/munge.ours"
     say "stopped"
 }
 

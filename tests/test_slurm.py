@@ -8,7 +8,6 @@ one about a fresh interpreter's signal handler.
 from __future__ import annotations
 
 import os
-import re
 import shutil
 import socket
 import subprocess
@@ -63,13 +62,19 @@ def _slurm_up() -> str | None:
     """None when the local Slurm answers, else why the Slurm tests are skipped."""
     if shutil.which("sbatch") is None or shutil.which("scontrol") is None:
         return "sbatch is not on PATH (start a local Slurm: scripts/slurm_local.sh start)"
-    ping = subprocess.run(["scontrol", "ping"], capture_output=True, text=True, timeout=60)
+    try:
+        ping = subprocess.run(["scontrol", "ping"], capture_output=True, text=True, timeout=60)
+    except subprocess.TimeoutExpired:
+        return "Slurm's controller did not answer within 60 s (scripts/slurm_local.sh status)"
     if ping.returncode != 0 or "UP" not in ping.stdout:
         return "Slurm's controller does not answer (scripts/slurm_local.sh start)"
     return None
 
 
 SLURM_MISSING = _slurm_up()
+if SLURM_MISSING is not None and os.environ.get("ROBUSTRACK_REQUIRE_SLURM"):
+    # .ci/run started a Slurm for this file: a skip there would hide a broken one.
+    raise RuntimeError(f"ROBUSTRACK_REQUIRE_SLURM is set, but {SLURM_MISSING}")
 needs_slurm = pytest.mark.skipif(SLURM_MISSING is not None, reason=str(SLURM_MISSING))
 
 
@@ -218,13 +223,18 @@ def _jobs(name: str) -> list[tuple[str, str]]:
 
 
 def _listeners(pids: set[int]) -> set[tuple[str, int]]:
-    """(local address, pid) of every listening TCP socket of the processes ``pids`` (ss -ltnp)."""
-    out = subprocess.run(["ss", "-ltnpH"], capture_output=True, text=True).stdout
+    """(local address, pid) of every listening TCP socket of the processes ``pids`` (what ss -ltnp shows).
+
+    psutil (a dependency of distributed), not ss: a machine without iproute2 must still run the check."""
+    import psutil
+
     found = set()
-    for row in out.splitlines():
-        for pid in re.findall(r"pid=(\d+)", row):
-            if int(pid) in pids:
-                found.add((row.split()[3], int(pid)))
+    for pid in pids:
+        try:
+            conns = psutil.Process(pid).net_connections("tcp")
+        except (psutil.NoSuchProcess, psutil.AccessDenied):
+            continue
+        found |= {(f"{c.laddr.ip}:{c.laddr.port}", pid) for c in conns if c.status == psutil.CONN_LISTEN}
     return found
 
 
@@ -282,8 +292,7 @@ def test_a_sweep_through_slurm_equals_the_local_run_and_survives_a_cancelled_wor
     assert "waiting for Slurm to start 2 Dask worker jobs" in err and "Traceback" not in err, err
     # Every listener of the sweep (scheduler, its HTTP server; each job's nanny, worker, worker's HTTP server)
     # is on 127.0.0.1 only.
-    if shutil.which("ss") is not None:  # iproute2
-        assert len(opened) >= 2 + 3 * len(jobs) and all(addr.startswith("127.0.0.1:") for addr, _ in opened), opened
+    assert len(opened) >= 2 + 3 * len(jobs) and all(addr.startswith("127.0.0.1:") for addr, _ in opened), opened
     # The cancelled job's points were rerun on the other worker: the store equals one process's run.
     with ThreadPoolExecutor(1) as ex:
         sweep.run_sweep(sweep.load_sweep(path), tmp_path / "local.zarr", ex)
