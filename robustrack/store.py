@@ -280,12 +280,19 @@ def _create(path: Path, resolved: Any, command: str, backend: str) -> None:
     for name, var in ds.data_vars.items():
         chunks = (pc, *var.shape[1:]) if var.dims[0] == "point" else var.shape
         encoding[name] = {"chunks": chunks}
+    create_zarr(path, ds, encoding)
+
+
+def create_zarr(path: Path, ds: Any, encoding: dict[str, Any]) -> None:
+    """Write a new store ``path`` whole: into ``NAME.partial``, renamed when complete.
+
+    ``path`` may be an empty directory (given as --out); a non-empty one is never removed (OSError)."""
     partial = path.with_name(path.name + ".partial")
     if partial.exists():
         shutil.rmtree(partial)
     ds.to_zarr(str(partial), mode="w", zarr_format=2, consolidated=True, encoding=encoding)
     if path.exists():
-        path.rmdir()  # an empty directory given as --out
+        path.rmdir()
     partial.rename(path)
 
 

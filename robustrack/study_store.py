@@ -27,7 +27,7 @@ import numpy as np
 
 from robustrack import __version__
 from robustrack.outpath import Claim, lock
-from robustrack.store import StoreError, check_study, is_study
+from robustrack.store import StoreError, check_study, create_zarr, is_study
 
 __all__ = ["STUDY_FORMAT", "StudyStore", "fingerprint", "open_study"]
 
@@ -148,10 +148,4 @@ def _create(path: Path, ds: Any) -> None:
     for name, var in ds.data_vars.items():
         chunks = tuple(min(POINT_CHUNK, n) if d == "point" else n for d, n in zip(var.dims, var.shape, strict=True))
         encoding[name] = {"chunks": chunks}
-    partial = path.with_name(path.name + ".partial")
-    if partial.exists():
-        shutil.rmtree(partial)
-    ds.to_zarr(str(partial), mode="w", zarr_format=2, consolidated=True, encoding=encoding)
-    if path.exists():
-        shutil.rmtree(path)  # an empty directory given as the store
-    partial.rename(path)
+    create_zarr(path, ds, encoding)
