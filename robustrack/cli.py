@@ -111,16 +111,20 @@ def _load(scenario: Path | None) -> Scenario:
         raise  # unreachable
 
 
-def _guarded(work: Callable[[], T], message: Callable[[], str]) -> T:
-    """Run a command's work so that signals stop it (robustrack.interrupt) and its errors get one line each."""
+def _guarded(work: Callable[[], T], message: Callable[[], str], grace_s: float = interrupt.GRACE_S) -> T:
+    """Run a command's work so that signals stop it (robustrack.interrupt) and its errors get one line each.
+
+    ``grace_s``: how long the work may take to unwind after a signal (a cluster needs longer to shut down)."""
     interrupt.set_message(message)
     try:
-        return interrupt.run_interruptible(work)
+        return interrupt.run_interruptible(work, grace_s=grace_s)
     except interrupt.Interrupted as exc:
         interrupt.exit_interrupted(exc)
         raise  # unreachable
     except (OutputError, ScenarioError) as exc:
         _fail(str(exc))
+    except EngineError as exc:
+        _fail(str(exc), exc.code)
     except WriteError as exc:
         _fail(str(exc), code=EXIT_FAILED)
     except MemoryError:
@@ -746,7 +750,10 @@ def reproduce(
 @app.command("sweep")
 def sweep_command(
     file: Annotated[Path, typer.Argument(help="sweep YAML file (docs/sweeps.md)")],
-    out: Annotated[Path | None, typer.Option(help="Zarr store to write [default: results/<file>.zarr]")] = None,
+    out: Annotated[
+        Path | None,
+        typer.Option(help="Zarr store to write [default: configs/sweeps/X.yaml -> results/sweeps/X.zarr, README]"),
+    ] = None,
     scheduler: Annotated[
         str | None, typer.Option(help="address of a running Dask scheduler [default: $DASK_SCHEDULER_ADDRESS]")
     ] = None,
@@ -806,7 +813,7 @@ def sweep_command(
             _fail(f"--point: {point} is outside 0 .. {len(resolved.points) - 1}")
         emit(sw.point_yaml(resolved, point))
         return
-    store = out or Path("results") / f"{file.stem}.zarr"
+    store = out or outnames.study_path(file, ".zarr")
     env: dict[str, str] = {}
     if backend == "jax" and scheduler is None and cluster is None:
         # JAX splits a task's trials over its XLA devices itself: by default one local worker with one device
@@ -861,7 +868,7 @@ def sweep_command(
                 dask = stack.enter_context(
                     dask_executor(scheduler, cluster, workers, dashboard, env, worker_timeout, say=_say)
                 )
-            except EngineError:
+            except (EngineError, interrupt.Interrupted):
                 sw.discard_if_empty(st)  # nothing computed: no empty store left behind
                 raise
             state["where"], state["workers"] = dask.where, dask.workers
@@ -911,17 +918,7 @@ def sweep_command(
 
 def _guarded_long(work: Callable[[], T], message: Callable[[], str]) -> T:
     """:func:`_guarded` with the grace a cluster needs to shut down (about 2 s for a local Dask cluster)."""
-    interrupt.set_message(message)
-    try:
-        return interrupt.run_interruptible(work, grace_s=SWEEP_GRACE_S)
-    except interrupt.Interrupted as exc:
-        interrupt.exit_interrupted(exc)
-        raise
-    except (OutputError, ScenarioError) as exc:
-        _fail(str(exc))
-    except EngineError as exc:
-        _fail(str(exc), exc.code)
-    raise AssertionError("unreachable")
+    return _guarded(work, message, grace_s=SWEEP_GRACE_S)
 
 
 SWEEP_GRACE_S = 5.0
@@ -1111,7 +1108,9 @@ def sensitivity_command(
     ] = None,
     seeds: StudySeeds = 4,
     json_out: Annotated[bool, typer.Option("--json", help="print the indices as JSON on stdout, nothing else")] = False,
-    out: Annotated[Path | None, typer.Option(help="output directory [default: results/<scenario>_sensitivity]")] = None,
+    out: Annotated[
+        Path | None, typer.Option(help="output directory [default: configs/X.yaml -> results/X_sensitivity]")
+    ] = None,
     duration: Annotated[float | None, typer.Option(help="override simulation.duration_s [s]")] = None,
     seed: Annotated[int | None, typer.Option(help="override simulation.seed (noise seeds and the design's)")] = None,
     backend: Annotated[str, typer.Option(help="numpy or jax")] = "numpy",
@@ -1146,7 +1145,7 @@ def sensitivity_command(
         _fail(f"--n: {n} trajectories must be in 2 .. 10000")
     sc = _study_scenario(scenario, duration, seed)
     _study_options(sc, metrics, backend, scheduler, workers)
-    out_dir = out or Path("results") / f"{scenario.stem}_sensitivity"
+    out_dir = out or outnames.study_path(scenario, "_sensitivity")
     _check_out_dir(out_dir, ["sensitivity.png"], ["sensitivity.zarr"])
     command = shlex.join(["robustrack", *sys.argv[1:]])
 
@@ -1214,7 +1213,9 @@ def worst_case_command(
         ),
     ] = 200,
     json_out: Annotated[bool, typer.Option("--json", help="print the report as JSON on stdout, nothing else")] = False,
-    out: Annotated[Path | None, typer.Option(help="output directory [default: results/<scenario>_worst_case]")] = None,
+    out: Annotated[
+        Path | None, typer.Option(help="output directory [default: configs/X.yaml -> results/X_worst_case]")
+    ] = None,
     duration: Annotated[float | None, typer.Option(help="override simulation.duration_s [s]")] = None,
     seed: Annotated[int | None, typer.Option(help="override simulation.seed (noise seeds and the search's)")] = None,
     backend: Annotated[str, typer.Option(help="numpy or jax")] = "numpy",
@@ -1258,7 +1259,7 @@ def worst_case_command(
             f"--budget: {budget} points is less than two generations of the search for {k} parameters; give at "
             f"least {4 * k}"
         )
-    out_dir = out or Path("results") / f"{scenario.stem}_worst_case"
+    out_dir = out or outnames.study_path(scenario, "_worst_case")
     files = ["worst.yaml", "convergence.png", "tracking.png"]
     _check_out_dir(out_dir, files, ["worst_case.zarr"])
     _check_logs(out_dir)

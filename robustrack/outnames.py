@@ -15,7 +15,7 @@ from __future__ import annotations
 
 from pathlib import Path
 
-__all__ = ["RESULTS", "gain_path", "log_path", "stem_place"]
+__all__ = ["RESULTS", "gain_path", "log_path", "stem_place", "study_path"]
 
 RESULTS = Path("results")
 #: The folder name whose scenarios write under RESULTS instead of beside themselves.
@@ -54,3 +54,13 @@ def gain_path(scenario: Path | None, check: str | None = None) -> Path:
         return RESULTS / name
     stem = stem_place(scenario)
     return stem.with_name(f"{stem.name}_{name}")
+
+
+def study_path(file: Path, suffix: str) -> Path:
+    """A sweep's store or a study's folder: :func:`stem_place` + ``suffix``.
+
+    configs/sweeps/noise.yaml with ".zarr" -> results/sweeps/noise.zarr; configs/robustness/both_sensors.yaml
+    with "_worst_case" -> results/robustness/both_sensors_worst_case; mine/noise.yaml -> mine/noise.zarr.
+    """
+    stem = stem_place(file)
+    return stem.with_name(stem.name + suffix)

@@ -174,3 +174,14 @@ def test_reproduce_refuses_to_replace_an_earlier_reproduction(tmp_path: Path) ->
 def test_reproduce_writes_into_its_own_folder_by_default() -> None:
     res = cli.invoke(app, ["reproduce", "--help"])
     assert res.exit_code == 0 and "results/reproduction" in res.output and "--force" in res.output
+
+
+def test_sweep_and_study_defaults_follow_the_same_rule() -> None:
+    """Two sweep or study files of one name in different folders get different default outputs."""
+    assert outnames.study_path(Path("configs/sweeps/noise.yaml"), ".zarr") == Path("results/sweeps/noise.zarr")
+    assert outnames.study_path(Path("mine/noise.yaml"), ".zarr") == Path("mine/noise.zarr")
+    robust = Path("configs/robustness/both_sensors.yaml")
+    assert outnames.study_path(robust, "_worst_case") == Path("results/robustness/both_sensors_worst_case")
+    assert outnames.study_path(Path("configs/both_sensors.yaml"), "_worst_case") != outnames.study_path(
+        robust, "_worst_case"
+    )
