@@ -409,6 +409,12 @@ BUGS = [
         'a.legend(loc="best")',
         "the end-effector path's legend inside the path's panel",
     ),
+    Bug(
+        "robustrack/cli.py",
+        "            except (EngineError, interrupt.Interrupted):",
+        "            except EngineError:",
+        "Ctrl-C while the sweep waits for its engine leaves an empty store",
+    ),
 ]
 
 

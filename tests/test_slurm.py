@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import os
 import shutil
+import signal
 import socket
 import subprocess
 import sys
@@ -318,6 +319,40 @@ def test_a_queue_that_never_starts_a_worker_is_one_line_and_exit_2(tmp_path: Pat
     assert lines[1].startswith("error: --cluster slurm: no job started a Dask worker within 2 s (job "), lines
     assert "PENDING (PartitionDown)" in lines[1] and "--worker-timeout" in lines[1], lines
     assert not store.exists() and _jobs(job_name) == []  # the pending job was cancelled
+
+
+@needs_slurm
+def test_ctrl_c_while_waiting_for_a_worker_job_leaves_no_store_and_no_job(tmp_path: Path, job_name: str) -> None:
+    """SIGINT to the real CLI while its only job pends in the DOWN partition: exit 130, one line, nothing left."""
+    store = tmp_path / "d.zarr"
+    env = {**os.environ, "DASK_JOBQUEUE__SLURM__NAME": job_name, "DASK_JOBQUEUE__SLURM__QUEUE": "down"}
+    args = ["sweep", str(_sweep_file(tmp_path)), "--out", str(store), "--cluster", "slurm", "--worker-timeout", "300"]
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "robustrack", *args],
+        cwd=tmp_path,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+        env=env,
+    )
+    try:
+        deadline = time.monotonic() + 120
+        while not _jobs(job_name) and proc.poll() is None and time.monotonic() < deadline:
+            time.sleep(0.2)
+        assert _jobs(job_name), "no worker job was submitted"
+        proc.send_signal(signal.SIGINT)
+        _, err = proc.communicate(timeout=60)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.communicate()
+    assert proc.returncode == 130, err
+    assert "Traceback" not in err and err.strip().splitlines()[-1].startswith("interrupted"), err
+    assert not store.exists() and not list(tmp_path.glob("d.zarr*")), list(tmp_path.iterdir())
+    deadline = time.monotonic() + 30
+    while _jobs(job_name) and time.monotonic() < deadline:  # the pending job is cancelled with the cluster
+        time.sleep(0.2)
+    assert _jobs(job_name) == []
 
 
 @needs_slurm
