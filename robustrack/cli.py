@@ -1175,6 +1175,7 @@ def sensitivity_command(
             robust.sensitivity_finish(st, res)
         report = robust.sensitivity_report(res)
         report["scenario"] = str(scenario)
+        report["points_simulated"] = book.points_simulated  # this run's: the rest were read back
         plot.save_figure(plot_robust.fig_sensitivity(report), out_dir / "sensitivity.png", "png")
         report["outputs"] = {"store": str(path), "figure": str(out_dir / "sensitivity.png")}
         return report
@@ -1291,12 +1292,14 @@ def worst_case_command(
                 wc = robust.worst_case_search(sc, metric, seeds, budget, book=book, **run)
             report = robust.worst_case_report(wc)
             report["scenario"] = str(scenario)
+            report["search"]["points_simulated"] = book.points_simulated  # this run's: the rest were read back
             worst_x = np.asarray([report["worst"]["parameters"][n] for n in wc.names])
             if certificate:
                 report["certificate"] = robust.certificate_at(sc, worst_x, seed=sc.simulation.seed)
-            # The store holds what the command fixes; the timings (search.wall_time_s) are on stdout only.
+            # The store holds what the command fixes; this run's timing and work are on stdout only.
             stored = {k: v for k, v in report.items() if k != "history"}
-            stored["search"] = {k: v for k, v in report["search"].items() if k != "wall_time_s"}
+            run_only = ("wall_time_s", "points_simulated")
+            stored["search"] = {k: v for k, v in report["search"].items() if k not in run_only}
             robust.worst_case_finish(st, wc, jsonout.dumps(stored))
         _write_worst_yaml(sc, worst_x, report, seeds, out_dir / "worst.yaml")
         plot.save_figure(plot_robust.fig_convergence(report), out_dir / "convergence.png", "png")

@@ -134,6 +134,8 @@ class Book:
     on_progress: Callable[[Book], None] | None = None
     points_total: int = 0
     points_done: int = 0
+    #: Points simulated by this process (the others were read back from the store).
+    points_simulated: int = 0
     generation: int = 0
     generations: int = 0
     worst: float | None = None
@@ -224,6 +226,7 @@ def evaluate(
         if book.store is not None:
             book.store.write(index[g], X[g], values[g], failure[g], uncertainty.true_params_at(sc, X[g]))
         book.points_done += len(g)
+        book.points_simulated += len(g)
         book.seen(values[g])
         if book.eta is not None and len(eta_ids) == len(groups):
             book.eta.finished(eta_ids[k], res.wall_time_s - res.compile_s)

@@ -99,6 +99,8 @@ def test_worst_case_interrupted_at_half_its_budget_resumes_to_the_same_worst_cas
     again = rr(*args)
     assert again.returncode == 0, again.stderr
     a, b = json.loads(whole.stdout), json.loads(again.stdout)
+    # The rerun simulated only what the interrupted run had not kept: a restart from scratch would simulate 113.
+    assert a["search"]["points_simulated"] == 113 and b["search"]["points_simulated"] == 113 - kept, (kept, b)
     assert b["worst"] == a["worst"] and b["history"] == a["history"] and b["search"]["metric"] == a["search"]["metric"]
     assert_same_store(tmp_path / "whole" / "worst_case.zarr", store)
     replay = (tmp_path / "whole" / "worst.yaml").read_text().replace(str(tmp_path / "whole"), str(tmp_path / "part"))
@@ -124,4 +126,6 @@ def test_sensitivity_interrupted_resumes_to_the_same_indices_and_store(study: Pa
     again = rr(*args)
     assert again.returncode == 0, again.stderr
     assert json.loads(again.stdout)["indices"] == json.loads(whole.stdout)["indices"]
+    assert json.loads(whole.stdout)["points_simulated"] == 224
+    assert json.loads(again.stdout)["points_simulated"] == 224 - kept  # the kept points were read back
     assert_same_store(tmp_path / "whole" / "sensitivity.zarr", store)
