@@ -205,19 +205,23 @@ def _check_seed(seed: int | None, option: str = "--seed") -> None:
         _fail(f"{option}: {seed} is outside 0 .. 2^63 - 1")
 
 
-def _progress(name: str, sc: Scenario) -> tuple[Progress, Callable[[int], None]]:
-    n_records = sc.simulation.n_steps + 1
-    progress = Progress(
+def _bar(*fields: str) -> Progress:
+    """A progress bar on stderr: the task's name, the bar, ``fields`` (text columns), elapsed and left time."""
+    return Progress(
         TextColumn("{task.description}", markup=False),
         BarColumn(),
-        TextColumn("{task.fields[simt]}", markup=False),
-        TextColumn("{task.fields[rate]}", markup=False),
+        *(TextColumn(f"{{task.fields[{f}]}}", markup=False) for f in fields),
         TimeElapsedColumn(),
         TimeLeftColumn(),
         console=err_console,
         transient=True,
         disable=not err_console.is_terminal,  # no bar in logs and pipes (and no stray blank line)
     )
+
+
+def _progress(name: str, sc: Scenario) -> tuple[Progress, Callable[[int], None]]:
+    n_records = sc.simulation.n_steps + 1
+    progress = _bar("simt", "rate")
     eta = Eta(n_records)  # from the first record on: JAX's start-up and compilation are not extrapolated
     task = progress.add_task(name, total=n_records, simt="", rate="", eta=eta)
 
@@ -824,17 +828,7 @@ def sweep_command(
         workers = workers or 1
         # robustrack.backend_jax.setup turns this into the XLA flag, where the installed jaxlib knows it.
         env = {"ROBUSTRACK_JAX_HOST_DEVICES": str(max(1, cores // workers))}
-    bar = Progress(
-        TextColumn("{task.description}", markup=False),
-        BarColumn(),
-        TextColumn("{task.fields[points]}", markup=False),
-        TextColumn("{task.fields[rate]}", markup=False),
-        TimeElapsedColumn(),
-        TimeLeftColumn(),
-        console=err_console,
-        transient=True,
-        disable=not err_console.is_terminal,
-    )
+    bar = _bar("points", "rate")
     task = bar.add_task(file.stem, total=resolved.trial_steps, points="", rate="", eta=None)
     state: dict[str, Any] = {"prog": None, "where": "", "workers": 1}
 
@@ -1053,17 +1047,7 @@ def _study_bar(name: str, state: dict[str, Any]) -> tuple[Progress, Any]:
     """A study's progress bar (points, the search's generation, the worst value so far, time left) and its book."""
     from robustrack.robust import FAILED_VALUE, Book
 
-    bar = Progress(
-        TextColumn("{task.description}", markup=False),
-        BarColumn(),
-        TextColumn("{task.fields[points]}", markup=False),
-        TextColumn("{task.fields[worst]}", markup=False),
-        TimeElapsedColumn(),
-        TimeLeftColumn(),
-        console=err_console,
-        transient=True,
-        disable=not err_console.is_terminal,
-    )
+    bar = _bar("points", "worst")
     task = bar.add_task(name, total=None, points="", worst="", eta=None)
 
     def on_progress(book: Any) -> None:
