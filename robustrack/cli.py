@@ -690,9 +690,7 @@ def plot(
 
 @app.command()
 def reproduce(
-    out: Annotated[Path, typer.Option(help="output directory (logs, figures, report.md)")] = Path(
-        "results/reproduction"
-    ),
+    out: Annotated[Path, typer.Option(help="output directory (logs, figures, report.md)")] = outnames.REPRODUCTION,
     trials: Annotated[int, typer.Option(min=1, max=100_000, help="Monte Carlo trials per sensor case")] = 20,
     duration: Annotated[float, typer.Option(help="simulated time per run [s]")] = 100.0,
     configs: Annotated[Path, typer.Option(help="directory holding the four case files")] = Path("configs"),

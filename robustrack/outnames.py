@@ -15,9 +15,11 @@ from __future__ import annotations
 
 from pathlib import Path
 
-__all__ = ["RESULTS", "gain_path", "log_path", "stem_place", "study_path"]
+__all__ = ["REPRODUCTION", "RESULTS", "gain_path", "log_path", "stem_place", "study_path"]
 
 RESULTS = Path("results")
+#: ``reproduce``'s folder: its logs, gain, figures and report, apart from every run's default outputs.
+REPRODUCTION = RESULTS / "reproduction"
 #: The folder name whose scenarios write under RESULTS instead of beside themselves.
 CONFIGS = "configs"
 

@@ -172,6 +172,16 @@ def test_reproduce_refuses_to_replace_an_earlier_reproduction(tmp_path: Path) ->
 
 
 def test_reproduce_writes_into_its_own_folder_by_default() -> None:
+    import inspect
+
+    from robustrack.cli import reproduce as reproduce_command
+
+    default = inspect.signature(reproduce_command).parameters["out"].default
+    assert default == outnames.REPRODUCTION == Path("results/reproduction")
+    # No run's default output lands there: every shipped scenario's log and gain are elsewhere.
+    for cfg in sorted((ROOT / "configs").rglob("*.yaml")):
+        rel = cfg.relative_to(ROOT)
+        assert outnames.REPRODUCTION not in outnames.log_path(rel).parents, rel
     res = cli.invoke(app, ["reproduce", "--help"])
     assert res.exit_code == 0 and "results/reproduction" in res.output and "--force" in res.output
 
