@@ -395,6 +395,8 @@ def _replacing_lost_jobs(cluster: Any, jobs: int) -> Iterator[None]:
         yield
     finally:
         done.set()
+        # A scale() under way ends before the cluster closes; the wait is bounded so an interrupt is not held up.
+        thread.join(timeout=REPLACE_INTERVAL_S)
 
 
 @dataclasses.dataclass
