@@ -93,10 +93,21 @@ def _quiet_stdout() -> None:
 
 
 def show(renderable: Any, console: Console | None = None) -> None:
-    """Print a Rich table or line to stdout (or ``console``), at least :data:`TABLE_WIDTH` wide."""
+    """Print a Rich table or line to stdout (or ``console``), at least :data:`TABLE_WIDTH` wide.
+
+    Never narrower than the renderable's own width: Rich crops a cell that does not fit (8.88e-16 read as
+    8.88e-1 in a pipe, where the console is 80 wide), so a wide table's lines wrap on the terminal instead."""
+    from rich.measure import Measurement
+
     console = console or out_console
     try:
-        console.print(renderable, width=max(console.width, TABLE_WIDTH), markup=False)
+        natural = Measurement.get(console, console.options.update_width(100_000), renderable).maximum
+        # Console.print clamps its width= to the console's own width: widen the console for this print only.
+        saved, console._width = console._width, max(console.width, TABLE_WIDTH, natural)
+        try:
+            console.print(renderable, markup=False)
+        finally:
+            console._width = saved
     except BrokenPipeError:
         _quiet_stdout()
     except (OSError, AttributeError, ValueError) as exc:

@@ -415,6 +415,12 @@ BUGS = [
         "            except EngineError:",
         "Ctrl-C while the sweep waits for its engine leaves an empty store",
     ),
+    Bug(
+        "robustrack/cli.py",
+        "        saved, console._width = console._width, max(console.width, TABLE_WIDTH, natural)",
+        "        saved, console._width = console._width, max(console.width, TABLE_WIDTH)",
+        "a table wider than the console printed at the console's width (its last cells cropped)",
+    ),
 ]
 
 

@@ -195,3 +195,22 @@ def test_sweep_and_study_defaults_follow_the_same_rule() -> None:
     assert outnames.study_path(Path("configs/both_sensors.yaml"), "_worst_case") != outnames.study_path(
         robust, "_worst_case"
     )
+
+
+def test_a_table_wider_than_the_console_is_printed_whole() -> None:
+    """In a pipe Rich's console is 80 wide, and a wider table had its last cells cropped (8.88e-16 -> 8.88e-1)."""
+    import io
+
+    from rich.table import Table
+
+    from robustrack import cli as cli_module
+
+    table = Table()
+    table.add_column("metric", no_wrap=True)
+    table.add_column("value", no_wrap=True, justify="right")
+    table.add_row("m" * 80, "8.88e-16")
+    buf = io.StringIO()
+    console = cli_module._Console(file=buf, width=80, highlight=False)
+    cli_module.show(table, console=console)
+    assert "8.88e-16" in buf.getvalue() and "value" in buf.getvalue(), buf.getvalue()
+    assert console.width == 80  # the console's own width is left as it was
