@@ -1182,10 +1182,14 @@ def sensitivity_command(
     if json_out:
         emit(jsonout.dumps(report, indent=2) + "\n")
     else:
+        from robustrack import labels
+
         show(_sensitivity_table(report))
         show(
-            f"{report['points']} points x {len(report['seeds'])} seeds = {report['closed_loop_trials']} closed-loop "
-            f"trials in {report['wall_time_s']:.1f} s; results: {report['outputs']['store']}, "
+            f"{report['points']} points x {labels.count(len(report['seeds']), 'seed')} = "
+            f"{report['closed_loop_trials']} closed-loop trials ({report['points_simulated']} points simulated by "
+            f"this run, the rest read back from its store) in {report['wall_time_s']:.1f} s; "
+            f"results: {report['outputs']['store']}, "
             f"figure: {report['outputs']['figure']}"
         )
     if interrupt.requested():

@@ -169,3 +169,8 @@ def axis(name: str, path: str | None = None) -> str:
     elif len(parts) == 2:
         words = f"{parts[0].replace('_', ' ')} {words}"
     return with_unit(words, unit)
+
+
+def count(n: int, noun: str) -> str:
+    """``n`` with ``noun`` in the singular for one: "1 seed", "4 seeds"."""
+    return f"{n} {noun}" if n == 1 else f"{n} {noun}s"

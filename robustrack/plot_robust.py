@@ -72,7 +72,8 @@ def fig_sensitivity(report: dict[str, Any]) -> Figure:
         handles, names_ = axes[0, 0].get_legend_handles_labels()
         legends.below(fig, handles, names_)
         fig.suptitle(
-            f"{'Sobol' if sobol else 'Morris'} indices: {report['points']} points x {len(report['seeds'])} seeds, "
+            f"{'Sobol' if sobol else 'Morris'} indices: {report['points']} points x "
+            f"{labels.count(len(report['seeds']), 'seed')}, "
             f"{100 * report['conf_level']:g} % intervals"
         )
     return fig
@@ -99,7 +100,7 @@ def fig_convergence(report: dict[str, Any]) -> Figure:
             a.set_ylim(lo - pad, hi + pad)
         a.set_xlabel("points evaluated (each with every seed) [-]")
         a.set_ylabel(labels.metric(report["metric"]))
-        a.set_title(f"worst-case search: mean over {len(report['seeds'])} seeds")
+        a.set_title(f"worst-case search: mean over {labels.count(len(report['seeds']), 'seed')}")
         a.legend(loc="lower right")
     return fig
 
