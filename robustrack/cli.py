@@ -95,13 +95,15 @@ def _quiet_stdout() -> None:
 def show(renderable: Any, console: Console | None = None) -> None:
     """Print a Rich table or line to stdout (or ``console``), at least :data:`TABLE_WIDTH` wide.
 
-    Never narrower than the renderable's own width: Rich crops a cell that does not fit (8.88e-16 read as
-    8.88e-1 in a pipe, where the console is 80 wide), so a wide table's lines wrap on the terminal instead."""
+    A table is never printed narrower than its own width: Rich crops a cell that does not fit (8.88e-16 read
+    as 8.88e-1 in a pipe, where the console is 80 wide), so a wide table's lines wrap on the terminal instead."""
     from rich.measure import Measurement
 
     console = console or out_console
     try:
-        natural = Measurement.get(console, console.options.update_width(100_000), renderable).maximum
+        # A table's cells are cropped to fit; a line of text wraps at the console's width, whole words kept.
+        wide = not isinstance(renderable, str)
+        natural = Measurement.get(console, console.options.update_width(100_000), renderable).maximum if wide else 0
         # Console.print clamps its width= to the console's own width: widen the console for this print only.
         saved, console._width = console._width, max(console.width, TABLE_WIDTH, natural)
         try:
