@@ -255,21 +255,25 @@ def _done_points(store: Path) -> int:
         return 0
 
 
+def _start_sweep(args: list[str], cwd: Path, job_name: str, **env: str) -> subprocess.Popen[str]:
+    """The real CLI as a process whose worker jobs are called ``job_name`` (``env``: more Dask settings)."""
+    return subprocess.Popen(
+        [sys.executable, "-m", "robustrack", *args],
+        cwd=cwd,  # Slurm writes the jobs' output files (slurm-<id>.out) here
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+        env={**os.environ, "DASK_JOBQUEUE__SLURM__NAME": job_name, **env},
+    )
+
+
 @needs_slurm
 def test_a_sweep_through_slurm_equals_the_local_run_and_survives_a_cancelled_worker_job(
     tmp_path: Path, job_name: str
 ) -> None:
     path = _sweep_file(tmp_path, E2E)
     store = tmp_path / "slurm.zarr"
-    env = {**os.environ, "DASK_JOBQUEUE__SLURM__NAME": job_name}
-    proc = subprocess.Popen(
-        [sys.executable, "-m", "robustrack", "sweep", str(path), "--out", str(store), *SLURM_ARGS],
-        cwd=tmp_path,  # Slurm writes the jobs' output files (slurm-<id>.out) here
-        stdout=subprocess.PIPE,
-        stderr=subprocess.PIPE,
-        text=True,
-        env=env,
-    )
+    proc = _start_sweep(["sweep", str(path), "--out", str(store), *SLURM_ARGS], tmp_path, job_name)
     try:
         deadline = time.monotonic() + 150
         # Mid-sweep: a point done, others not, both jobs running. Cancel one of them.
@@ -325,16 +329,8 @@ def test_a_queue_that_never_starts_a_worker_is_one_line_and_exit_2(tmp_path: Pat
 def test_ctrl_c_while_waiting_for_a_worker_job_leaves_no_store_and_no_job(tmp_path: Path, job_name: str) -> None:
     """SIGINT to the real CLI while its only job pends in the DOWN partition: exit 130, one line, nothing left."""
     store = tmp_path / "d.zarr"
-    env = {**os.environ, "DASK_JOBQUEUE__SLURM__NAME": job_name, "DASK_JOBQUEUE__SLURM__QUEUE": "down"}
     args = ["sweep", str(_sweep_file(tmp_path)), "--out", str(store), "--cluster", "slurm", "--worker-timeout", "300"]
-    proc = subprocess.Popen(
-        [sys.executable, "-m", "robustrack", *args],
-        cwd=tmp_path,
-        stdout=subprocess.PIPE,
-        stderr=subprocess.PIPE,
-        text=True,
-        env=env,
-    )
+    proc = _start_sweep(args, tmp_path, job_name, DASK_JOBQUEUE__SLURM__QUEUE="down")
     try:
         deadline = time.monotonic() + 120
         while not _jobs(job_name) and proc.poll() is None and time.monotonic() < deadline:
@@ -372,16 +368,8 @@ def test_a_job_slurm_refuses_is_one_line_and_exit_2(tmp_path: Path, job_name: st
 def test_the_only_worker_job_cancelled_is_replaced_and_the_sweep_completes(tmp_path: Path, job_name: str) -> None:
     path = _sweep_file(tmp_path, E2E.replace("[0.01, 0.02, 0.04, 0.08]", "[0.01, 0.08]"))  # 6 points
     store = tmp_path / "one.zarr"
-    env = {**os.environ, "DASK_JOBQUEUE__SLURM__NAME": job_name}
     args = ["--cluster", "slurm", "--workers", "1", "--worker-timeout", "120"]
-    proc = subprocess.Popen(
-        [sys.executable, "-m", "robustrack", "sweep", str(path), "--out", str(store), *args],
-        cwd=tmp_path,
-        stdout=subprocess.PIPE,
-        stderr=subprocess.PIPE,
-        text=True,
-        env=env,
-    )
+    proc = _start_sweep(["sweep", str(path), "--out", str(store), *args], tmp_path, job_name)
     try:
         deadline = time.monotonic() + 150
         while not (0 < _done_points(store) < 6 and _jobs(job_name)):
