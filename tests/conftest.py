@@ -2,6 +2,15 @@
 
 from __future__ import annotations
 
+import contextlib
+import dataclasses
+import io
+import signal
+import subprocess
+import sys
+import warnings
+from pathlib import Path
+
 import numpy as np
 import pytest
 
@@ -25,3 +34,104 @@ class Collect:
 def short_filter() -> Scenario:
     """The paper's both-sensor scenario, 2 s long."""
     return Scenario().with_overrides(simulation={"duration_s": 2.0})
+
+
+@dataclasses.dataclass(frozen=True)
+class CliResult:
+    """What a finished CLI call left: like ``subprocess.CompletedProcess`` (text), for in-process calls."""
+
+    args: tuple[str, ...]
+    returncode: int
+    stdout: str
+    stderr: str
+
+
+def cli(*args: str, env: dict[str, str] | None = None, cwd: Path | None = None) -> CliResult:
+    """Run ``robustrack ARGS`` in this process, as the console script would, and return its code and streams.
+
+    For the cases where nothing needs a second process (validation, options, payloads, gain files): the same
+    entry point (``robustrack.cli.main``, so usage errors, exit codes and one-line messages are the real ones),
+    with the environment of a pipe (80 columns) plus ``env``, in ``cwd``. Python warnings are appended to stderr
+    as a process would print them. An exception the CLI lets escape propagates (a process would show its
+    traceback). Signal handlers and the interrupt module's state are restored afterwards.
+    """
+    from robustrack import cli as cli_module
+    from robustrack import interrupt
+
+    saved = {sig: signal.getsignal(sig) for sig in (signal.SIGINT, signal.SIGTERM)}
+    out, err = io.StringIO(), io.StringIO()
+    code = 0
+    with contextlib.ExitStack() as stack:
+        mp = stack.enter_context(pytest.MonkeyPatch.context())
+        for name, value in {"COLUMNS": "80", **(env or {})}.items():
+            mp.setenv(name, value)
+        if cwd is not None:
+            mp.chdir(cwd)
+        mp.setattr(sys, "argv", ["robustrack", *args])
+        caught = stack.enter_context(warnings.catch_warnings(record=True))
+        warnings.simplefilter("default")
+        stack.enter_context(contextlib.redirect_stdout(out))
+        stack.enter_context(contextlib.redirect_stderr(err))
+        try:
+            cli_module.main()
+        except SystemExit as exc:
+            code = exc.code if isinstance(exc.code, int) else (0 if exc.code is None else 1)
+        finally:
+            for sig, handler in saved.items():
+                signal.signal(sig, handler)
+            interrupt.clear()
+            interrupt._installed = False
+    text = err.getvalue() + "".join(warnings.formatwarning(w.message, w.category, w.filename, w.lineno) for w in caught)
+    return CliResult(tuple(args), code, out.getvalue(), text)
+
+
+def one_error(res: CliResult | subprocess.CompletedProcess, code: int, *needles: str) -> None:
+    """Exit ``code``, no traceback, and exactly one 'error:' line; every needle is in stderr."""
+    text = (res.stdout or "") + res.stderr
+    assert res.returncode == code, text
+    assert "Traceback" not in text and "Exception ignored" not in text, text
+    errors = [line for line in res.stderr.splitlines() if line.startswith("error:")]
+    assert len(errors) == 1, res.stderr
+    for needle in needles:
+        assert needle in res.stderr, res.stderr
+
+
+#: The test layers (docs/testing.md). A test's layer is its closest layer marker: its module's ``pytestmark``, or
+#: its own, which overrides the module's (a module of component tests may hold e2e ones). ``-m "not e2e"`` is exact
+#: because e2e is never overridden by another layer (the check below).
+LAYERS = {
+    "unit": "maths against closed forms, invariants and independent implementations; no files, no CLI",
+    "component": "one module's behaviour in this process: files, the CLI called in-process, a local Dask",
+    "e2e": "the CLI as a real process: signals, full disks, locks between processes, the console script",
+}
+
+
+def pytest_configure(config: pytest.Config) -> None:
+    for name, what in LAYERS.items():
+        config.addinivalue_line("markers", f"{name}: {what}")
+    config.addinivalue_line(
+        "markers", "alone: timing-sensitive (signals, deadlines): these run one after another on one xdist worker"
+    )
+
+
+def layer(item: pytest.Item) -> str | None:
+    """The test's layer: its closest layer marker (None without one)."""
+    return next((m.name for m in item.iter_markers() if m.name in LAYERS), None)
+
+
+@pytest.hookimpl(tryfirst=True)
+def pytest_collection_modifyitems(config: pytest.Config, items: list[pytest.Item]) -> None:
+    """Refuse a test without a layer or an e2e test overridden; put the ``alone`` tests in one xdist group."""
+    wrong = []
+    for item in items:
+        found = layer(item)
+        if found is None:
+            wrong.append(f"{item.nodeid}: no layer")
+        elif found != "e2e" and item.get_closest_marker("e2e") is not None:
+            wrong.append(f"{item.nodeid}: {found} inside an e2e module ('-m \"not e2e\"' would drop it)")
+        if item.get_closest_marker("alone") is not None:
+            item.add_marker(pytest.mark.xdist_group("alone"))
+    if wrong:
+        raise pytest.UsageError(
+            "every test needs one layer marker (" + ", ".join(LAYERS) + "):\n  " + "\n  ".join(wrong)
+        )

@@ -3,10 +3,13 @@
 from __future__ import annotations
 
 import numpy as np
+import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from robustrack import arm
+
+pytestmark = pytest.mark.unit
 
 ABD = np.array([0.6225, 0.125, 0.1625])
 LEN = np.array([0.5, 0.5])

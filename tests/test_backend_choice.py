@@ -17,6 +17,8 @@ from robustrack import backend_costs as bc
 from robustrack.config import Scenario, load_scenario
 from robustrack.runner import choose_backend, decide
 
+pytestmark = pytest.mark.e2e
+
 ROOT = Path(__file__).resolve().parents[1]
 PAPER, CHAIN = bc.DEFAULTS["paper"], bc.DEFAULTS["chain"]
 

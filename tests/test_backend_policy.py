@@ -23,6 +23,8 @@ from robustrack import trials_last as tl
 from robustrack._xp import namespace
 from robustrack.config import Scenario
 
+pytestmark = pytest.mark.component
+
 ROOT = Path(__file__).resolve().parents[1]
 MADE_UP = "xla_robustrack_made_up_flag_for_tests"
 KNOWN = "xla_force_host_platform_device_count"

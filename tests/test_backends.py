@@ -12,6 +12,8 @@ from conftest import Collect
 from robustrack import simulate
 from robustrack.config import Scenario
 
+pytestmark = pytest.mark.unit
+
 SCRIPTS = Path(__file__).resolve().parents[1] / "scripts"
 
 

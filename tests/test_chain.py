@@ -12,6 +12,8 @@ from robustrack.chain import PlanarChain
 from robustrack.config import Scenario
 from robustrack.trials_last import TrialsLast
 
+pytestmark = pytest.mark.unit
+
 try:  # the `pin` package (test extra): the independent rigid-body implementation
     import pinocchio as pin
 except ImportError:

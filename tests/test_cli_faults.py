@@ -26,6 +26,8 @@ import h5py
 import numpy as np
 import pytest
 
+pytestmark = pytest.mark.e2e
+
 ROOT = Path(__file__).resolve().parents[1]
 CLI = [sys.executable, "-m", "robustrack"]
 

@@ -12,6 +12,8 @@ from typer.testing import CliRunner
 from robustrack.cli import app
 from robustrack.config import Scenario, ScenarioError, load_scenario
 
+pytestmark = pytest.mark.component
+
 ROOT = Path(__file__).resolve().parents[1]
 runner = CliRunner()
 

@@ -3,11 +3,14 @@
 from __future__ import annotations
 
 import numpy as np
+import pytest
 from conftest import Collect
 from scipy.linalg import expm
 
 from robustrack import arm, control, simulate
 from robustrack.config import Scenario
+
+pytestmark = pytest.mark.unit
 
 
 def _error_vs_linear(dt: float, duration: float = 4.0) -> float:

@@ -14,6 +14,8 @@ from robustrack import fields
 from robustrack.cli import app
 from robustrack.config import Scenario, ScenarioError, did_you_mean, load_scenario, validate_scenario
 
+pytestmark = pytest.mark.component
+
 ROOT = Path(__file__).resolve().parents[1]
 CONFIGS = sorted((ROOT / "configs").glob("*.yaml")) + sorted((ROOT / "configs" / "robustness").glob("*.yaml"))
 runner = CliRunner()

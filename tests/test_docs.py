@@ -10,6 +10,8 @@ from pathlib import Path
 
 import pytest
 
+pytestmark = pytest.mark.component
+
 ROOT = Path(__file__).resolve().parents[1]
 EQUATIONS = ROOT / "docs" / "equations.md"
 #: What a clone holds and a reader follows: the product, its docs, tests, scripts, configs and CI.

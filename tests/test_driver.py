@@ -9,6 +9,8 @@ import pytest
 
 from robustrack import driver, interrupt
 
+pytestmark = pytest.mark.component
+
 
 class Scripted:
     """A backend whose chunk from c0 holds c0 in every record and whose trials have all failed after ``fail_at``."""

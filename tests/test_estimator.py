@@ -11,6 +11,8 @@ from robustrack.layout import StateLayout
 from robustrack.model import TwoLink
 from robustrack.sensors import end_effector
 
+pytestmark = pytest.mark.unit
+
 
 def _step_both(kind_a: str, kind_b: str) -> list[tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]]:
     """Mean and covariance of both estimators after each call of a predict, position and joint update cycle."""

@@ -6,6 +6,8 @@ import pytest
 
 from robustrack.eta import Eta, ScheduleEta, format_seconds
 
+pytestmark = pytest.mark.unit
+
 
 class Clock:
     def __init__(self) -> None:

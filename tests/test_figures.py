@@ -28,6 +28,8 @@ from robustrack.log import read_log, read_pole_cloud
 from robustrack.metrics import METRICS
 from robustrack.runner import execute
 
+pytestmark = pytest.mark.component
+
 ROOT = Path(__file__).resolve().parents[1]
 runner = CliRunner()
 #: A code name: letters or digits joined by underscores (tracking_error_final_m, both_sensors, sensor_group).

@@ -16,6 +16,8 @@ from robustrack.cli import app
 from robustrack.config import Scenario, load_scenario
 from robustrack.runner import execute
 
+pytestmark = pytest.mark.unit
+
 PAPER_K = np.asarray(control.PAPER_K)
 runner = CliRunner()
 

@@ -14,6 +14,8 @@ from robustrack.layout import StateLayout
 from robustrack.log import read_log
 from robustrack.runner import execute
 
+pytestmark = pytest.mark.unit
+
 
 def test_default_layout_is_the_papers_nine_states() -> None:
     lay = StateLayout.from_scenario(Scenario())

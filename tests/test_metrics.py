@@ -9,6 +9,8 @@ import pytest
 
 from robustrack.metrics import MetricsAccumulator, nees_band, summarise
 
+pytestmark = pytest.mark.unit
+
 R, T, DT = 20, 2, 1.0  # 20 records at t = 0..19 s, two trials
 TRUE_PARAMS = np.array([[1.0, 2.0, 3.0, 4.0, 5.0], [1.0, 2.0, 3.0, 4.0, 5.0]])
 

@@ -15,6 +15,8 @@ from robustrack import outnames, reproduce, runner
 from robustrack.cli import app
 from robustrack.config import Scenario, load_scenario
 
+pytestmark = pytest.mark.component
+
 ROOT = Path(__file__).resolve().parents[1]
 cli = CliRunner()
 

@@ -15,6 +15,8 @@ from robustrack.config import Scenario
 from robustrack.log import read_log
 from robustrack.runner import execute
 
+pytestmark = pytest.mark.component
+
 runner = CliRunner()
 
 

@@ -7,6 +7,8 @@ import pytest
 
 from robustrack import primitives, ukf
 
+pytestmark = pytest.mark.unit
+
 
 def test_sincos_poly_matches_libm_to_rounding() -> None:
     rng = np.random.default_rng(0)

@@ -15,6 +15,8 @@ from robustrack.log import read_log
 from robustrack.metrics import METRICS
 from robustrack.runner import execute
 
+pytestmark = pytest.mark.component
+
 THREE = Path(__file__).resolve().parents[1] / "configs" / "three_link.yaml"
 SCENARIOS = {
     "filter": Scenario(),

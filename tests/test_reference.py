@@ -3,8 +3,11 @@
 from __future__ import annotations
 
 import numpy as np
+import pytest
 
 from robustrack.reference import PathParams, radius, reference, task_reference
+
+pytestmark = pytest.mark.unit
 
 
 def test_derivatives_against_finite_differences() -> None:

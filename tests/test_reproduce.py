@@ -4,9 +4,12 @@ from __future__ import annotations
 
 from pathlib import Path
 
+import pytest
 from typer.testing import CliRunner
 
 from robustrack.cli import app
+
+pytestmark = pytest.mark.component
 
 ROOT = Path(__file__).resolve().parents[1]
 runner = CliRunner()

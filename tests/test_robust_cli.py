@@ -12,6 +12,8 @@ import numpy as np
 import pytest
 import yaml
 
+pytestmark = pytest.mark.component
+
 ROOT = Path(__file__).resolve().parents[1]
 CLI = [sys.executable, "-m", "robustrack"]
 PCT10 = {n: {"pct": 10} for n in ("a", "b", "d", "L1_m", "L2_m")}

@@ -7,6 +7,8 @@ import pytest
 
 from robustrack import sensitivity as sa
 
+pytestmark = pytest.mark.component
+
 # Ishigami and Homma (1990), a = 7, b = 0.1, x_i ~ U(-pi, pi): the published indices (Saltelli et al. 2008, 4.4).
 ISHIGAMI_S1 = np.array([0.314, 0.442, 0.000])
 ISHIGAMI_ST = np.array([0.558, 0.442, 0.244])

@@ -3,10 +3,13 @@
 from __future__ import annotations
 
 import numpy as np
+import pytest
 from conftest import Collect
 
 from robustrack import sensors, simulate
 from robustrack.config import Scenario
+
+pytestmark = pytest.mark.unit
 
 TACHO = {"tachometer": {"enabled": True, "std_rad_s": 0.005, "rate_hz": 100.0}}
 

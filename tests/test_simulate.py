@@ -14,6 +14,8 @@ from robustrack.config import Scenario
 from robustrack.log import LogError, read_log
 from robustrack.runner import execute
 
+pytestmark = pytest.mark.component
+
 
 def _run(sc: Scenario, **kw: object) -> Collect:
     sink = Collect()

@@ -28,6 +28,8 @@ from typer.testing import CliRunner
 from robustrack import sweep
 from robustrack.cli import app
 
+pytestmark = pytest.mark.e2e
+
 ROOT = Path(__file__).resolve().parents[1]
 STUDY = ROOT / "configs" / "robustness" / "both_sensors.yaml"
 

@@ -14,6 +14,8 @@ from robustrack import arm, closed_loop, simulate, srukf, ukf
 from robustrack import trials_last as tl
 from robustrack.config import Scenario
 
+pytestmark = pytest.mark.unit
+
 SCRIPTS = Path(__file__).resolve().parents[1] / "scripts"
 
 

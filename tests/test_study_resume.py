@@ -19,6 +19,8 @@ import numpy as np
 import pytest
 import yaml
 
+pytestmark = pytest.mark.e2e
+
 PCT10 = {n: {"pct": 10} for n in ("a", "b", "d", "L1_m", "L2_m")}
 #: Attributes that record the run rather than the study (the sweep's store has them too).
 PROVENANCE = {"created_utc", "history", "command"}

@@ -22,6 +22,8 @@ from robustrack.config import ScenarioError
 from robustrack.runner import execute
 from robustrack.store import StoreError
 
+pytestmark = pytest.mark.component
+
 ROOT = Path(__file__).resolve().parents[1]
 
 SMALL = """

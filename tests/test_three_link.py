@@ -16,6 +16,8 @@ from robustrack.config import Scenario, ScenarioError, load_scenario, validate_s
 from robustrack.layout import StateLayout
 from robustrack.model import Chain, TwoLink, from_scenario
 
+pytestmark = pytest.mark.component
+
 ROOT = Path(__file__).resolve().parents[1]
 THREE = ROOT / "configs" / "three_link.yaml"
 HAS_JAX = importlib.util.find_spec("jax") is not None

@@ -12,6 +12,8 @@ from robustrack import trials_last as tl
 from robustrack._xp import namespace
 from robustrack.config import Scenario
 
+pytestmark = pytest.mark.unit
+
 
 def _as_batch_first(x: object, T: int) -> np.ndarray:
     return np.moveaxis(tl.unwrap(x, T, np), -1, 0)

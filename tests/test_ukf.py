@@ -8,6 +8,8 @@ from scipy import stats
 
 from robustrack import ukf
 
+pytestmark = pytest.mark.unit
+
 
 @pytest.mark.parametrize(("alpha", "beta", "kappa"), [(1.0, 2.0, 0.0), (1e-3, 2.0, 0.0), (0.5, 0.0, 1.0)])
 def test_weights(alpha: float, beta: float, kappa: float) -> None:

@@ -10,6 +10,8 @@ from scipy import stats
 from robustrack import arm, robust, runner, simulate, uncertainty
 from robustrack.config import Scenario, ScenarioError, validate_scenario
 
+pytestmark = pytest.mark.unit
+
 PCT10 = {n: {"pct": 10} for n in ("a", "b", "d", "L1_m", "L2_m")}
 
 
