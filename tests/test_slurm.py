@@ -15,7 +15,7 @@ import subprocess
 import sys
 import time
 import uuid
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 from typing import Any
@@ -28,7 +28,7 @@ from typer.testing import CliRunner
 from robustrack import sweep
 from robustrack.cli import app
 
-pytestmark = pytest.mark.e2e
+pytestmark = pytest.mark.component  # the unreachable engines, in-process; the real Slurm's tests are e2e
 
 ROOT = Path(__file__).resolve().parents[1]
 STUDY = ROOT / "configs" / "robustness" / "both_sensors.yaml"
@@ -78,7 +78,11 @@ SLURM_MISSING = _slurm_up()
 if SLURM_MISSING is not None and os.environ.get("ROBUSTRACK_REQUIRE_SLURM"):
     # .ci/run started a Slurm for this file: a skip there would hide a broken one.
     raise RuntimeError(f"ROBUSTRACK_REQUIRE_SLURM is set, but {SLURM_MISSING}")
-needs_slurm = pytest.mark.skipif(SLURM_MISSING is not None, reason=str(SLURM_MISSING))
+
+
+def needs_slurm(test: Callable[..., None]) -> Callable[..., None]:
+    """An end-to-end test against the real Slurm of scripts/slurm_local.sh: skipped, with the reason, without it."""
+    return pytest.mark.e2e(pytest.mark.skipif(SLURM_MISSING is not None, reason=str(SLURM_MISSING))(test))
 
 
 def _free_port() -> int:
