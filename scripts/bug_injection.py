@@ -9,8 +9,11 @@ first failing test, and restores the file, also when interrupted.
     python scripts/bug_injection.py --only 3 7   # some of them
     python scripts/bug_injection.py --no-jax     # as the README's test command: without JAX's tests
     python scripts/bug_injection.py --only 22 --tests tests/test_three_link.py   # against some test files
+    python scripts/bug_injection.py --table-first  # first the test docs/testing.md names, the suite if it passes
 
-A bug that no test catches is printed as 'NOT CAUGHT' and the exit code is 1.
+A bug that no test catches is printed as 'NOT CAUGHT' and the exit code is 1. With --table-first, a bug is
+caught when the test its row in docs/testing.md names fails under it (that test is part of the suite, so the
+suite fails); when it passes, the whole suite runs as without the option and the row is flagged as stale.
 """
 
 from __future__ import annotations
@@ -424,8 +427,33 @@ BUGS = [
 ]
 
 
-def run_one(bug: Bug, env: dict[str, str], extra: list[str], tests: list[str] | None = None) -> tuple[str, float]:
-    """Apply ``bug``, run pytest -x, restore; return (first failing test or 'NOT CAUGHT', seconds)."""
+#: A row of docs/testing.md's bug table: its number and the first test id in its "caught by" cell.
+TABLE_ROW = re.compile(r"^\| (\d+) \|.*\| (test_\w+\.py::\w+(?:\[[^\]]*\])?)[^|]*\|$", re.MULTILINE)
+
+
+def table_catchers() -> dict[int, str]:
+    """Bug number -> the test docs/testing.md says caught it (``tests/test_x.py::test_y[param]``)."""
+    text = (ROOT / "docs" / "testing.md").read_text()
+    return {int(n): f"tests/{test}" for n, test in TABLE_ROW.findall(text)}
+
+
+def _pytest(args: list[str], env: dict[str, str]) -> str | None:
+    """Run pytest -x with ``args``; the first failing test's id, or None when everything passed."""
+    res = subprocess.run(
+        [sys.executable, "-m", "pytest", "-x", "-q", "-p", "no:cacheprovider", *args],
+        cwd=ROOT,
+        env=env,
+        capture_output=True,
+        text=True,
+    )
+    failed = re.findall(r"^(?:FAILED|ERROR) (.+?)(?: - .*)?$", res.stdout, flags=re.MULTILINE)
+    return failed[0] if failed else None
+
+
+def run_one(
+    bug: Bug, env: dict[str, str], extra: list[str], tests: list[str] | None = None, first: str | None = None
+) -> tuple[str, float]:
+    """Apply ``bug``, run ``first`` (if given) then pytest -x, restore; return (failing test or 'NOT CAUGHT', s)."""
     path = ROOT / bug.file
     original = path.read_text()
     if original.count(bug.line) != 1:
@@ -433,21 +461,17 @@ def run_one(bug: Bug, env: dict[str, str], extra: list[str], tests: list[str] | 
     t0 = time.perf_counter()
     try:
         path.write_text(original.replace(bug.line, bug.replacement))
-        # The unit and loop tests first, the end-to-end CLI tests last: the first failure names the closest test.
+        if first is not None and _pytest(["-n", "0", first, *extra], env) is not None:
+            return first.removeprefix("tests/"), time.perf_counter() - t0
+        # The unit and loop tests first, the end-to-end CLI tests last: the first failure names the closest test
+        # (in serial; on every core, -n auto, the first to fail of those running).
         files = sorted(str(p.relative_to(ROOT)) for p in (ROOT / "tests").glob("test_*.py"))
         last = [f for f in files if f.endswith(("test_cli_faults.py", "test_reproduce.py"))]
-        order = tests or [f for f in files if f not in last] + last
-        res = subprocess.run(
-            [sys.executable, "-m", "pytest", "-x", "-q", "-p", "no:cacheprovider", *order, *extra],
-            cwd=ROOT,
-            env=env,
-            capture_output=True,
-            text=True,
-        )
+        caught = _pytest([*(tests or [f for f in files if f not in last] + last), *extra], env)
     finally:
         path.write_text(original)
-    failed = re.findall(r"^(?:FAILED|ERROR) (\S+)", res.stdout, flags=re.MULTILINE)
-    return (failed[0] if failed else "NOT CAUGHT"), time.perf_counter() - t0
+    stale = " (not the table's test)" if first is not None and caught is not None else ""
+    return (caught.removeprefix("tests/") + stale if caught else "NOT CAUGHT"), time.perf_counter() - t0
 
 
 def main() -> None:
@@ -455,14 +479,16 @@ def main() -> None:
     ap.add_argument("--only", type=int, nargs="*", help="1-based numbers of the bugs to apply")
     ap.add_argument("--no-jax", action="store_true", help="skip the tests that need JAX, as without the jax extra")
     ap.add_argument("--tests", nargs="*", help="test files to run (default: all, the CLI ones last)")
+    ap.add_argument("--table-first", action="store_true", help="try the test docs/testing.md names before the suite")
     args = ap.parse_args()
+    catchers = table_catchers() if args.table_first else {}
     env = {**os.environ, "PYTHONPATH": os.pathsep.join(filter(None, [str(ROOT), os.environ.get("PYTHONPATH")]))}
     extra = ["-k", "not jax"] if args.no_jax else []
     chosen = [(i, b) for i, b in enumerate(BUGS, 1) if not args.only or i in args.only]
     missed = 0
     print(f"{'#':>2}  {'bug':58s}  {'caught by':70s}  {'s':>5s}")
     for i, bug in chosen:
-        caught, seconds = run_one(bug, env, extra, args.tests)
+        caught, seconds = run_one(bug, env, extra, args.tests, catchers.get(i))
         missed += caught == "NOT CAUGHT"
         print(f"{i:2d}  {bug.what:58s}  {caught:70s}  {seconds:5.0f}", flush=True)
     sys.exit(1 if missed else 0)
