@@ -4,11 +4,14 @@ from __future__ import annotations
 
 import contextlib
 import dataclasses
+import fcntl
 import io
+import os
 import signal
 import subprocess
 import sys
 import warnings
+from collections.abc import Iterator
 from pathlib import Path
 
 import numpy as np
@@ -110,7 +113,8 @@ def pytest_configure(config: pytest.Config) -> None:
     for name, what in LAYERS.items():
         config.addinivalue_line("markers", f"{name}: {what}")
     config.addinivalue_line(
-        "markers", "alone: timing-sensitive (signals, deadlines): these run one after another on one xdist worker"
+        "markers",
+        "alone: timing-sensitive (a signal's 2-s deadline): nothing else runs while it does, on any xdist worker",
     )
 
 
@@ -121,7 +125,7 @@ def layer(item: pytest.Item) -> str | None:
 
 @pytest.hookimpl(tryfirst=True)
 def pytest_collection_modifyitems(config: pytest.Config, items: list[pytest.Item]) -> None:
-    """Refuse a test without a layer or an e2e test overridden; put the ``alone`` tests in one xdist group."""
+    """Refuse a test without a layer or an e2e test overridden; put the ``alone`` tests on one xdist worker."""
     wrong = []
     for item in items:
         found = layer(item)
@@ -135,3 +139,22 @@ def pytest_collection_modifyitems(config: pytest.Config, items: list[pytest.Item
         raise pytest.UsageError(
             "every test needs one layer marker (" + ", ".join(LAYERS) + "):\n  " + "\n  ".join(wrong)
         )
+
+
+@pytest.hookimpl(hookwrapper=True)
+def pytest_runtest_protocol(item: pytest.Item, nextitem: pytest.Item | None) -> Iterator[None]:
+    """Run an ``alone`` test with no other test running on any xdist worker; other tests side by side.
+
+    A readers-writer lock between the workers (files in the run's shared temporary folder): other tests hold it
+    shared, an ``alone`` test exclusively, from its fixtures' setup to their teardown. A gate in front keeps the
+    exclusive request from waiting behind an endless stream of shared ones (flock does not queue).
+    """
+    folder = item.config._tmp_path_factory.getbasetemp()  # type: ignore[attr-defined]
+    shared = folder.parent if os.environ.get("PYTEST_XDIST_WORKER") else folder
+    alone = item.get_closest_marker("alone") is not None
+    with open(shared / "alone.gate", "a") as gate, open(shared / "alone.lock", "a") as lock:
+        fcntl.flock(gate, fcntl.LOCK_EX if alone else fcntl.LOCK_SH)
+        fcntl.flock(lock, fcntl.LOCK_EX if alone else fcntl.LOCK_SH)
+        if not alone:
+            fcntl.flock(gate, fcntl.LOCK_UN)
+        yield

@@ -83,10 +83,10 @@ if SLURM_MISSING is not None and os.environ.get("ROBUSTRACK_REQUIRE_SLURM"):
 def needs_slurm(test: Callable[..., None]) -> Callable[..., None]:
     """An end-to-end test against the real Slurm of scripts/slurm_local.sh: skipped, with the reason, without it.
 
-    ``alone``: one at a time (the single node's job slots are shared), on one xdist worker.
+    One xdist group: one worker runs them one after another (the single node's job slots are shared).
     """
     skip = pytest.mark.skipif(SLURM_MISSING is not None, reason=str(SLURM_MISSING))
-    return pytest.mark.alone(pytest.mark.e2e(skip(test)))
+    return pytest.mark.xdist_group("slurm")(pytest.mark.e2e(skip(test)))
 
 
 def _free_port() -> int:
