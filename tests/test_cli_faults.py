@@ -1,11 +1,24 @@
-"""The real CLI under signals, bad output paths, full disks and hostile files: one message, the exit code, no loss.
+"""The CLI's failure paths: signals, bad output paths, full disks, hostile files: one message, the exit code, no loss.
 
-Every test runs ``python -m robustrack`` in a subprocess (signals are real
-signals, sent to a child whose SIGINT handler is the default one) and checks
-the exit code, the message, that there is no traceback, and what is on disk.
-The documented codes: 2 a bad input or output path (before any simulation),
-1 a run that fails (every trial, a full disk, no certified gain), 130/143
-SIGINT/SIGTERM.
+Every test checks the exit code, the message, that there is no traceback,
+and what is on disk. The documented codes: 2 a bad input or output path
+(before any simulation), 1 a run that fails (every trial, a full disk, no
+certified gain), 130/143 SIGINT/SIGTERM.
+
+What needs no second process runs in this one (component: ``conftest.cli``,
+the CLI's entry point with its exit codes, messages and usage errors, in 80
+columns): hostile scenario files and options, gain files, output paths the
+run refuses before its work (read-only, no permission, a FIFO, a file
+robustrack did not write, a partial another run holds: ``flock`` locks an
+open file description, so this process's lock refuses an in-process run as
+another process's would), damaged logs, JSON and the summary table. The rest
+runs ``python -m robustrack`` in a subprocess (``@pytest.mark.e2e``): real
+signals sent to a child whose SIGINT handler is the default one, SIGKILL,
+a full tmpfs, two real runs at one path, a closed pipe or /dev/full as
+stdout, and the installed console script. Those that time a deadline
+(``seconds < 2``) are ``alone``. No fixed sleeps: each waits for the state
+it needs (a partial file's records, the worker processes, a compiled
+program in JAX's cache, a library loaded) with a deadline.
 """
 
 from __future__ import annotations
@@ -15,25 +28,27 @@ import fcntl
 import hashlib
 import json
 import os
+import shutil
 import signal
 import subprocess
 import sys
 import time
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from pathlib import Path
 
 import h5py
 import numpy as np
 import pytest
+from conftest import cli, one_error
 
-pytestmark = pytest.mark.e2e
+pytestmark = pytest.mark.component
 
 ROOT = Path(__file__).resolve().parents[1]
 CLI = [sys.executable, "-m", "robustrack"]
 
 
 def rr(*args: str, env: dict[str, str] | None = None, timeout: float = 300, cwd: Path | None = None):
-    """Run the CLI to completion; return the CompletedProcess (text)."""
+    """Run the CLI in a subprocess to completion; return the CompletedProcess (text)."""
     return subprocess.run(
         [*CLI, *args],
         capture_output=True,
@@ -42,17 +57,6 @@ def rr(*args: str, env: dict[str, str] | None = None, timeout: float = 300, cwd:
         env={**os.environ, "COLUMNS": "80", **(env or {})},
         cwd=cwd,
     )
-
-
-def _one_error(res: subprocess.CompletedProcess, code: int, *needles: str) -> None:
-    """Exit ``code``, no traceback, and one 'error:' line holding every needle."""
-    text = (res.stdout or "") + res.stderr
-    assert res.returncode == code, text
-    assert "Traceback" not in text and "Exception ignored" not in text, text
-    errors = [line for line in res.stderr.splitlines() if line.startswith("error:")]
-    assert len(errors) == 1, res.stderr
-    for needle in needles:
-        assert needle in res.stderr, res.stderr
 
 
 def _md5(path: Path) -> str:
@@ -80,12 +84,35 @@ def _start(*args: str, env: dict[str, str] | None = None) -> subprocess.Popen:
     )
 
 
-def _wait_for(predicate, timeout: float = 60.0) -> None:
+def _wait_for(predicate: Callable[[], bool], timeout: float = 60.0, proc: subprocess.Popen | None = None) -> None:
+    """Poll ``predicate`` until it holds; fail after ``timeout`` s, or at once when ``proc`` has exited."""
     t0 = time.monotonic()
     while not predicate():
+        if proc is not None and proc.poll() is not None:
+            _, err = proc.communicate()
+            raise AssertionError(f"the run ended (exit {proc.returncode}) before the state the test waits for: {err}")
         if time.monotonic() - t0 > timeout:
             raise TimeoutError("the run never reached the state the test waits for")
-        time.sleep(0.05)
+        time.sleep(0.02)
+
+
+def _size(path: Path) -> int:
+    try:
+        return path.stat().st_size
+    except FileNotFoundError:
+        return -1
+
+
+#: A partial log past this size holds records (its HDF5 header alone is about 100 bytes): the simulation loop runs.
+RECORDS_ARRIVING = 16_000
+
+
+def _loaded(proc: subprocess.Popen, library: str) -> bool:
+    """Whether the process has mapped a shared library whose path holds ``library`` (Linux: /proc/PID/maps)."""
+    try:
+        return library in Path(f"/proc/{proc.pid}/maps").read_text()
+    except OSError:
+        return False
 
 
 def _interrupt(proc: subprocess.Popen, sig: int) -> tuple[int, float, str]:
@@ -103,9 +130,9 @@ def _interrupt(proc: subprocess.Popen, sig: int) -> tuple[int, float, str]:
 
 @pytest.fixture(scope="module")
 def old_log(tmp_path_factory: pytest.TempPathFactory) -> Path:
-    """A complete log written by a short run: interrupted runs at its path must leave it as it is."""
+    """A complete log of one step (the shortest run): interrupted runs at its path must leave it as it is."""
     path = tmp_path_factory.mktemp("old") / "x.h5"
-    res = rr("run", "--duration", "1", "--out", str(path))
+    res = cli("run", "--duration", "0.01", "--out", str(path))
     assert res.returncode == 0, res.stderr
     return path
 
@@ -129,6 +156,11 @@ def _descendants(pid: int) -> set[int]:
             found.add(c)
             todo.append(c)
     return found
+
+
+def _helpers(proc: subprocess.Popen) -> set[int]:
+    """This run's multiprocessing helpers (other programs on the machine may start theirs meanwhile)."""
+    return _mp_processes() & _descendants(proc.pid)
 
 
 def _gone(pids: set[int], timeout: float = 5.0) -> bool:
@@ -157,16 +189,20 @@ SIGNAL_CASES = {
 }
 
 
+@pytest.mark.e2e
+@pytest.mark.alone
 @pytest.mark.parametrize("case", sorted(SIGNAL_CASES))
 def test_signal_stops_the_run_promptly_and_keeps_the_old_log(case: str, old_log: Path, tmp_path: Path) -> None:
     args, sig, code = SIGNAL_CASES[case]
+    workers = "--workers" in args
     log = _copy(old_log, tmp_path)
     before = _md5(log)
     proc = _start("run", *args, "--duration", "100", "--out", str(log))
     partial = log.with_name(log.name + ".partial")
-    _wait_for(partial.exists)
-    time.sleep(1.0)  # into the simulation loop (workers started)
-    ours = _mp_processes() & _descendants(proc.pid)
+    # Into the simulation loop: records arrive in the partial (and, with workers, the forkserver and both workers
+    # are up: the three pids below must be gone after the signal).
+    _wait_for(lambda: _size(partial) > RECORDS_ARRIVING and (not workers or len(_helpers(proc)) >= 3), proc=proc)
+    ours = _helpers(proc)
     rc, seconds, err = _interrupt(proc, sig)
     assert rc == code and seconds < 2.0, (rc, seconds, err)
     assert err.strip().splitlines()[-1].startswith("interrupted: no log written"), err
@@ -175,13 +211,13 @@ def test_signal_stops_the_run_promptly_and_keeps_the_old_log(case: str, old_log:
     assert _gone(ours), "worker processes outlived the run"
 
 
+@pytest.mark.e2e
 def test_sigkill_of_a_run_with_workers_leaves_no_worker_behind(tmp_path: Path) -> None:
     proc = _start("run", "--trials", "64", "--workers", "2", "--duration", "100", "--out", str(tmp_path / "k.h5"))
-    _wait_for((tmp_path / "k.h5.partial").exists)
-    time.sleep(1.5)
-    # This run's helpers only (other programs on the machine may start theirs meanwhile).
-    ours = _mp_processes() & _descendants(proc.pid)
-    assert len(ours) >= 3  # the forkserver and two workers (and the resource tracker)
+    # The forkserver and two workers (and the resource tracker) started.
+    _wait_for(lambda: len(_helpers(proc)) >= 3, proc=proc)
+    ours = _helpers(proc)
+    assert len(ours) >= 3
     proc.kill()
     proc.communicate()
     assert _gone(ours), "worker processes outlived a SIGKILLed run"
@@ -193,51 +229,69 @@ def _jax_run(tmp_path: Path, cache: Path, log: Path) -> subprocess.Popen:
     )
 
 
+def _programs(cache: Path) -> list[str]:
+    """The compiled programs in JAX's persistent cache (its files end in '-cache'; robustrack's own do not)."""
+    try:
+        return [n for n in os.listdir(cache) if n.endswith("-cache")]
+    except OSError:
+        return []
+
+
+@pytest.mark.e2e
+@pytest.mark.alone
 def test_sigint_during_jax_compilation_stops_within_2_s(old_log: Path, tmp_path: Path) -> None:
     pytest.importorskip("jax")
     log = _copy(old_log, tmp_path)
     before = _md5(log)
-    proc = _jax_run(tmp_path, tmp_path / "empty-cache", log)  # an empty cache: the run compiles
-    _wait_for(log.with_name("x.h5.partial").exists)
-    time.sleep(3.0)  # JAX imported, compiling (a cold compilation takes over 10 s here)
+    cache = tmp_path / "empty-cache"  # an empty cache: the run compiles
+    proc = _jax_run(tmp_path, cache, log)
+    # JAX is set up and its runtime warmed up (the warm-up's programs, jit__lambda, are cached): the run's own
+    # programs are being compiled (the chunk program, a cold compilation of over 10 s here, comes last).
+    _wait_for(lambda: any(not n.startswith("jit__lambda") for n in _programs(cache)), proc=proc)
     rc, seconds, err = _interrupt(proc, signal.SIGINT)
     assert rc == 130 and seconds < 2.0, (rc, seconds, err)
     assert "interrupted: no log written" in err and "Traceback" not in err
     assert _md5(log) == before and not log.with_name("x.h5.partial").exists()
+    assert not [n for n in _programs(cache) if n.startswith("jit_run_chunk")], "the signal came after compilation"
 
 
+@pytest.mark.e2e
+@pytest.mark.alone
 def test_sigint_after_jax_compilation_stops_within_2_s(old_log: Path, tmp_path: Path) -> None:
     pytest.importorskip("jax")
     cache = tmp_path / "cache"
+    # A process of its own: JAX sets its cache folder once per process.
     warm = rr("run", "--backend", "jax", "--duration", "1", "--no-log", env={"ROBUSTRACK_JAX_CACHE": str(cache)})
     assert warm.returncode == 0, warm.stderr
     log = _copy(old_log, tmp_path)
     before = _md5(log)
     partial = log.with_name("x.h5.partial")
     proc = _jax_run(tmp_path, cache, log)
-    _wait_for(lambda: partial.exists() and partial.stat().st_size > 100_000)  # records arriving: compiled
+    _wait_for(lambda: _size(partial) > 100_000, proc=proc)  # records arriving: compiled
     rc, seconds, err = _interrupt(proc, signal.SIGINT)
     assert rc == 130 and seconds < 2.0, (rc, seconds, err)
     assert "interrupted: no log written" in err and "Traceback" not in err and "Segmentation" not in err
     assert _md5(log) == before and not partial.exists()
 
 
+@pytest.mark.e2e
 def test_a_partial_left_by_sigkill_is_taken_over_by_the_next_run(tmp_path: Path) -> None:
     log = tmp_path / "k.h5"
     partial = tmp_path / "k.h5.partial"
     proc = _start("run", "--duration", "100", "--out", str(log))
-    _wait_for(partial.exists)
-    time.sleep(0.5)
+    _wait_for(lambda: partial.is_file() and partial.read_bytes()[:4] == b"\x89HDF", proc=proc)  # the log begun
     proc.kill()
     proc.communicate()
     assert partial.exists() and not log.exists()  # what SIGKILL leaves (README: "what a killed run leaves")
-    res = rr("run", "--duration", "1", "--out", str(log))
+    res = cli("run", "--duration", "0.01", "--out", str(log))  # the next run: in this process
     assert res.returncode == 0, res.stderr
     assert log.exists() and not partial.exists()
     with h5py.File(log) as f:
         assert bool(f.attrs["complete"])
 
 
+@pytest.mark.e2e
+@pytest.mark.alone
 def test_sigint_during_reproduce_names_the_complete_outputs(tmp_path: Path) -> None:
     out = tmp_path / "rep"
     proc = _start(
@@ -247,13 +301,14 @@ def test_sigint_during_reproduce_names_the_complete_outputs(tmp_path: Path) -> N
         "--trials",
         "2",
         "--duration",
-        "100",
+        "10",
         "--configs",
         str(ROOT / "configs"),
         "--backend",
         "numpy",
     )
-    _wait_for(lambda: (out / "both_sensors.h5.partial").exists(), timeout=120)  # gains and Fig. 3 done
+    # Gains and the perfect case done, the both-sensor run (2 trials of 10 s) begun.
+    _wait_for(lambda: (out / "both_sensors.h5.partial").exists(), timeout=120, proc=proc)
     rc, seconds, err = _interrupt(proc, signal.SIGINT)
     assert rc == 130 and seconds < 2.0, (rc, seconds, err)
     last = err.strip().splitlines()[-1]
@@ -263,16 +318,20 @@ def test_sigint_during_reproduce_names_the_complete_outputs(tmp_path: Path) -> N
     assert not list(out.glob("*.partial")) and not (out / "report.md").exists()
 
 
+@pytest.mark.e2e
+@pytest.mark.alone
 def test_sigterm_during_synth_gain_writes_no_gain_file(tmp_path: Path) -> None:
     out = tmp_path / "g.yaml"
     proc = _start("synth-gain", "--samples", "200000", "--out", str(out))
-    time.sleep(4.0)  # imports done, sampling or solving
+    _wait_for(lambda: _loaded(proc, "clarabel"), proc=proc)  # cvxpy and its solver imported: sampling or solving
     rc, seconds, err = _interrupt(proc, signal.SIGTERM)
     assert rc == 143 and seconds < 2.0, (rc, seconds, err)
     assert err.strip().splitlines()[-1] == "interrupted: no gain file written", err
     assert list(tmp_path.iterdir()) == []
 
 
+@pytest.mark.e2e
+@pytest.mark.alone
 def test_sigint_during_plot_leaves_only_complete_figures(old_log: Path, tmp_path: Path) -> None:
     logs = []
     for i in range(12):  # twelve logs of different names (one name twice would be refused: figures collide)
@@ -280,7 +339,8 @@ def test_sigint_during_plot_leaves_only_complete_figures(old_log: Path, tmp_path
         logs[-1].write_bytes(old_log.read_bytes())
     out = tmp_path / "figures"
     proc = _start("plot", *map(str, logs), "--out", str(out))
-    _wait_for(lambda: out.is_dir() and any(out.glob("*.png")), timeout=60)  # some figures written, more to come
+    # Some figures written, more to come (five a log).
+    _wait_for(lambda: out.is_dir() and any(out.glob("*.png")), timeout=60, proc=proc)
     rc, seconds, err = _interrupt(proc, signal.SIGINT)
     assert rc == 130 and seconds < 2.0, (rc, seconds, err)
     assert err.strip().splitlines()[-1].startswith("interrupted: "), err
@@ -295,47 +355,58 @@ def test_sigint_during_plot_leaves_only_complete_figures(old_log: Path, tmp_path
 
 def test_out_naming_a_directory_is_refused_before_the_run(tmp_path: Path) -> None:
     t0 = time.monotonic()
-    res = rr("run", "--duration", "100", "--out", str(tmp_path))
-    _one_error(res, 2, f"{tmp_path}: is a directory")
+    res = cli("run", "--duration", "100", "--out", str(tmp_path))
+    one_error(res, 2, f"{tmp_path}: is a directory")
     assert time.monotonic() - t0 < 20 and list(tmp_path.iterdir()) == []
 
 
 def test_a_file_robustrack_did_not_write_is_never_replaced(tmp_path: Path) -> None:
     foreign = tmp_path / "notes.h5"
     foreign.write_text("my notes")
-    _one_error(rr("run", "--duration", "1", "--out", str(foreign)), 2, "is not a robustrack log")
+    one_error(cli("run", "--duration", "1", "--out", str(foreign)), 2, "is not a robustrack log")
     gain = tmp_path / "notes.yaml"
     gain.write_text("my notes: 1\n")
-    _one_error(rr("synth-gain", "--samples", "100", "--out", str(gain)), 2, "is not a robustrack gain file")
+    one_error(cli("synth-gain", "--samples", "100", "--out", str(gain)), 2, "is not a robustrack gain file")
     assert foreign.read_text() == "my notes" and gain.read_text() == "my notes: 1\n"
     assert sorted(p.name for p in tmp_path.iterdir()) == ["notes.h5", "notes.yaml"]
 
 
 @pytest.mark.parametrize("hdf5_locking", ["TRUE", "FALSE"])
 def test_a_path_another_run_is_writing_is_refused(hdf5_locking: str, tmp_path: Path) -> None:
-    # Another run holds the partial's lock (here: this test, as a robustrack run would).
+    # Another run holds the partial's lock (here: this test, as a robustrack run would). The run below is in this
+    # process and still refused: flock locks belong to an open file description, and the run opens its own.
     partial = tmp_path / "x.h5.partial"
     fd = os.open(partial, os.O_RDWR | os.O_CREAT)
     fcntl.flock(fd, fcntl.LOCK_EX)
     os.write(fd, b"the other run's data")
     try:
-        res = rr("run", "--duration", "1", "--out", str(tmp_path / "x.h5"), env={"HDF5_USE_FILE_LOCKING": hdf5_locking})
-        _one_error(res, 2, "another robustrack run is writing this log")
+        res = cli(
+            "run", "--duration", "1", "--out", str(tmp_path / "x.h5"), env={"HDF5_USE_FILE_LOCKING": hdf5_locking}
+        )
+        one_error(res, 2, "another robustrack run is writing this log")
         assert partial.read_bytes() == b"the other run's data" and not (tmp_path / "x.h5").exists()
     finally:
         os.close(fd)
 
 
+@pytest.mark.e2e
 def test_two_real_runs_at_one_path_one_wins_and_the_log_is_readable(tmp_path: Path) -> None:
     log = tmp_path / "x.h5"
+    partial = log.with_name("x.h5.partial")
     env = {"HDF5_USE_FILE_LOCKING": "FALSE"}
-    first = _start("run", "--duration", "100", "--out", str(log), env=env)  # still running when the second starts
-    _wait_for(log.with_name("x.h5.partial").exists)
-    second = rr("run", "--duration", "20", "--out", str(log), env=env)
-    _one_error(second, 2, "another robustrack run is writing")
-    first.communicate(timeout=300)
-    assert first.returncode == 0
-    assert rr("plot", str(log), "--out", str(tmp_path / "fig")).returncode == 0
+    first = _start("run", "--duration", "5", "--out", str(log), env=env)
+    try:
+        # The first run has locked its partial and begun the log; stopped there, it is certainly still running
+        # (holding its lock) when the second one tries: no race on how long either takes to start.
+        _wait_for(lambda: _size(partial) > 0, proc=first)
+        first.send_signal(signal.SIGSTOP)
+        second = rr("run", "--duration", "1", "--out", str(log), env=env)
+        one_error(second, 2, "another robustrack run is writing")
+    finally:
+        first.send_signal(signal.SIGCONT)
+    _, err = first.communicate(timeout=300)
+    assert first.returncode == 0, err
+    assert cli("plot", str(log), "--out", str(tmp_path / "fig")).returncode == 0
 
 
 def _mount_tmpfs(path: Path, size: str, options: str = "") -> bool:
@@ -358,8 +429,8 @@ def tmpfs(path: Path, size: str, options: str = "") -> Iterator[Path]:
 
 def test_read_only_filesystem_is_refused_before_the_run(tmp_path: Path) -> None:
     with tmpfs(tmp_path / "ro", "1m", "ro") as ro:
-        res = rr("run", "--duration", "100", "--out", str(ro / "x.h5"))
-        _one_error(res, 2, "read-only")
+        res = cli("run", "--duration", "100", "--out", str(ro / "x.h5"))
+        one_error(res, 2, "read-only")
 
 
 def test_missing_permission_is_refused_before_the_run(tmp_path: Path) -> None:
@@ -371,35 +442,37 @@ def test_missing_permission_is_refused_before_the_run(tmp_path: Path) -> None:
         if not immutable:
             pytest.skip("running as root and chattr +i is not available here")
     try:
-        res = rr("run", "--duration", "100", "--out", str(target / "x.h5"))
-        _one_error(res, 2, "permission denied")
+        res = cli("run", "--duration", "100", "--out", str(target / "x.h5"))
+        one_error(res, 2, "permission denied")
     finally:
         if immutable:
             subprocess.run(["chattr", "-i", str(target)], capture_output=True)
 
 
+@pytest.mark.e2e
 def test_full_disk_mid_run_removes_the_partial_and_says_so(tmp_path: Path) -> None:
-    with tmpfs(tmp_path / "small", "3m") as small:
+    with tmpfs(tmp_path / "small", "1m") as small:
         # Fits the pre-run estimate (compressed about 0.8x), not the disk.
-        res = rr("run", "--duration", "60", "--trials", "2", "--out", str(small / "x.h5"))
-        _one_error(res, 1, f"no space left on device writing {small / 'x.h5'}")
+        res = rr("run", "--duration", "20", "--trials", "2", "--out", str(small / "x.h5"))
+        one_error(res, 1, f"no space left on device writing {small / 'x.h5'}")
         assert list(small.iterdir()) == []
         # A run that clearly cannot fit is refused before it starts, with what shrinks it.
-        res = rr("run", "--duration", "100", "--trials", "50", "--out", str(small / "y.h5"))
-        _one_error(res, 2, "--log-every", "log_float32", "--no-log")
+        res = cli("run", "--duration", "100", "--trials", "50", "--out", str(small / "y.h5"))  # no work: in here
+        one_error(res, 2, "--log-every", "log_float32", "--no-log")
         assert list(small.iterdir()) == []
 
 
+@pytest.mark.e2e
 def test_full_disk_inside_hdf5_itself_is_one_error_not_a_crash(tmp_path: Path) -> None:
     """With the free-space check disabled, HDF5 meets ENOSPC itself: still one exception, no segfault, no file."""
-    with tmpfs(tmp_path / "small", "2m") as small:
+    with tmpfs(tmp_path / "small", "1m") as small:
         code = (
             "import sys; from pathlib import Path\n"
             "from robustrack.config import Scenario; from robustrack.log import LogWriter\n"
             "from robustrack.outpath import DiskFullError; from robustrack.runner import execute\n"
             "LogWriter.SPACE_MARGIN = -(1 << 40)\n"
             "try:\n"
-            "    execute(Scenario().with_overrides(simulation={'duration_s': 60, 'trials': 4}), Path(sys.argv[1]))\n"
+            "    execute(Scenario().with_overrides(simulation={'duration_s': 10, 'trials': 8}), Path(sys.argv[1]))\n"
             "except DiskFullError as e:\n"
             "    print('caught', e)\n"
         )
@@ -411,12 +484,12 @@ def test_full_disk_inside_hdf5_itself_is_one_error_not_a_crash(tmp_path: Path) -
 def test_a_foreign_or_symlinked_partial_file_is_never_destroyed(tmp_path: Path) -> None:
     user = tmp_path / "notes.h5.partial"
     user.write_text("user data keep me")
-    _one_error(rr("run", "--duration", "1", "--out", str(tmp_path / "notes.h5")), 2, "not a partial file robustrack")
+    one_error(cli("run", "--duration", "1", "--out", str(tmp_path / "notes.h5")), 2, "not a partial file robustrack")
     assert user.read_text() == "user data keep me"
     precious = tmp_path / "precious.txt"
     precious.write_text("precious")
     (tmp_path / "sym.h5.partial").symlink_to(precious)
-    _one_error(rr("run", "--duration", "1", "--out", str(tmp_path / "sym.h5")), 2, "symbolic link")
+    one_error(cli("run", "--duration", "1", "--out", str(tmp_path / "sym.h5")), 2, "symbolic link")
     assert precious.read_text() == "precious" and not (tmp_path / "sym.h5").exists()
 
 
@@ -424,21 +497,30 @@ def test_a_foreign_or_symlinked_partial_file_is_never_destroyed(tmp_path: Path) 
 def test_a_fifo_as_output_is_refused_at_once(command: str, tmp_path: Path) -> None:
     fifo = tmp_path / ("f.h5" if command == "run" else "f.yaml")
     os.mkfifo(fifo)
+    # Both ends held open with a few bytes in the pipe: a run that opened the FIFO would read them and fail the
+    # test, not block this process forever (there is no subprocess timeout in here).
+    ends = os.open(fifo, os.O_RDWR | os.O_NONBLOCK)
+    os.write(ends, b"not a log")
     args = ["run", "--duration", "1"] if command == "run" else ["synth-gain", "--samples", "100"]
     t0 = time.monotonic()
-    _one_error(rr(*args, "--out", str(fifo), timeout=60), 2, "not a regular file")
+    try:
+        one_error(cli(*args, "--out", str(fifo)), 2, "not a regular file")
+    finally:
+        os.close(ends)
     assert time.monotonic() - t0 < 30
 
 
 @pytest.mark.parametrize("out", [".", ""])
 def test_an_output_without_a_file_name_is_refused(out: str, tmp_path: Path) -> None:
-    _one_error(rr("run", "--duration", "1", "--out", out, cwd=tmp_path), 2, "is a directory")
+    one_error(cli("run", "--duration", "1", "--out", out, cwd=tmp_path), 2, "is a directory")
 
 
+@pytest.mark.e2e
 def test_synth_gain_on_a_full_disk_is_one_error_not_a_crash(tmp_path: Path) -> None:
-    with tmpfs(tmp_path / "small", "3m") as small:
-        res = rr("synth-gain", "--samples", "200000", "--out", str(small / "g.yaml"))
-        _one_error(res, 1, "no space left on device writing")
+    # The pole cloud's free-space check wants twice its size plus 1 MiB: 1 MiB holds no cloud at all.
+    with tmpfs(tmp_path / "small", "1m") as small:
+        res = rr("synth-gain", "--samples", "500", "--out", str(small / "g.yaml"))
+        one_error(res, 1, "no space left on device writing")
         assert list(small.iterdir()) == []
 
 
@@ -447,8 +529,8 @@ def test_reproduce_checks_every_output_before_any_work(tmp_path: Path) -> None:
     (out / "figures").mkdir(parents=True)
     (out / "figures" / "comparison.png").write_text("mine")
     t0 = time.monotonic()
-    res = rr("reproduce", "--out", str(out), "--trials", "1", "--duration", "1", "--configs", str(ROOT / "configs"))
-    _one_error(res, 2, "comparison.png", "not a robustrack figure")
+    res = cli("reproduce", "--out", str(out), "--trials", "1", "--duration", "1", "--configs", str(ROOT / "configs"))
+    one_error(res, 2, "comparison.png", "not a robustrack figure")
     assert time.monotonic() - t0 < 15  # refused before the synthesis
     assert sorted(p.name for p in out.rglob("*")) == ["comparison.png", "figures"]
 
@@ -459,8 +541,8 @@ def test_plot_refuses_inputs_whose_figures_would_collide(old_log: Path, tmp_path
     b.mkdir()
     _copy(old_log, a)
     _copy(old_log, b)
-    res = rr("plot", str(a / "x.h5"), str(b / "x.h5"), "--out", str(tmp_path / "fig"))
-    _one_error(res, 2, "the same figures")
+    res = cli("plot", str(a / "x.h5"), str(b / "x.h5"), "--out", str(tmp_path / "fig"))
+    one_error(res, 2, "the same figures")
     assert not (tmp_path / "fig").exists()
 
 
@@ -477,20 +559,21 @@ def test_bad_gain_file_values_are_one_message(case: str, tmp_path: Path) -> None
     text, reason = GAIN_FILE_CASES[case]
     (tmp_path / "g.yaml").write_text("robustrack_gain: 1\nK: {a: 1}\n")
     (tmp_path / "s.yaml").write_text(text)
-    _one_error(rr("run", str(tmp_path / "s.yaml"), "--no-log"), 2, reason)
+    one_error(cli("run", str(tmp_path / "s.yaml"), "--no-log"), 2, reason)
 
 
 def test_usage_errors_are_one_error_line() -> None:
     for args, needle in ((["run", "--duration", "abc"], "--duration"), (["nosuch"], "nosuch")):
-        res = rr(*args)
+        res = cli(*args)
         assert res.returncode == 2 and res.stderr.startswith("error: ") and needle in res.stderr, res.stderr
         assert len(res.stderr.strip().splitlines()) == 1 and "Usage:" not in res.stderr
 
 
+@pytest.mark.e2e
 def test_output_to_a_closed_pipe_or_full_device_is_handled(tmp_path: Path) -> None:
     # A reader that stops early (| head -1): the run is done, no error.
     proc = subprocess.Popen(
-        [*CLI, "run", "--duration", "1", "--no-log"], stdout=subprocess.PIPE, stderr=subprocess.PIPE
+        [*CLI, "run", "--duration", "0.01", "--no-log"], stdout=subprocess.PIPE, stderr=subprocess.PIPE
     )
     assert proc.stdout is not None
     proc.stdout.readline()
@@ -499,17 +582,43 @@ def test_output_to_a_closed_pipe_or_full_device_is_handled(tmp_path: Path) -> No
     assert proc.returncode == 0 and b"Traceback" not in err, err
     with open("/dev/full", "w") as full:
         res = subprocess.run(
-            [*CLI, "run", "--duration", "1", "--no-log", "--json"],
+            [*CLI, "run", "--duration", "0.01", "--no-log", "--json"],
             stdout=full,
             stderr=subprocess.PIPE,
             text=True,
             timeout=120,
         )
-    _one_error(res, 1, "cannot write the results to standard output")
+    one_error(res, 1, "cannot write the results to standard output")
+
+
+def _console_script() -> str | None:
+    """The installed ``robustrack`` command: beside this interpreter (a virtualenv's bin/), else on PATH."""
+    return shutil.which("robustrack", path=os.pathsep.join([str(Path(sys.executable).parent), os.environ["PATH"]]))
+
+
+@pytest.mark.e2e
+def test_the_installed_console_script_runs_end_to_end(tmp_path: Path) -> None:
+    """``robustrack`` itself (the entry point pip installs, not ``python -m``): a run, its log and its summary."""
+    script = _console_script()
+    if script is None:
+        pytest.skip("the robustrack console script is not installed")
+    log = tmp_path / "x.h5"
+    res = subprocess.run(
+        [script, "run", "--duration", "0.01", "--out", str(log)],
+        capture_output=True,
+        text=True,
+        timeout=300,
+        env={**os.environ, "COLUMNS": "80"},
+    )
+    assert res.returncode == 0 and "Traceback" not in res.stderr, res.stderr
+    assert "tracking_error_max_m" in res.stdout and f"log: {log}" in res.stdout, res.stdout
+    with h5py.File(log) as f:
+        assert bool(f.attrs["complete"])
+    assert not log.with_name("x.h5.partial").exists()
 
 
 def test_a_run_shorter_than_one_step_is_refused() -> None:
-    _one_error(rr("run", "--duration", "1e-300", "--no-log"), 2, "shorter than one step")
+    one_error(cli("run", "--duration", "1e-300", "--no-log"), 2, "shorter than one step")
 
 
 # --- hostile input ----------------------------------------------------------------------------------------
@@ -540,14 +649,14 @@ def test_hostile_scenario_file_is_one_message_exit_2(case: str, tmp_path: Path) 
     text, field, reason = HOSTILE_FILES[case]
     path = tmp_path / "bad.yaml"
     path.write_text(text)
-    res = rr("run", str(path), "--no-log")
-    _one_error(res, 2, str(path), reason, *([f"{field}:"] if field else []))
+    res = cli("run", str(path), "--no-log")
+    one_error(res, 2, str(path), reason, *([f"{field}:"] if field else []))
 
 
 def test_duplicate_key_message_gives_both_lines(tmp_path: Path) -> None:
     path = tmp_path / "dup.yaml"
     path.write_text("mode: filter\nsimulation:\n  trials: 2\n  seed: 1\n  trials: 3\n")
-    _one_error(rr("run", str(path), "--no-log"), 2, "duplicate key 'trials' (first given at line 3)", "line 5")
+    one_error(cli("run", str(path), "--no-log"), 2, "duplicate key 'trials' (first given at line 3)", "line 5")
 
 
 @pytest.mark.parametrize(
@@ -561,7 +670,7 @@ def test_duplicate_key_message_gives_both_lines(tmp_path: Path) -> None:
 def test_non_text_scenario_file_is_refused(name: str, payload: bytes, reason: str, tmp_path: Path) -> None:
     path = tmp_path / f"{name}.yaml"
     path.write_bytes(payload)
-    _one_error(rr("run", str(path), "--no-log"), 2, str(path), reason)
+    one_error(cli("run", str(path), "--no-log"), 2, str(path), reason)
 
 
 @pytest.mark.parametrize(
@@ -576,8 +685,8 @@ def test_non_text_scenario_file_is_refused(name: str, payload: bytes, reason: st
     ],
 )
 def test_hostile_run_options_are_one_message_exit_2(args: list[str], needle: str) -> None:
-    res = rr("run", "--no-log", *args)
-    _one_error(res, 2, needle)
+    res = cli("run", "--no-log", *args)
+    one_error(res, 2, needle)
 
 
 @pytest.mark.parametrize(
@@ -593,8 +702,8 @@ def test_hostile_run_options_are_one_message_exit_2(args: list[str], needle: str
     ],
 )
 def test_synth_gain_options_out_of_range_are_exit_2(args: list[str], needle: str, tmp_path: Path) -> None:
-    res = rr("synth-gain", *args, "--out", str(tmp_path / "g.yaml"))
-    _one_error(res, 2, needle)
+    res = cli("synth-gain", *args, "--out", str(tmp_path / "g.yaml"))
+    one_error(res, 2, needle)
     assert list(tmp_path.iterdir()) == []
 
 
@@ -602,18 +711,18 @@ def test_synth_gain_writes_only_a_certified_gain(tmp_path: Path) -> None:
     unstable = tmp_path / "unstable.yaml"
     unstable.write_text("robustrack_gain: 1\nK: [[3.7, 0, 2.4, 0, 0.41, 0], [0, 3.7, 0, 2.4, 0, 0.41]]\n")
     out = tmp_path / "checked.yaml"
-    res = rr("synth-gain", "--check", str(unstable), "--samples", "500", "--out", str(out))
-    _one_error(res, 1, "no gain file was written", "--allow-uncertified")
+    res = cli("synth-gain", "--check", str(unstable), "--samples", "500", "--out", str(out))
+    one_error(res, 1, "no gain file was written", "--allow-uncertified")
     assert not out.exists() and not out.with_name("checked.poles.h5").exists()
-    res = rr("synth-gain", "--check", str(unstable), "--samples", "500", "--out", str(out), "--allow-uncertified")
+    res = cli("synth-gain", "--check", str(unstable), "--samples", "500", "--out", str(out), "--allow-uncertified")
     assert res.returncode == 0 and "warning:" in res.stderr and out.exists()
 
 
 def test_check_never_replaces_the_synthesised_gain(tmp_path: Path) -> None:
-    assert rr("synth-gain", "--samples", "500", cwd=tmp_path).returncode == 0
+    assert cli("synth-gain", "--samples", "500", cwd=tmp_path).returncode == 0
     synthesised = tmp_path / "results" / "gain.yaml"
     before = synthesised.read_text()
-    res = rr("synth-gain", "--check", "paper", "--samples", "500", cwd=tmp_path)
+    res = cli("synth-gain", "--check", "paper", "--samples", "500", cwd=tmp_path)
     assert res.returncode == 0, res.stderr
     assert synthesised.read_text() == before and (tmp_path / "results" / "paper_gain.yaml").is_file()
 
@@ -625,12 +734,12 @@ def test_plot_of_damaged_files_is_one_message_exit_2(old_log: Path, tmp_path: Pa
     for i in rng.integers(4096, len(data), 2000):  # flip bytes past the superblock: datasets, not the header
         data[i] ^= 0xFF
     flipped.write_bytes(bytes(data))
-    _one_error(rr("plot", str(flipped), "--out", str(tmp_path / "f1")), 2, str(flipped))
+    one_error(cli("plot", str(flipped), "--out", str(tmp_path / "f1")), 2, str(flipped))
     hollow = tmp_path / "hollow.h5"
     with h5py.File(hollow, "w") as f:
         f.attrs["robustrack_schema"] = 1
         f.attrs["complete"] = True
-    _one_error(rr("plot", str(hollow), "--out", str(tmp_path / "f2")), 2, "damaged or incomplete")
+    one_error(cli("plot", str(hollow), "--out", str(tmp_path / "f2")), 2, "damaged or incomplete")
     assert not (tmp_path / "f1").exists() and not (tmp_path / "f2").exists()
 
 
@@ -638,7 +747,7 @@ def test_plot_of_damaged_files_is_one_message_exit_2(old_log: Path, tmp_path: Pa
 
 
 def test_json_is_strict_and_uncomputable_metrics_are_null(tmp_path: Path) -> None:
-    res = rr("run", "--duration", "2", "--trials", "2", "--json", "--no-log")
+    res = cli("run", "--duration", "2", "--trials", "2", "--json", "--no-log")
     assert res.returncode == 0, res.stderr
 
     def no_constants(name: str) -> None:
@@ -654,22 +763,28 @@ def test_every_trial_failing_stops_the_run_early(tmp_path: Path) -> None:
     path = tmp_path / "tight.yaml"
     path.write_text("filter: {divergence_sigma: 0.01}\nsimulation: {duration_s: 1000, trials: 2}\n")
     t0 = time.monotonic()
-    res = rr("run", str(path), "--no-log", "--backend", "numpy")
-    _one_error(res, 1, "every trial failed", "the run stopped at t = ")
+    res = cli("run", str(path), "--no-log", "--backend", "numpy")
+    one_error(res, 1, "every trial failed", "the run stopped at t = ")
     assert time.monotonic() - t0 < 30  # not 100 000 steps
 
 
 def test_help_shows_brackets_units_and_defaults() -> None:
-    res = rr("run", "--help")
+    res = cli("run", "--help")
     assert res.returncode == 0
     for text in ("[s]", "pip install 'robustrack[jax]'", "[default: results/<scenario>.h5 for", "[default: auto]"):
         assert text in res.stdout, text
-    version = rr("--version")
+    version = cli("--version")
     assert version.returncode == 0 and version.stdout.startswith("robustrack ")
 
 
-def test_summary_table_fits_80_columns_without_truncation() -> None:
-    res = rr("run", "--duration", "12", "--trials", "3", "--no-log", "--backend", "numpy")
+def test_summary_table_fits_80_columns_without_truncation(monkeypatch: pytest.MonkeyPatch) -> None:
+    from robustrack import cli as cli_module
+
+    # As in a process started with COLUMNS=80 (the console's width read from it), whatever this one's was at import.
+    monkeypatch.setattr(cli_module.out_console, "_width", None)
+    monkeypatch.setenv("COLUMNS", "80")
+    assert cli_module.out_console.width == 80
+    res = cli("run", "--duration", "10.5", "--trials", "3", "--no-log", "--backend", "numpy")
     assert res.returncode == 0, res.stderr
     lines = res.stdout.splitlines()
     assert max(len(line.rstrip()) for line in lines) <= 80 and "…" not in res.stdout
