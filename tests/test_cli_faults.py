@@ -602,19 +602,19 @@ def test_the_installed_console_script_runs_end_to_end(tmp_path: Path) -> None:
     script = _console_script()
     if script is None:
         pytest.skip("the robustrack console script is not installed")
-    log = tmp_path / "x.h5"
     res = subprocess.run(
-        [script, "run", "--duration", "0.01", "--out", str(log)],
+        [script, "run", "--duration", "0.01", "--out", "x.h5"],  # a short name: the summary wraps at 80 columns
         capture_output=True,
         text=True,
         timeout=300,
         env={**os.environ, "COLUMNS": "80"},
+        cwd=tmp_path,
     )
     assert res.returncode == 0 and "Traceback" not in res.stderr, res.stderr
-    assert "tracking_error_max_m" in res.stdout and f"log: {log}" in res.stdout, res.stdout
-    with h5py.File(log) as f:
+    assert "tracking_error_max_m" in res.stdout and "log: x.h5 (" in res.stdout, res.stdout
+    with h5py.File(tmp_path / "x.h5") as f:
         assert bool(f.attrs["complete"])
-    assert not log.with_name("x.h5.partial").exists()
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["x.h5"]
 
 
 def test_a_run_shorter_than_one_step_is_refused() -> None:
