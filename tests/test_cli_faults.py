@@ -640,6 +640,7 @@ HOSTILE_FILES = {
     "boolean trials": ("simulation: {trials: true}\n", "simulation.trials", "boolean"),
     "boolean duration": ("simulation: {duration_s: false}\n", "simulation.duration_s", "boolean"),
     "duplicate key": ("simulation: {trials: 2}\nsimulation: {trials: 3}\n", "", "duplicate key 'simulation'"),
+    "base-60 trials": ("simulation: {trials: 1:30}\n", "simulation.trials", "got '1:30'"),  # YAML 1.1: 90
     "alias bomb": ('a: &a ["x","x"]\nb: &b [*a,*a]\nc: [*b,*b]\n', "", "aliases"),
 }
 
