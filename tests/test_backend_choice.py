@@ -17,12 +17,13 @@ from robustrack import backend_costs as bc
 from robustrack.config import Scenario, load_scenario
 from robustrack.runner import choose_backend, decide
 
-pytestmark = pytest.mark.e2e
+pytestmark = pytest.mark.component
 
 ROOT = Path(__file__).resolve().parents[1]
 PAPER, CHAIN = bc.DEFAULTS["paper"], bc.DEFAULTS["chain"]
 
 
+@pytest.mark.unit
 def test_padded_trials_are_the_jax_drivers_blocks() -> None:
     assert [bc.padded_trials(t, 2) for t in (1, 2, 3, 20, 1000, 1024, 1025, 1500)] == [
         2, 2, 4, 32, 1024, 1024, 2048, 2048
@@ -30,6 +31,7 @@ def test_padded_trials_are_the_jax_drivers_blocks() -> None:
     assert bc.padded_trials(5, 1) == 8 and bc.padded_trials(3000, 4) == 4096
 
 
+@pytest.mark.unit
 def test_prediction_of_the_papers_arm() -> None:
     """One trial of 100 s: numpy 6.5 s; JAX 10.5 s compiling (numpy chosen), 3.0 s from the cache (JAX chosen)."""
     numpy_s, cold = bc.predict(10_000, 1, 2, PAPER, cached=False)
@@ -46,6 +48,7 @@ def test_prediction_of_the_papers_arm() -> None:
     assert decide(4.9, 0.1) == "numpy"
 
 
+@pytest.mark.unit
 def test_prediction_of_the_3_link_arm_matches_its_measured_times() -> None:
     """20 trials x 100 s (the issue's case): measured numpy 36.1 s, JAX 45.5 s compiling, 13.1 s from the cache."""
     numpy_s, cold = bc.predict(10_000, 20, 2, CHAIN, cached=False)
@@ -55,6 +58,7 @@ def test_prediction_of_the_3_link_arm_matches_its_measured_times() -> None:
     assert decide(numpy_s, cold) == "numpy" and decide(numpy_s, warm) == "jax"
 
 
+@pytest.mark.unit
 def test_measured_figures_replace_the_defaults() -> None:
     # numpy measured twice as slow as the default at 20 trials: every trial count scales by the nearest point.
     slow = bc.Measured(numpy=((20, 2 * max(CHAIN.numpy_step_floor_s, 20 * CHAIN.numpy_trial_step_s)),))
@@ -160,6 +164,7 @@ def _run_json(cache: Path, *args: str) -> dict:
     return json.loads(res.stdout)["run"]
 
 
+@pytest.mark.e2e
 def test_a_real_cache_is_told_cold_from_warm_and_recorded(tmp_path: Path) -> None:
     """Two JAX runs on an empty persistent cache: the first compiles (a new file), the second loads it; auto then
     knows the program is cached and uses the two times measured. In subprocesses: JAX's cache folder is set once

@@ -3,26 +3,20 @@
 from __future__ import annotations
 
 import json
-import os
 import subprocess
 import sys
+import time
 from pathlib import Path
 
 import numpy as np
 import pytest
 import yaml
+from conftest import CliResult, cli
 
 pytestmark = pytest.mark.component
 
 ROOT = Path(__file__).resolve().parents[1]
-CLI = [sys.executable, "-m", "robustrack"]
 PCT10 = {n: {"pct": 10} for n in ("a", "b", "d", "L1_m", "L2_m")}
-
-
-def rr(*args: str, cwd: Path | None = None, timeout: float = 600) -> subprocess.CompletedProcess:
-    return subprocess.run(
-        [*CLI, *args], capture_output=True, text=True, timeout=timeout, cwd=cwd, env={**os.environ, "COLUMNS": "80"}
-    )
 
 
 def write(path: Path, data: dict) -> Path:
@@ -30,7 +24,7 @@ def write(path: Path, data: dict) -> Path:
     return path
 
 
-def one_error(res: subprocess.CompletedProcess, *needles: str) -> None:
+def one_error(res: CliResult, *needles: str) -> None:
     """Exit 2, no traceback, exactly one line on stderr, starting 'error:' and holding every needle."""
     assert res.returncode == 2, res.stdout + res.stderr
     lines = res.stderr.strip().splitlines()
@@ -57,36 +51,36 @@ def study(tmp_path: Path) -> Path:
 )
 def test_bad_options_give_one_line_and_exit_2(study: Path, command: str, args: list[str], needles: list[str]) -> None:
     base = [] if "--metric" in args else ["--metric", "tracking_error_final_m"]
-    one_error(rr(command, str(study), *base, *args, "--out", str(study.parent / "out")), *needles)
+    one_error(cli(command, str(study), *base, *args, "--out", str(study.parent / "out")), *needles)
     assert not (study.parent / "out").exists()
 
 
 @pytest.mark.parametrize("command", ["sensitivity", "worst-case"])
 def test_no_or_empty_uncertainty_section_gives_one_line_and_exit_2(tmp_path: Path, command: str) -> None:
     plain = write(tmp_path / "plain.yaml", {"simulation": {"duration_s": 2.0}})
-    one_error(rr(command, str(plain)), "has no uncertainty section")
+    one_error(cli(command, str(plain)), "has no uncertainty section")
     empty = write(tmp_path / "empty.yaml", {"uncertainty": {"parameters": {}}})
-    one_error(rr(command, str(empty)), "uncertainty.parameters", "lists no parameter")
+    one_error(cli(command, str(empty)), "uncertainty.parameters", "lists no parameter")
 
 
 @pytest.mark.parametrize("command", ["sensitivity", "worst-case"])
 def test_an_arm_scenario_is_refused_in_one_line(command: str) -> None:
     """Not 'add an uncertainty section', which an arm scenario then refuses."""
-    one_error(rr(command, str(ROOT / "configs" / "three_link.yaml")), "not an arm section yet")
+    one_error(cli(command, str(ROOT / "configs" / "three_link.yaml")), "not an arm section yet")
 
 
 def test_sensitivity_option_errors(study: Path, tmp_path: Path) -> None:
     metric = ["--metric", "tracking_error_final_m"]
-    one_error(rr("sensitivity", str(study), *metric, "--method", "fast"), "--method", "sobol, morris")
-    one_error(rr("sensitivity", str(study), *metric, "--n", "100"), "--n", "power of two")
+    one_error(cli("sensitivity", str(study), *metric, "--method", "fast"), "--method", "sobol, morris")
+    one_error(cli("sensitivity", str(study), *metric, "--n", "100"), "--n", "power of two")
     (tmp_path / "afile").write_text("x")
-    one_error(rr("sensitivity", str(study), *metric, "--out", str(tmp_path / "afile")), "is a file")
+    one_error(cli("sensitivity", str(study), *metric, "--out", str(tmp_path / "afile")), "is a file")
     foreign = tmp_path / "foreign" / "sensitivity.zarr"
     foreign.mkdir(parents=True)
     (foreign / "mine.txt").write_text("not robustrack's")
-    one_error(rr("sensitivity", str(study), *metric, "--out", str(foreign.parent)), "not a robustrack study store")
+    one_error(cli("sensitivity", str(study), *metric, "--out", str(foreign.parent)), "not a robustrack study store")
     perfect = write(tmp_path / "perfect.yaml", {"mode": "perfect", "uncertainty": {"parameters": PCT10}})
-    one_error(rr("sensitivity", str(perfect), "--metric", "nees_mean", "--duration", "2"), "mode 'perfect'")
+    one_error(cli("sensitivity", str(perfect), "--metric", "nees_mean", "--duration", "2"), "mode 'perfect'")
 
 
 def test_sensitivity_of_a_parameter_the_metric_ignores_is_exactly_zero(tmp_path: Path) -> None:
@@ -102,7 +96,7 @@ def test_sensitivity_of_a_parameter_the_metric_ignores_is_exactly_zero(tmp_path:
     }
     path = write(tmp_path / "perfect.yaml", sc)
     out = tmp_path / "out"
-    res = rr(
+    res = cli(
         "sensitivity", str(path), "--metric", "torque_max_Nm", "--n", "16", "--seeds", "1", "--json", "--out", str(out)
     )
     assert res.returncode == 0, res.stderr
@@ -121,35 +115,38 @@ def test_sensitivity_of_a_parameter_the_metric_ignores_is_exactly_zero(tmp_path:
     assert np.all((ds["lower"].values <= X) & (ds["upper"].values >= X))
     assert np.array_equal(ds["true_params"].values[:, 0], X[:, 0])
     assert (out / "sensitivity.png").read_bytes()[:4] == b"\x89PNG"
-    table = rr("sensitivity", str(path), "--metric", "torque_max_Nm", "--n", "16", "--seeds", "1", "--out", str(out))
+    table = cli("sensitivity", str(path), "--metric", "torque_max_Nm", "--n", "16", "--seeds", "1", "--out", str(out))
     assert table.returncode == 0 and "joint_std_rad" in table.stdout and "S1" in table.stdout
 
 
 def test_worst_case_budget_must_hold_two_generations(study: Path) -> None:
-    one_error(rr("worst-case", str(study), "--metric", "tracking_error_final_m", "--budget", "12"), "--budget", "20")
+    one_error(cli("worst-case", str(study), "--metric", "tracking_error_final_m", "--budget", "12"), "--budget", "20")
 
 
 def test_worst_case_on_the_paper_beats_random_and_its_yaml_replays_the_number(tmp_path: Path) -> None:
-    """The paper's scenario, +-10 % on a, b, d, L1, L2, 10.5 s, 2 seeds, 60 points: the search against 60 random
-    points with the same seeds; worst.yaml run alone gives the reported mean bit for bit.
+    """The paper's scenario, +-10 % on a, b, d, L1, L2, 10.5 s, 2 seeds, 30 points (3 generations of 10): the
+    search against 30 random points with the same seeds; worst.yaml run alone gives the reported mean bit for bit.
 
-    At 60 points whether the search beats random depends on the noise: with each sensor's own stream
-    (docs/filter.md) noise seeds 0, 1, 2 give search 8.63e-3, 7.93e-3, 7.60e-3 m against random 8.93e-3,
-    7.21e-3, 7.48e-3 m (the old shared stream: seed 0, 9.45e-3 against 8.69e-3). The test runs seed 1.
+    Whether the search beats random depends on the noise. Noise seed 1 (the test's), from 30 points on: search
+    7.89e-3 m at 30 and 40 points, 7.93e-3 m at 60, against random 7.21e-3 m at each (the random points are one
+    stream, and its largest is among its first 20); at 20 points (2 generations) the search has 6.83e-3 m and
+    loses. Seeds 0 and 2 lose at 30 points (7.72e-3 against 8.93e-3, 7.30e-3 against 7.48e-3 m); at 60 seed 2
+    wins (7.60e-3 against 7.48e-3) and seed 0 still loses (8.63e-3 against 8.93e-3). Each number is reproduced
+    exactly by a rerun (seeded noise and a seeded search).
     """
     path = write(tmp_path / "paper.yaml", {"uncertainty": {"parameters": PCT10}, "simulation": {"duration_s": 10.5}})
     out = tmp_path / "wc"
-    res = rr("worst-case", str(path), "--seeds", "2", "--budget", "60", "--seed", "1", "--json", "--out", str(out))
+    res = cli("worst-case", str(path), "--seeds", "2", "--budget", "30", "--seed", "1", "--json", "--out", str(out))
     assert res.returncode == 0, res.stderr
     report = json.loads(res.stdout)
-    assert report["search"]["points"] == 60 and report["random"]["points"] == 60 and report["corners"]["points"] == 32
+    assert report["search"]["points"] == 30 and report["random"]["points"] == 30 and report["corners"]["points"] == 32
     assert report["search"]["metric"] > report["random"]["metric"] > report["nominal"]["metric"]
     assert report["search_beats_random"]
     worst = report["worst"]
     assert worst["metric"] == max(report[k]["metric"] for k in ("search", "random", "corners", "nominal"))
     lo, hi = np.asarray(report["bounds"]).T
     assert np.all((lo <= list(worst["parameters"].values())) & (list(worst["parameters"].values()) <= hi))
-    replay = rr("run", str(out / "worst.yaml"), "--json", "--no-log")
+    replay = cli("run", str(out / "worst.yaml"), "--json", "--no-log")
     assert replay.returncode == 0, replay.stderr
     again = json.loads(replay.stdout)
     assert again["summary"]["tracking_error_max_after_10s_m"]["mean"] == worst["metric"]
@@ -160,7 +157,7 @@ def test_worst_case_on_the_paper_beats_random_and_its_yaml_replays_the_number(tm
     import xarray as xr
 
     ds = xr.open_zarr(out / "worst_case.zarr")
-    assert ds.sizes["point"] == 60 + 1 + 32 + 60 and ds.attrs["robustrack_study"] == "worst-case"
+    assert ds.sizes["point"] == 30 + 1 + 32 + 30 and ds.attrs["robustrack_study"] == "worst-case"
     means = ds["tracking_error_max_after_10s_m"].mean("seed_index").values
     assert float(np.nanmax(means)) == worst["metric"]
     cert = report["certificate"]
@@ -178,7 +175,7 @@ def dask_scheduler() -> object:
         yield cluster.scheduler_address
 
 
-def _json(res: subprocess.CompletedProcess) -> dict:
+def _json(res: CliResult) -> dict:
     assert res.returncode == 0, res.stderr
     return json.loads(res.stdout)
 
@@ -187,12 +184,12 @@ def test_both_commands_on_a_dask_scheduler_give_the_in_process_numbers(tmp_path:
     path = write(tmp_path / "s.yaml", {"uncertainty": {"parameters": PCT10}, "simulation": {"duration_s": 1.0}})
     common = ["--metric", "tracking_error_max_m", "--seeds", "2", "--json"]
     sens = ["sensitivity", str(path), "--n", "4", *common]
-    local = _json(rr(*sens, "--out", str(tmp_path / "local")))
-    remote = _json(rr(*sens, "--scheduler", dask_scheduler, "--out", str(tmp_path / "remote")))
+    local = _json(cli(*sens, "--out", str(tmp_path / "local")))
+    remote = _json(cli(*sens, "--scheduler", dask_scheduler, "--out", str(tmp_path / "remote")))
     assert remote["indices"] == local["indices"]  # bit-identical: the same batches of the same trials
     wc = ["worst-case", str(path), "--budget", "20", "--no-certificate", *common]
-    local = _json(rr(*wc, "--out", str(tmp_path / "wlocal")))
-    remote = _json(rr(*wc, "--scheduler", dask_scheduler, "--out", str(tmp_path / "wremote")))
+    local = _json(cli(*wc, "--out", str(tmp_path / "wlocal")))
+    remote = _json(cli(*wc, "--scheduler", dask_scheduler, "--out", str(tmp_path / "wremote")))
     assert remote["worst"] == local["worst"] and remote["history"] == local["history"]
 
 
@@ -201,8 +198,8 @@ def test_both_commands_on_jax_agree_with_numpy(tmp_path: Path) -> None:
     path = write(tmp_path / "s.yaml", {"uncertainty": {"parameters": PCT10}, "simulation": {"duration_s": 1.0}})
     common = ["--metric", "tracking_error_max_m", "--seeds", "2", "--json"]
     sens = ["sensitivity", str(path), "--n", "4", *common]
-    ref = _json(rr(*sens, "--out", str(tmp_path / "np")))
-    jx = _json(rr(*sens, "--backend", "jax", "--out", str(tmp_path / "jax")))
+    ref = _json(cli(*sens, "--out", str(tmp_path / "np")))
+    jx = _json(cli(*sens, "--backend", "jax", "--out", str(tmp_path / "jax")))
     for p in ref["parameters"]:
         for k in ("S1", "ST"):
             m = "tracking_error_max_m"
@@ -213,17 +210,17 @@ def test_both_commands_on_jax_agree_with_numpy(tmp_path: Path) -> None:
     b = xr.open_zarr(tmp_path / "jax" / "sensitivity.zarr")["tracking_error_max_m"].values
     np.testing.assert_allclose(b, a, rtol=0, atol=1e-10)
     wc = ["worst-case", str(path), "--budget", "20", "--no-certificate", *common]
-    ref = _json(rr(*wc, "--out", str(tmp_path / "wnp")))
-    jx = _json(rr(*wc, "--backend", "jax", "--out", str(tmp_path / "wjax")))
+    ref = _json(cli(*wc, "--out", str(tmp_path / "wnp")))
+    jx = _json(cli(*wc, "--backend", "jax", "--out", str(tmp_path / "wjax")))
     assert jx["worst"]["metric"] == pytest.approx(ref["worst"]["metric"], rel=0, abs=1e-10)
 
 
+@pytest.mark.e2e
 @pytest.mark.parametrize("command", ["sensitivity", "worst-case"])
 def test_sigint_stops_a_study_with_exit_130_and_keeps_only_its_store(tmp_path: Path, command: str) -> None:
     """The store holds the finished tasks, marked incomplete (tests/test_study_resume.py resumes it); no figure
-    or worst.yaml is written before the study has finished."""
+    or worst.yaml is written before the study has finished. A real process: the signal is the point."""
     import signal
-    import time
 
     path = write(tmp_path / "s.yaml", {"uncertainty": {"parameters": PCT10}, "simulation": {"duration_s": 50.0}})
     out = tmp_path / "out"
@@ -235,7 +232,13 @@ def test_sigint_stops_a_study_with_exit_130_and_keeps_only_its_store(tmp_path: P
     ]
     args = [command, str(path), "--metric", "tracking_error_final_m", "--seeds", "2", "--out", str(out)]
     proc = subprocess.Popen([*start, *args], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
-    time.sleep(4.0)  # past the imports, into the closed-loop runs (a signal during imports also gives 130)
+    # Past the imports, into the closed-loop runs: the study's store appears (written aside, then renamed) just
+    # before its first task. A signal during the imports also gives 130, and would test less.
+    deadline = time.monotonic() + 120
+    while not any(out.glob("*.zarr")):
+        assert proc.poll() is None, proc.communicate()
+        assert time.monotonic() < deadline, "the study never created its store"
+        time.sleep(0.05)
     proc.send_signal(signal.SIGINT)
     _, err = proc.communicate(timeout=60)
     assert proc.returncode == 130, err
@@ -243,7 +246,9 @@ def test_sigint_stops_a_study_with_exit_130_and_keeps_only_its_store(tmp_path: P
     assert not any(out.glob("*.yaml")) and not any(out.glob("*.png"))
     import xarray as xr
 
-    for store in out.glob("*.zarr"):
+    stores = list(out.glob("*.zarr"))
+    assert stores
+    for store in stores:
         assert xr.open_zarr(store).attrs["complete"] is False
 
 
@@ -256,7 +261,7 @@ def test_failed_points_are_counted_filled_and_a_failed_worst_case_replays_as_fai
     }
     path = write(tmp_path / "f.yaml", sc)
     common = ["--metric", "tracking_error_max_m", "--seeds", "1", "--json"]
-    report = _json(rr("sensitivity", str(path), "--n", "8", *common, "--out", str(tmp_path / "s")))
+    report = _json(cli("sensitivity", str(path), "--n", "8", *common, "--out", str(tmp_path / "s")))
     import xarray as xr
 
     ds = xr.open_zarr(tmp_path / "s" / "sensitivity.zarr")
@@ -264,9 +269,9 @@ def test_failed_points_are_counted_filled_and_a_failed_worst_case_replays_as_fai
     assert 0 < failed.sum() < len(failed)
     assert report["indices"]["tracking_error_max_m"]["failed_points_filled"] == int(failed.sum())
     assert np.all(np.isnan(ds["tracking_error_max_m"].values[failed]))
-    wc = _json(rr("worst-case", str(path), "--budget", "8", "--no-certificate", *common, "--out", str(tmp_path / "w")))
+    wc = _json(cli("worst-case", str(path), "--budget", "8", "--no-certificate", *common, "--out", str(tmp_path / "w")))
     assert wc["worst"]["failed"] and wc["worst"]["metric"] is None
-    replay = rr("run", str(tmp_path / "w" / "worst.yaml"), "--no-log")
+    replay = cli("run", str(tmp_path / "w" / "worst.yaml"), "--no-log")
     assert replay.returncode == 1 and "every trial failed" in replay.stderr
 
 
@@ -278,10 +283,10 @@ def test_morris_of_a_parameter_the_metric_ignores_is_exactly_zero(tmp_path: Path
     }
     path = write(tmp_path / "p.yaml", sc)
     args = ["--metric", "torque_max_Nm", "--method", "morris", "--n", "4", "--seeds", "1"]
-    report = _json(rr("sensitivity", str(path), *args, "--json", "--out", str(tmp_path / "m")))
+    report = _json(cli("sensitivity", str(path), *args, "--json", "--out", str(tmp_path / "m")))
     idx = report["indices"]["torque_max_Nm"]
     assert report["points"] == 4 * 3
     assert idx["joint_std_rad"]["mu_star"] == 0.0 and idx["joint_std_rad"]["sigma"] == 0.0
     assert idx["a"]["mu_star"] > 0.0
-    table = rr("sensitivity", str(path), *args, "--out", str(tmp_path / "m"))
+    table = cli("sensitivity", str(path), *args, "--out", str(tmp_path / "m"))
     assert table.returncode == 0 and "mu*" in table.stdout

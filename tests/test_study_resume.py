@@ -1,8 +1,9 @@
 """worst-case and sensitivity write as they go and resume: interrupted, rerun, the same worst case and store.
 
 The real CLI in a subprocess gets SIGINT once its store shows about half of the study's points done
-(polled, no fixed sleep); the rerun of the same command replays what the store holds and computes the
-rest. Its results and store equal those of an uninterrupted study, bit for bit (every variable, every
+(polled, no fixed sleep); the rerun of the same command (in this process, as are the uninterrupted study
+and the refused one: only the signal needs a process of its own) replays what the store holds and
+computes the rest. Its results and store equal those of an uninterrupted study, bit for bit (every variable, every
 attribute but the provenance of the run: when and by which command line it was created).
 """
 
@@ -18,6 +19,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 import yaml
+from conftest import cli
 
 pytestmark = pytest.mark.e2e
 
@@ -28,10 +30,6 @@ STARTER = (
     "import os, signal, sys; signal.signal(signal.SIGINT, signal.SIG_DFL); "
     "os.execv(sys.executable, [sys.executable, '-m', 'robustrack', *sys.argv[1:]])"
 )
-
-
-def rr(*args: str) -> subprocess.CompletedProcess:
-    return subprocess.run([sys.executable, "-m", "robustrack", *args], capture_output=True, text=True, timeout=600)
 
 
 def points_done(store: Path) -> int:
@@ -88,7 +86,7 @@ def test_worst_case_interrupted_at_half_its_budget_resumes_to_the_same_worst_cas
 ) -> None:
     """5 parameters, budget 40: 4 generations of 10 points, then 1 nominal + 32 corners + 40 random points."""
     common = ["--metric", "tracking_error_final_m", "--seeds", "2", "--budget", "40", "--no-certificate", "--json"]
-    whole = rr("worst-case", str(study), *common, "--out", str(tmp_path / "whole"))
+    whole = cli("worst-case", str(study), *common, "--out", str(tmp_path / "whole"))
     assert whole.returncode == 0, whole.stderr
     args = ["worst-case", str(study), *common, "--out", str(tmp_path / "part")]
     store = tmp_path / "part" / "worst_case.zarr"
@@ -98,7 +96,7 @@ def test_worst_case_interrupted_at_half_its_budget_resumes_to_the_same_worst_cas
     assert last == (
         f"interrupted: {kept} of 113 points done and kept in {store}; run the same command again to go on from there"
     ), err
-    again = rr(*args)
+    again = cli(*args)
     assert again.returncode == 0, again.stderr
     a, b = json.loads(whole.stdout), json.loads(again.stdout)
     # The rerun simulated only what the interrupted run had not kept: a restart from scratch would simulate 113.
@@ -108,7 +106,7 @@ def test_worst_case_interrupted_at_half_its_budget_resumes_to_the_same_worst_cas
     replay = (tmp_path / "whole" / "worst.yaml").read_text().replace(str(tmp_path / "whole"), str(tmp_path / "part"))
     assert (tmp_path / "part" / "worst.yaml").read_text() == replay  # it names its own path
     # Another budget against this store: refused in one line, the store untouched.
-    other = rr(
+    other = cli(
         "worst-case", str(study), *common[:-4], "--budget", "60", "--no-certificate", "--out", str(tmp_path / "part")
     )
     assert other.returncode == 2 and len(other.stderr.strip().splitlines()) == 1, other.stderr
@@ -119,13 +117,13 @@ def test_worst_case_interrupted_at_half_its_budget_resumes_to_the_same_worst_cas
 def test_sensitivity_interrupted_resumes_to_the_same_indices_and_store(study: Path, tmp_path: Path) -> None:
     """Sobol n = 32: 224 points x 4 seeds, four tasks of 56 points in this process; SIGINT after the first."""
     common = ["--metric", "tracking_error_final_m", "--n", "32", "--seeds", "4", "--json"]
-    whole = rr("sensitivity", str(study), *common, "--out", str(tmp_path / "whole"))
+    whole = cli("sensitivity", str(study), *common, "--out", str(tmp_path / "whole"))
     assert whole.returncode == 0, whole.stderr
     args = ["sensitivity", str(study), *common, "--out", str(tmp_path / "part")]
     store = tmp_path / "part" / "sensitivity.zarr"
     kept, err = interrupt_at(args, store, 56)
     assert 56 <= kept < 224 and "points done and kept in" in err, (kept, err)
-    again = rr(*args)
+    again = cli(*args)
     assert again.returncode == 0, again.stderr
     assert json.loads(again.stdout)["indices"] == json.loads(whole.stdout)["indices"]
     assert json.loads(whole.stdout)["points_simulated"] == 224

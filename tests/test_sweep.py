@@ -16,6 +16,7 @@ from typing import Any
 import numpy as np
 import pytest
 import yaml
+from conftest import cli
 
 from robustrack import interrupt, sweep
 from robustrack.config import ScenarioError
@@ -186,11 +187,7 @@ def test_bad_sweep_file_names_the_axis_or_point(case: str, tmp_path: Path) -> No
         sweep.load_sweep(path)
     msg = str(info.value)
     assert str(path) in msg and reason in msg and where in msg, msg
-    res = subprocess.run(
-        [sys.executable, "-m", "robustrack", "sweep", str(path), "--out", str(tmp_path / "o.zarr")],
-        capture_output=True,
-        text=True,
-    )
+    res = cli("sweep", str(path), "--out", str(tmp_path / "o.zarr"))
     assert res.returncode == 2 and "Traceback" not in res.stderr and reason in res.stderr, res.stderr
     assert not (tmp_path / "o.zarr").exists()
 
@@ -432,8 +429,10 @@ def test_the_slurm_job_script_is_generated_from_dask_config() -> None:
     assert "distributed.cli.dask_worker" in script and "tcp://127.0.0.1:" in script and "--nthreads 1" in script
 
 
+@pytest.mark.e2e
+@pytest.mark.alone  # the sweep must stop within 8 s of the signal
 def test_sigint_stops_the_cli_sweep_keeps_finished_points_and_the_rerun_completes(tmp_path: Path) -> None:
-    import os
+    """A real process gets the signal; the reruns of the same command run in this process."""
     import signal
 
     text = SMALL.replace("simulation.duration_s: 1.5", "simulation.duration_s: 30").replace("trials: 5", "trials: 4")
@@ -444,12 +443,9 @@ def test_sigint_stops_the_cli_sweep_keeps_finished_points_and_the_rerun_complete
         "import os, signal, sys; signal.signal(signal.SIGINT, signal.SIG_DFL); "
         "os.execv(sys.executable, [sys.executable, '-m', 'robustrack', *sys.argv[1:]])"
     )
+    command = ["sweep", str(path), "--out", str(store), "--workers", "2"]
     proc = subprocess.Popen(
-        [sys.executable, "-c", starter, "sweep", str(path), "--out", str(store), "--workers", "2"],
-        stdout=subprocess.PIPE,
-        stderr=subprocess.PIPE,
-        text=True,
-        env={**os.environ},
+        [sys.executable, "-c", starter, *command], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True
     )
 
     def done_points() -> int:
@@ -470,20 +466,12 @@ def test_sigint_stops_the_cli_sweep_keeps_finished_points_and_the_rerun_complete
     assert last.startswith("interrupted: ") and "points done and kept in" in last and "Traceback" not in err, err
     kept = done_points()
     assert 1 <= kept < 6
-    res = subprocess.run(
-        [sys.executable, "-m", "robustrack", "sweep", str(path), "--out", str(store), "--workers", "2"],
-        capture_output=True,
-        text=True,
-    )
+    res = cli(*command)
     assert res.returncode == 0 and "6 of 6 points done" in res.stdout, res.stderr
     assert done_points() == 6
     # Once more: nothing left to compute, no cluster started, the store unchanged.
     before = sweep.open_store(store).load()
-    res = subprocess.run(
-        [sys.executable, "-m", "robustrack", "sweep", str(path), "--out", str(store), "--workers", "2"],
-        capture_output=True,
-        text=True,
-    )
+    res = cli(*command)
     assert res.returncode == 0 and "all 6 points were already done" in res.stdout, res.stdout + res.stderr
     assert_same_results(before, sweep.open_store(store))
 
