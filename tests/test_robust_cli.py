@@ -180,38 +180,54 @@ def _json(res: CliResult) -> dict:
     return json.loads(res.stdout)
 
 
-def test_both_commands_on_a_dask_scheduler_give_the_in_process_numbers(tmp_path: Path, dask_scheduler: str) -> None:
-    path = write(tmp_path / "s.yaml", {"uncertainty": {"parameters": PCT10}, "simulation": {"duration_s": 1.0}})
-    common = ["--metric", "tracking_error_max_m", "--seeds", "2", "--json"]
-    sens = ["sensitivity", str(path), "--n", "4", *common]
-    local = _json(cli(*sens, "--out", str(tmp_path / "local")))
-    remote = _json(cli(*sens, "--scheduler", dask_scheduler, "--out", str(tmp_path / "remote")))
+#: The small studies the Dask and JAX tests run: options of both commands, then each command's own.
+STUDY = ["--metric", "tracking_error_max_m", "--seeds", "2", "--json"]
+SENSITIVITY = ["--n", "4", *STUDY]
+WORST_CASE = ["--budget", "20", "--no-certificate", *STUDY]
+
+
+@pytest.fixture(scope="module")
+def numpy_studies(tmp_path_factory: pytest.TempPathFactory) -> dict[str, object]:
+    """Both small studies on numpy in this process: the reference the Dask and the JAX runs are held against.
+
+    Computed once per module (and xdist worker); the tests only read it: its scenario file, the two reports and
+    the sensitivity store."""
+    tmp = tmp_path_factory.mktemp("numpy_studies")
+    path = write(tmp / "s.yaml", {"uncertainty": {"parameters": PCT10}, "simulation": {"duration_s": 1.0}})
+    return {
+        "scenario": path,
+        "sensitivity": _json(cli("sensitivity", str(path), *SENSITIVITY, "--out", str(tmp / "np"))),
+        "store": tmp / "np" / "sensitivity.zarr",
+        "worst-case": _json(cli("worst-case", str(path), *WORST_CASE, "--out", str(tmp / "wnp"))),
+    }
+
+
+def test_both_commands_on_a_dask_scheduler_give_the_in_process_numbers(
+    tmp_path: Path, dask_scheduler: str, numpy_studies: dict
+) -> None:
+    path, local = str(numpy_studies["scenario"]), numpy_studies["sensitivity"]
+    remote = _json(cli("sensitivity", path, *SENSITIVITY, "--scheduler", dask_scheduler, "--out", str(tmp_path / "r")))
     assert remote["indices"] == local["indices"]  # bit-identical: the same batches of the same trials
-    wc = ["worst-case", str(path), "--budget", "20", "--no-certificate", *common]
-    local = _json(cli(*wc, "--out", str(tmp_path / "wlocal")))
-    remote = _json(cli(*wc, "--scheduler", dask_scheduler, "--out", str(tmp_path / "wremote")))
+    local = numpy_studies["worst-case"]
+    remote = _json(cli("worst-case", path, *WORST_CASE, "--scheduler", dask_scheduler, "--out", str(tmp_path / "w")))
     assert remote["worst"] == local["worst"] and remote["history"] == local["history"]
 
 
-def test_both_commands_on_jax_agree_with_numpy(tmp_path: Path) -> None:
+def test_both_commands_on_jax_agree_with_numpy(tmp_path: Path, numpy_studies: dict) -> None:
     pytest.importorskip("jax")
-    path = write(tmp_path / "s.yaml", {"uncertainty": {"parameters": PCT10}, "simulation": {"duration_s": 1.0}})
-    common = ["--metric", "tracking_error_max_m", "--seeds", "2", "--json"]
-    sens = ["sensitivity", str(path), "--n", "4", *common]
-    ref = _json(cli(*sens, "--out", str(tmp_path / "np")))
-    jx = _json(cli(*sens, "--backend", "jax", "--out", str(tmp_path / "jax")))
+    path, ref = str(numpy_studies["scenario"]), numpy_studies["sensitivity"]
+    jx = _json(cli("sensitivity", path, *SENSITIVITY, "--backend", "jax", "--out", str(tmp_path / "jax")))
     for p in ref["parameters"]:
         for k in ("S1", "ST"):
             m = "tracking_error_max_m"
             assert jx["indices"][m][p][k] == pytest.approx(ref["indices"][m][p][k], rel=1e-6, abs=1e-9)
     import xarray as xr
 
-    a = xr.open_zarr(tmp_path / "np" / "sensitivity.zarr")["tracking_error_max_m"].values
+    a = xr.open_zarr(numpy_studies["store"])["tracking_error_max_m"].values
     b = xr.open_zarr(tmp_path / "jax" / "sensitivity.zarr")["tracking_error_max_m"].values
     np.testing.assert_allclose(b, a, rtol=0, atol=1e-10)
-    wc = ["worst-case", str(path), "--budget", "20", "--no-certificate", *common]
-    ref = _json(cli(*wc, "--out", str(tmp_path / "wnp")))
-    jx = _json(cli(*wc, "--backend", "jax", "--out", str(tmp_path / "wjax")))
+    ref = numpy_studies["worst-case"]
+    jx = _json(cli("worst-case", path, *WORST_CASE, "--backend", "jax", "--out", str(tmp_path / "wjax")))
     assert jx["worst"]["metric"] == pytest.approx(ref["worst"]["metric"], rel=0, abs=1e-10)
 
 

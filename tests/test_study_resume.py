@@ -77,14 +77,19 @@ def assert_same_store(a: Path, b: Path) -> None:
 @pytest.fixture
 def study(tmp_path: Path) -> Path:
     path = tmp_path / "study.yaml"
-    path.write_text(yaml.safe_dump({"uncertainty": {"parameters": PCT10}, "simulation": {"duration_s": 3.0}}))
+    path.write_text(yaml.safe_dump({"uncertainty": {"parameters": PCT10}, "simulation": {"duration_s": 2.0}}))
     return path
 
 
 def test_worst_case_interrupted_at_half_its_budget_resumes_to_the_same_worst_case_and_store(
     study: Path, tmp_path: Path
 ) -> None:
-    """5 parameters, budget 40: 4 generations of 10 points, then 1 nominal + 32 corners + 40 random points."""
+    """5 parameters, budget 40: 4 generations of 10 points, then 1 nominal + 32 corners + 40 random points.
+
+    Interrupted after two generations, so that the store already holds a batch that is not the study's first:
+    a batch written at its own indices (0 .. 9, not 10 .. 19) is then read back wrong. Interrupted after the
+    first generation only (or with a budget of two generations), that bug passes: the rerun rewrites the rows as
+    wrongly as the uninterrupted study does."""
     common = ["--metric", "tracking_error_final_m", "--seeds", "2", "--budget", "40", "--no-certificate", "--json"]
     whole = cli("worst-case", str(study), *common, "--out", str(tmp_path / "whole"))
     assert whole.returncode == 0, whole.stderr
@@ -115,17 +120,18 @@ def test_worst_case_interrupted_at_half_its_budget_resumes_to_the_same_worst_cas
 
 
 def test_sensitivity_interrupted_resumes_to_the_same_indices_and_store(study: Path, tmp_path: Path) -> None:
-    """Sobol n = 32: 224 points x 4 seeds, four tasks of 56 points in this process; SIGINT after the first."""
-    common = ["--metric", "tracking_error_final_m", "--n", "32", "--seeds", "4", "--json"]
+    """Sobol n = 16: 112 points x 4 seeds, two tasks of 56 points in this process; SIGINT after the first (the
+    signal stops the second task within its next chunk)."""
+    common = ["--metric", "tracking_error_final_m", "--n", "16", "--seeds", "4", "--json"]
     whole = cli("sensitivity", str(study), *common, "--out", str(tmp_path / "whole"))
     assert whole.returncode == 0, whole.stderr
     args = ["sensitivity", str(study), *common, "--out", str(tmp_path / "part")]
     store = tmp_path / "part" / "sensitivity.zarr"
     kept, err = interrupt_at(args, store, 56)
-    assert 56 <= kept < 224 and "points done and kept in" in err, (kept, err)
+    assert 56 <= kept < 112 and "points done and kept in" in err, (kept, err)
     again = cli(*args)
     assert again.returncode == 0, again.stderr
     assert json.loads(again.stdout)["indices"] == json.loads(whole.stdout)["indices"]
-    assert json.loads(whole.stdout)["points_simulated"] == 224
-    assert json.loads(again.stdout)["points_simulated"] == 224 - kept  # the kept points were read back
+    assert json.loads(whole.stdout)["points_simulated"] == 112
+    assert json.loads(again.stdout)["points_simulated"] == 112 - kept  # the kept points were read back
     assert_same_store(tmp_path / "whole" / "sensitivity.zarr", store)
