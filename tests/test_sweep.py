@@ -436,8 +436,8 @@ def test_sigint_stops_the_cli_sweep_keeps_finished_points_and_the_rerun_complete
     import signal
 
     # Points of a few seconds each (a point is a task): the signal comes while most of them are still to run.
-    text = SMALL.replace("simulation.duration_s: 1.5", "simulation.duration_s: 10").replace("trials: 5", "trials: 4")
-    text = text.replace("task_trial_steps: 1000", "task_trial_steps: 4100")  # one point (4 x 1000 steps) a task
+    text = SMALL.replace("simulation.duration_s: 1.5", "simulation.duration_s: 5").replace("trials: 5", "trials: 4")
+    text = text.replace("task_trial_steps: 1000", "task_trial_steps: 2100")  # one point (4 x 500 steps) a task
     path = _write(tmp_path, text)
     store = tmp_path / "s.zarr"
     starter = (
