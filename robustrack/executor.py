@@ -453,8 +453,9 @@ def dask_executor(
             where = f"{cluster} jobs ({workers or 1}) through dask-jobqueue"
         else:
             n = workers or os.cpu_count() or 1
-            # Another cluster on this machine holds Dask's default HTTP port: the scheduler takes a free one,
-            # and its warning ("Port 8787 is already in use") is no news to the user.
+            # Dask's scheduler serves HTTP whatever dashboard_address says (None means its default, 8787): without
+            # --dashboard on a free port, so that two runs on one machine do not contend for 8787. With it, another
+            # cluster may hold 8787: the scheduler takes a free one, and Dask's warning is no news to the user.
             with warnings.catch_warnings():
                 warnings.filterwarnings("ignore", message="Port .* is already in use", category=UserWarning)
                 owned = LocalCluster(
@@ -462,7 +463,7 @@ def dask_executor(
                     threads_per_worker=1,
                     processes=True,
                     host="127.0.0.1",
-                    dashboard_address="127.0.0.1:8787" if dashboard else None,
+                    dashboard_address=f"127.0.0.1:{8787 if dashboard else 0}",
                     env=env or {},
                     silence_logs=logging.CRITICAL,  # task errors are reported by robustrack (point_message)
                 )

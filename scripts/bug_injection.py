@@ -424,6 +424,12 @@ BUGS = [
         "        saved, console._width = console._width, max(console.width, TABLE_WIDTH)",
         "a table wider than the console printed at the console's width (its last cells cropped)",
     ),
+    Bug(
+        "robustrack/executor.py",
+        '                    dashboard_address=f"127.0.0.1:{8787 if dashboard else 0}",',
+        '                    dashboard_address="127.0.0.1:8787" if dashboard else None,',
+        "the local cluster's HTTP server on Dask's 8787 without --dashboard (None is Dask's default)",
+    ),
 ]
 
 

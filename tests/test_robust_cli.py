@@ -170,7 +170,7 @@ def test_worst_case_on_the_paper_beats_random_and_its_yaml_replays_the_number(tm
 def dask_scheduler() -> object:
     distributed = pytest.importorskip("distributed")
     with distributed.LocalCluster(
-        n_workers=1, threads_per_worker=1, processes=True, host="127.0.0.1", dashboard_address=None
+        n_workers=1, threads_per_worker=1, processes=True, host="127.0.0.1", dashboard_address="127.0.0.1:0"
     ) as cluster:
         yield cluster.scheduler_address
 

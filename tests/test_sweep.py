@@ -368,10 +368,23 @@ def dask_cluster() -> Iterator[Any]:
     with (
         dask.config.set(WORKER_CONFIG),
         distributed.LocalCluster(
-            n_workers=2, threads_per_worker=1, processes=True, host="127.0.0.1", dashboard_address=None
+            n_workers=2, threads_per_worker=1, processes=True, host="127.0.0.1", dashboard_address="127.0.0.1:0"
         ) as cluster,
     ):
         yield cluster
+
+
+def test_a_local_cluster_without_dashboard_listens_on_loopback_and_leaves_8787_free() -> None:
+    """Dask serves HTTP whatever dashboard_address says (None is its 8787): two runs must not contend for it."""
+    import psutil
+
+    from robustrack.executor import dask_executor
+
+    with dask_executor(workers=1) as run:
+        assert run.executor.submit(sum, [1, 2]).result() == 3
+        listening = [c.laddr for c in psutil.Process().net_connections("tcp") if c.status == psutil.CONN_LISTEN]
+    assert listening and all(a.ip == "127.0.0.1" for a in listening), listening
+    assert 8787 not in {a.port for a in listening}, listening
 
 
 def test_two_dask_workers_give_the_same_dataset_as_one_process(
