@@ -24,7 +24,7 @@ def _records(sc: Scenario, **kw: object) -> Collect:
 
 
 def test_numpy_trial_blocks_do_not_change_results() -> None:
-    sc = Scenario().with_overrides(simulation={"duration_s": 1.0, "trials": 5})
+    sc = Scenario().with_overrides(simulation={"duration_s": 0.5, "trials": 5})
     a, b = _records(sc, block_trials=2), _records(sc, block_trials=1024)
     for name in ("x_hat", "P_diag", "u", "nees"):
         np.testing.assert_array_equal(a[name], b[name])
@@ -33,7 +33,8 @@ def test_numpy_trial_blocks_do_not_change_results() -> None:
 @pytest.mark.parametrize("config", ["both", "position_only", "tachometer"])
 def test_jax_backend_equals_numpy(config: str) -> None:
     pytest.importorskip("jax")
-    sc = Scenario().with_overrides(simulation={"duration_s": 3.0, "trials": 3})
+    # 1 s: the tachometer (50 Hz) fires 50 times; the cost is JAX's tracing, the same for any duration.
+    sc = Scenario().with_overrides(simulation={"duration_s": 1.0, "trials": 3})
     if config == "position_only":
         sc = sc.with_overrides(sensors={"joint": {"enabled": False}})
     if config == "tachometer":
@@ -77,7 +78,9 @@ def test_filterpy_loop_equals_robustrack_on_identical_measurements(case: str) ->
     sys.path.insert(0, str(SCRIPTS))
     from filterpy_reference import run_filterpy
 
-    overrides = {"simulation": {"duration_s": 2.0, "trials": 2, "seed": 4}}
+    # 0.5 s (50 steps): every sensor fires several times at 25 Hz, and every bug of docs/testing.md that these
+    # cases catch shows in the first steps; filterpy's Python loop costs time in proportion to the steps.
+    overrides = {"simulation": {"duration_s": 0.5, "trials": 2, "seed": 4}}
     for section, values in FILTERPY_CASES[case].items():
         overrides[section] = {**overrides.get(section, {}), **values}
     sc = Scenario().with_overrides(**overrides)
