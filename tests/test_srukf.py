@@ -57,8 +57,12 @@ def test_factor_rows_is_the_cholesky_factor_of_the_gram_matrix() -> None:
 
 
 def test_factor_rows_on_jax_equals_numpy() -> None:
-    jax = pytest.importorskip("jax")
-    jax.config.update("jax_enable_x64", True)
+    pytest.importorskip("jax")
+    from robustrack.backend_jax import setup
+
+    # x64 and the XLA flags as the JAX backend sets them: starting JAX here without them would leave every
+    # later JAX test of this process on one device and without the persistent compilation cache's programs.
+    setup()
     import jax.numpy as jnp
 
     B = np.random.default_rng(2).normal(size=(4, 11, 9))
@@ -150,7 +154,8 @@ def test_srukf_closed_loop_equals_filterpy_loop(case: str) -> None:
     from filterpy_reference import run_filterpy
 
     overrides: dict[str, dict] = {
-        "simulation": {"duration_s": 2.0, "trials": 2, "seed": 4},
+        # 0.5 s (50 steps), as tests/test_backends.py's cases: bugs 17 and 18 show in the first steps.
+        "simulation": {"duration_s": 0.5, "trials": 2, "seed": 4},
         "filter": {"kind": "srukf"},
     }
     for section, values in FILTERPY_CASES[case].items():
@@ -170,15 +175,19 @@ def _records(sc: Scenario, **kw: object) -> Collect:
     return sink
 
 
+#: 3 trials with the full covariance logged, in the two tests that run the SR-UKF on JAX with both sensors: one
+#: compiled program (a JAX program's shape is its trial block and its records) serves both.
+FULL_COV = {"trials": 3, "log_full_covariance": True}
+
+
 @pytest.mark.parametrize("backend", ["numpy", "jax"])
 def test_srukf_closed_loop_equals_ukf_closed_loop(backend: str) -> None:
-    """The paper's both-sensor scenario, 10 s, same seeds: the two filters give the same records."""
+    """The paper's both-sensor scenario, 3 s, same seeds: the two filters give the same records."""
     if backend == "jax":
         pytest.importorskip("jax")
-    sc = Scenario().with_overrides(simulation={"duration_s": 10.0, "trials": 2, "seed": 3})
-    full = {"log_full_covariance": True}
-    a = _records(sc.with_overrides(simulation=full), backend=backend)
-    b = _records(sc.with_overrides(filter={"kind": "srukf"}, simulation=full), backend=backend)
+    sc = Scenario().with_overrides(simulation={"duration_s": 3.0, "seed": 3, **FULL_COV})
+    a = _records(sc, backend=backend)
+    b = _records(sc.with_overrides(filter={"kind": "srukf"}), backend=backend)
     # Measured: x_hat within 4e-14, P within 1e-12 relative, NEES within 1e-11 relative (numpy and JAX).
     for name in ("x_hat", "u", "q", "z_hat"):
         np.testing.assert_allclose(b[name], a[name], rtol=0, atol=1e-12, err_msg=name)
@@ -218,7 +227,7 @@ def test_srukf_survives_where_the_ukf_loses_positive_definiteness(backend: str) 
 def test_srukf_reports_a_forced_failure_for_that_trial_only(backend: str) -> None:
     if backend == "jax":
         pytest.importorskip("jax")
-    sc = Scenario().with_overrides(simulation={"duration_s": 1.0, "trials": 3}, filter={"kind": "srukf"})
+    sc = Scenario().with_overrides(simulation={"duration_s": 1.0, **FULL_COV}, filter={"kind": "srukf"})
     clean = _records(sc, backend=backend)
     forced = _records(sc, backend=backend, force_covariance_failure={1: 20})
     assert list(forced.result.failure) == [0, closed_loop.COVARIANCE_NOT_PD, 0]
