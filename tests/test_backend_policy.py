@@ -1,6 +1,7 @@
 """The backend policy: what changes process-wide JAX state and when, which XLA flags are set, which primitive forms run.
 
 Process-wide state is checked in fresh subprocesses: a test process has usually imported and configured JAX already.
+Those tests are end-to-end (``e2e``): each starts a Python that imports robustrack and JAX, seconds each.
 """
 
 from __future__ import annotations
@@ -65,6 +66,7 @@ def _python(code: str, env: dict[str, str] | None = None) -> subprocess.Complete
     )
 
 
+@pytest.mark.e2e
 def test_importing_every_module_changes_no_jax_state() -> None:
     """x64 off, XLA_FLAGS as it was, no compilation cache folder, XLA not started, after importing all of robustrack."""
     pytest.importorskip("jax")
@@ -73,13 +75,14 @@ def test_importing_every_module_changes_no_jax_state() -> None:
     assert "imported" in res.stdout
 
 
-def test_the_import_check_catches_setup_at_import() -> None:
+@pytest.mark.e2e
+def test_the_import_check_catches_setup_at_import(tmp_path: Path) -> None:
     """The same check fails when backend_jax.setup() runs at import time (the bug it guards against)."""
     pytest.importorskip("jax")
     # As if backend_jax called setup() at module level: it runs as soon as that module is imported.
     hook = "def after_import(name):\n    if name == 'robustrack.backend_jax':\n        sys.modules[name].setup()\n"
     injected = "import sys\n" + hook + IMPORT_ALL_AND_CHECK
-    res = _python(injected, env={"ROBUSTRACK_JAX_CACHE": "/tmp/robustrack-policy-test-cache"})
+    res = _python(injected, env={"ROBUSTRACK_JAX_CACHE": str(tmp_path)})
     assert res.returncode != 0
     for problem in ("jax_enable_x64 is True", "XLA_FLAGS changed", "compilation cache dir set"):
         assert problem in res.stderr
@@ -109,6 +112,7 @@ def test_flag_lookup_answers_from_its_cache(tmp_path: Path, monkeypatch: pytest.
     assert xla_flags.known({MADE_UP: "1"}, cache) == {MADE_UP: False}
 
 
+@pytest.mark.e2e  # a fresh Python starting XLA per flag
 def test_flag_probe_fallback(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
     """Without a library to search, each flag is tried once in a subprocess (an unknown one aborts XLA)."""
     pytest.importorskip("jax")
@@ -135,6 +139,7 @@ print("ok")
 """
 
 
+@pytest.mark.e2e
 @pytest.mark.parametrize("before", ["", "import cvxpy  # imports jax, which must not stop the flags"])
 def test_setup_skips_an_unknown_flag_and_sets_known_ones(tmp_path: Path, before: str) -> None:
     pytest.importorskip("jax")
@@ -144,15 +149,19 @@ def test_setup_skips_an_unknown_flag_and_sets_known_ones(tmp_path: Path, before:
     assert (tmp_path / "robustrack_xla_flags.json").exists()
 
 
+@pytest.mark.e2e
 def test_a_run_reports_a_skipped_flag(tmp_path: Path) -> None:
-    """``run --json``'s run.xla_flags_skipped names the flag (a 0.05 s JAX run in a subprocess)."""
+    """``run --json``'s run.xla_flags_skipped names the flag (a 0.05 s JAX run in a subprocess).
+
+    In mode perfect: without the filter XLA compiles a program of about half the time, in a cache that starts empty.
+    """
     pytest.importorskip("jax")
     code = f"""
     import json
     from robustrack import backend_jax, runner
     from robustrack.config import Scenario
     backend_jax.XLA_FLAG_VALUES["{MADE_UP}"] = lambda: "1"
-    sc = Scenario().with_overrides(simulation={{"duration_s": 0.05, "trials": 1}})
+    sc = Scenario(mode="perfect").with_overrides(simulation={{"duration_s": 0.05, "trials": 1}})
     print(json.dumps(runner.execute(sc, None, backend="jax")["run"]["xla_flags_skipped"]))
     """
     res = _python(code, env={"ROBUSTRACK_JAX_CACHE": str(tmp_path)})
@@ -189,7 +198,8 @@ def test_platform_table_and_its_override(restore_forms: None, monkeypatch: pytes
 
 
 def _steps() -> dict[str, np.ndarray]:
-    sc = Scenario().with_overrides(simulation={"trials": 3, "duration_s": 1.0})
+    # 0.2 s: every primitive runs at every step; the elementwise forms are slow on numpy.
+    sc = Scenario().with_overrides(simulation={"trials": 3, "duration_s": 0.2})
     sink = Collect()
     simulate.run(sc, [sink])
     return {k: sink[k] for k in ("x_hat", "P_diag", "u", "q", "nees")}
