@@ -27,6 +27,12 @@ def samples() -> gain.UncertaintySamples:
     return gain.sample_uncertainty(Scenario(), n=3000, seed=1)
 
 
+@pytest.fixture(scope="module")
+def default_design() -> dict:
+    """The report of the default synthesis (10,000 samples, seed 0): two tests read it, one LMI solve."""
+    return gain.design(Scenario())[0]
+
+
 def test_pole_cloud_equals_cubic_roots_for_scalar_input_gain() -> None:
     """With I~ = lambda I and isotropic K each pole pair solves s^3 - lambda (k2 s^2 + k1 s + k0) = 0."""
     lams = np.array([0.3, 1.0, 1.7])
@@ -113,8 +119,8 @@ def test_paper_gain_certified_with_its_reported_poles(samples: gain.UncertaintyS
     assert poles.shape == (3000, 6)
 
 
-def test_default_synthesis_certified_stable_and_near_the_paper() -> None:
-    report, _ = gain.design(Scenario())  # the defaults: 10,000 samples, seed 0
+def test_default_synthesis_certified_stable_and_near_the_paper(default_design: dict) -> None:
+    report = default_design  # the defaults: 10,000 samples, seed 0
     K = np.asarray(report["K"])
     assert report["certificate"]["feasible"]
     assert report["poles"]["stable_fraction"] == 1.0 and report["poles"]["max_real"] < -0.25 + 1e-3
@@ -190,9 +196,9 @@ def test_error_dynamics_kron_structure(n: int) -> None:
     np.testing.assert_array_equal(B0, B_ref)
 
 
-def test_two_output_design_equals_todays() -> None:
+def test_two_output_design_equals_todays(default_design: dict) -> None:
     """The generic n-output code at n_out = 2 gives the gain and certificate of the 2-output code it replaced."""
-    report, _ = gain.design(Scenario())
+    report = default_design
     K = np.asarray(report["K"])
     assert K.shape == (2, 6)
     np.testing.assert_allclose(K[0, [0, 2, 4]], TODAY_DEFAULT["K"], rtol=1e-6)
