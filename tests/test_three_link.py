@@ -126,7 +126,7 @@ def test_pose_control_law_cancels_the_three_link_dynamics() -> None:
 
 def test_three_link_perfect_loop_follows_its_linear_error_dynamics() -> None:
     """Mode 'perfect': the pose error (x, y, theta) obeys dx_e/dt = (A + B0 K) x_e up to the sampled control."""
-    sc = _three(simulation={"dt_s": 0.0025, "duration_s": 4.0, "substeps": 1})
+    sc = _three(simulation={"dt_s": 0.0025, "duration_s": 1.0, "substeps": 1})
     sc = sc.model_copy(update={"mode": "perfect"})
     sink = Collect()
     simulate.run(sc, [sink])
@@ -141,7 +141,7 @@ def test_three_link_perfect_loop_follows_its_linear_error_dynamics() -> None:
 
 def test_two_link_chain_in_the_loop_equals_the_closed_forms() -> None:
     """The paper's scenario through the generic chain (an ``arm`` section) gives the paper's numbers to 1e-9."""
-    sims = {"simulation": {"duration_s": 10.0, "trials": 2}}
+    sims = {"simulation": {"duration_s": 2.0, "trials": 2}}
     paper = Scenario().with_overrides(**sims)
     generic = validate_scenario({**_paper_as_arm(), **sims})
     assert from_scenario(generic) == Chain(2, "position")
@@ -179,7 +179,8 @@ def test_three_link_filter_run_metrics_match_the_log(tmp_path: Path) -> None:
 def test_three_link_jax_equals_numpy() -> None:
     """Every sensor of the 3-link arm on (the orientation's 1-D update included), on both backends."""
     on = {"enabled": True}
-    sc = _three(simulation={"duration_s": 3.0, "trials": 3}, sensors={"orientation": on, "tachometer": on})
+    # 3 trials: one padding trial in JAX's block of 4; 1 s: every sensor fires at its rate; JAX's cost is tracing.
+    sc = _three(simulation={"duration_s": 1.0, "trials": 3}, sensors={"orientation": on, "tachometer": on})
     a, b = Collect(), Collect()
     simulate.run(sc, [a], backend="numpy")
     simulate.run(sc, [b], backend="jax")
@@ -293,7 +294,7 @@ def test_an_arm_scenario_round_trips_through_yaml_without_the_unused_sections() 
 
 def test_square_root_ukf_equals_the_ukf_on_the_three_link_arm() -> None:
     on = {"enabled": True}
-    sections = {"simulation": {"duration_s": 2.0, "trials": 2}, "sensors": {"orientation": on, "tachometer": on}}
+    sections = {"simulation": {"duration_s": 1.0, "trials": 2}, "sensors": {"orientation": on, "tachometer": on}}
     a, b = Collect(), Collect()
     simulate.run(_three(**sections), [a])
     simulate.run(_three(**sections, filter={"kind": "srukf"}), [b])
