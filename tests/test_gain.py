@@ -128,6 +128,7 @@ def test_default_synthesis_certified_stable_and_near_the_paper(default_design: d
     assert np.all(np.abs(ratio - 1) < 0.3), ratio
 
 
+@pytest.mark.component  # synth-gain through the CLI, files
 def test_infeasible_lmi_message_exit_1_and_no_gain_file(tmp_path: Path) -> None:
     out = tmp_path / "g.yaml"
     args = ["synth-gain", "--samples", "500", "--decay", "2", "--max-pole", "2.5", "--out", str(out)]
@@ -142,6 +143,7 @@ def test_infeasible_lmi_message_exit_1_and_no_gain_file(tmp_path: Path) -> None:
     assert not out.exists()
 
 
+@pytest.mark.component  # synth-gain through the CLI, files
 def test_gain_file_round_trip_into_run(tmp_path: Path) -> None:
     out = tmp_path / "gain.yaml"
     res = runner.invoke(app, ["synth-gain", "--samples", "2000", "--out", str(out)])
