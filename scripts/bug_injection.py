@@ -103,8 +103,8 @@ BUGS = [
     ),
     Bug(
         "robustrack/sensors.py",
-        "return arm.forward_kinematics(x[..., layout.q], p[..., layout.model_lengths])",
-        "return arm.forward_kinematics(x[..., layout.q], p[..., 2:4])",
+        "return arm.position(x[..., layout.q], p[..., layout.model_lengths])",
+        "return arm.position(x[..., layout.q], p[..., 2:4])",
         "position sensor model reads d, L1 instead of L1, L2",
     ),
     Bug(
