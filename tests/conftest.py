@@ -123,9 +123,17 @@ def layer(item: pytest.Item) -> str | None:
     return next((m.name for m in item.iter_markers() if m.name in LAYERS), None)
 
 
+def _uses_a_module_fixture(item: pytest.Item) -> bool:
+    """Whether the test asks for a module-scoped fixture (an expensive result its module's tests share)."""
+    info = getattr(item, "_fixtureinfo", None)
+    defs = info.name2fixturedefs.values() if info is not None else []
+    return any(d and d[-1].scope == "module" for d in defs)
+
+
 @pytest.hookimpl(tryfirst=True)
 def pytest_collection_modifyitems(config: pytest.Config, items: list[pytest.Item]) -> None:
-    """Refuse a test without a layer or an e2e test overridden; put the ``alone`` tests on one xdist worker."""
+    """Refuse a test without a layer or an e2e test overridden; xdist groups: the ``alone`` tests, and per module
+    the tests that share a module-scoped fixture (under ``--dist loadgroup`` each group runs on one worker)."""
     wrong = []
     for item in items:
         found = layer(item)
@@ -135,6 +143,9 @@ def pytest_collection_modifyitems(config: pytest.Config, items: list[pytest.Item
             wrong.append(f"{item.nodeid}: {found} inside an e2e module ('-m \"not e2e\"' would drop it)")
         if item.get_closest_marker("alone") is not None:
             item.add_marker(pytest.mark.xdist_group("alone"))
+        elif item.get_closest_marker("xdist_group") is None and _uses_a_module_fixture(item):
+            # Its module's fixture is computed once per worker that needs it: these tests share one worker.
+            item.add_marker(pytest.mark.xdist_group(item.nodeid.split("::")[0]))
     if wrong:
         raise pytest.UsageError(
             "every test needs one layer marker (" + ", ".join(LAYERS) + "):\n  " + "\n  ".join(wrong)
