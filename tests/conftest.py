@@ -13,6 +13,7 @@ import sys
 import warnings
 from collections.abc import Iterator
 from pathlib import Path
+from typing import IO
 
 import numpy as np
 import pytest
@@ -152,20 +153,39 @@ def pytest_collection_modifyitems(config: pytest.Config, items: list[pytest.Item
         )
 
 
+#: The gate and lock files this worker holds exclusively while it runs a block of consecutive ``alone`` tests.
+_exclusive: list[IO[str]] = []
+
+
+def _alone(item: pytest.Item | None) -> bool:
+    return item is not None and item.get_closest_marker("alone") is not None
+
+
 @pytest.hookimpl(hookwrapper=True)
 def pytest_runtest_protocol(item: pytest.Item, nextitem: pytest.Item | None) -> Iterator[None]:
-    """Run an ``alone`` test with no other test running on any xdist worker; other tests side by side.
+    """Run ``alone`` tests with no other test running on any xdist worker; other tests side by side.
 
     A readers-writer lock between the workers (files in the run's shared temporary folder): other tests hold it
-    shared, an ``alone`` test exclusively, from its fixtures' setup to their teardown. A gate in front keeps the
+    shared, from their fixtures' setup to their teardown; a block of consecutive ``alone`` tests holds it
+    exclusively (one wait for the other worker's running test, not one per test). A gate in front keeps the
     exclusive request from waiting behind an endless stream of shared ones (flock does not queue).
     """
     folder = item.config._tmp_path_factory.getbasetemp()  # type: ignore[attr-defined]
     shared = folder.parent if os.environ.get("PYTEST_XDIST_WORKER") else folder
-    alone = item.get_closest_marker("alone") is not None
-    with open(shared / "alone.gate", "a") as gate, open(shared / "alone.lock", "a") as lock:
-        fcntl.flock(gate, fcntl.LOCK_EX if alone else fcntl.LOCK_SH)
-        fcntl.flock(lock, fcntl.LOCK_EX if alone else fcntl.LOCK_SH)
-        if not alone:
+    if not _alone(item):
+        with open(shared / "alone.gate", "a") as gate, open(shared / "alone.lock", "a") as lock:
+            fcntl.flock(gate, fcntl.LOCK_SH)
+            fcntl.flock(lock, fcntl.LOCK_SH)
             fcntl.flock(gate, fcntl.LOCK_UN)
+            yield
+        return
+    if not _exclusive:
+        for name in ("alone.gate", "alone.lock"):
+            _exclusive.append(open(shared / name, "a"))  # noqa: SIM115 (held across tests, closed below)
+            fcntl.flock(_exclusive[-1], fcntl.LOCK_EX)
+    try:
         yield
+    finally:
+        if not _alone(nextitem):  # the block ends: closing the files releases the locks
+            while _exclusive:
+                _exclusive.pop().close()
