@@ -442,8 +442,7 @@ def test_the_slurm_job_script_is_generated_from_dask_config() -> None:
     assert "distributed.cli.dask_worker" in script and "tcp://127.0.0.1:" in script and "--nthreads 1" in script
 
 
-@pytest.mark.e2e
-@pytest.mark.alone  # the sweep must stop within 8 s of the signal
+@pytest.mark.e2e  # not 'alone': its 8 s deadline holds with the other worker busy (the 2-s ones do not)
 def test_sigint_stops_the_cli_sweep_keeps_finished_points_and_the_rerun_completes(tmp_path: Path) -> None:
     """A real process gets the signal; the reruns of the same command run in this process."""
     import signal
