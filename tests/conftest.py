@@ -106,7 +106,9 @@ def one_error(res: CliResult | subprocess.CompletedProcess, code: int, *needles:
 LAYERS = {
     "unit": "maths against closed forms, invariants and independent implementations; no files, no CLI",
     "component": "one module's behaviour in this process: files, the CLI called in-process, a local Dask",
-    "e2e": "the CLI as a real process: signals, full disks, locks between processes, the console script",
+    "e2e": "a whole command as a user runs it, or what needs a process or an engine: the CLI in a subprocess "
+    "(signals, full disks, locks between processes, the console script), a Dask cluster, Slurm, whole studies, "
+    "the reproduction, every figure kind",
 }
 
 

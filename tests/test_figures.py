@@ -28,7 +28,7 @@ from robustrack.log import read_log, read_pole_cloud
 from robustrack.metrics import METRICS
 from robustrack.runner import execute
 
-pytestmark = pytest.mark.component
+pytestmark = pytest.mark.e2e  # every figure kind of every plot path, from real logs, a gain and a study
 
 ROOT = Path(__file__).resolve().parents[1]
 runner = CliRunner()

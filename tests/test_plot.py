@@ -15,7 +15,7 @@ from robustrack.config import Scenario
 from robustrack.log import read_log
 from robustrack.runner import execute
 
-pytestmark = pytest.mark.component
+pytestmark = pytest.mark.e2e  # the plot command on real logs and a gain: every figure file
 
 runner = CliRunner()
 

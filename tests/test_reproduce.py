@@ -15,6 +15,7 @@ ROOT = Path(__file__).resolve().parents[1]
 runner = CliRunner()
 
 
+@pytest.mark.e2e  # the whole reproduction: gains, four cases, every figure, the report
 def test_reproduce_end_to_end_short(tmp_path: Path) -> None:
     res = runner.invoke(
         app,

@@ -123,6 +123,7 @@ def test_worst_case_budget_must_hold_two_generations(study: Path) -> None:
     one_error(cli("worst-case", str(study), "--metric", "tracking_error_final_m", "--budget", "12"), "--budget", "20")
 
 
+@pytest.mark.e2e  # a whole study, then its replay
 def test_worst_case_on_the_paper_beats_random_and_its_yaml_replays_the_number(tmp_path: Path) -> None:
     """The paper's scenario, +-10 % on a, b, d, L1, L2, 10.5 s, 2 seeds, 30 points (3 generations of 10): the
     search against 30 random points with the same seeds; worst.yaml run alone gives the reported mean bit for bit.
@@ -202,6 +203,7 @@ def numpy_studies(tmp_path_factory: pytest.TempPathFactory) -> dict[str, object]
     }
 
 
+@pytest.mark.e2e  # an engine: a Dask cluster on 127.0.0.1
 def test_both_commands_on_a_dask_scheduler_give_the_in_process_numbers(
     tmp_path: Path, dask_scheduler: str, numpy_studies: dict
 ) -> None:
@@ -213,6 +215,7 @@ def test_both_commands_on_a_dask_scheduler_give_the_in_process_numbers(
     assert remote["worst"] == local["worst"] and remote["history"] == local["history"]
 
 
+@pytest.mark.e2e  # whole studies on an engine: JAX
 def test_both_commands_on_jax_agree_with_numpy(tmp_path: Path, numpy_studies: dict) -> None:
     pytest.importorskip("jax")
     path, ref = str(numpy_studies["scenario"]), numpy_studies["sensitivity"]
@@ -268,6 +271,7 @@ def test_sigint_stops_a_study_with_exit_130_and_keeps_only_its_store(tmp_path: P
         assert xr.open_zarr(store).attrs["complete"] is False
 
 
+@pytest.mark.e2e  # a whole study, then its replay
 def test_failed_points_are_counted_filled_and_a_failed_worst_case_replays_as_failed(tmp_path: Path) -> None:
     """A tight divergence bound (4 prior stds) makes the loop fail at some lengths of the box and not others."""
     sc = {

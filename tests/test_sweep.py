@@ -374,6 +374,7 @@ def dask_cluster() -> Iterator[Any]:
         yield cluster
 
 
+@pytest.mark.e2e  # an engine: a Dask cluster on 127.0.0.1
 def test_a_local_cluster_without_dashboard_listens_on_loopback_and_leaves_8787_free() -> None:
     """Dask serves HTTP whatever dashboard_address says (None is its 8787): two runs must not contend for it."""
     import psutil
@@ -387,6 +388,7 @@ def test_a_local_cluster_without_dashboard_listens_on_loopback_and_leaves_8787_f
     assert 8787 not in {a.port for a in listening}, listening
 
 
+@pytest.mark.e2e  # an engine: a Dask cluster on 127.0.0.1
 def test_two_dask_workers_give_the_same_dataset_as_one_process(
     small: sweep.ResolvedSweep, tmp_path: Path, dask_cluster: Any
 ) -> None:
@@ -400,6 +402,7 @@ def test_two_dask_workers_give_the_same_dataset_as_one_process(
     assert_same_results(sweep.open_store(tmp_path / "one.zarr"), sweep.open_store(tmp_path / "dask.zarr"))
 
 
+@pytest.mark.e2e  # an engine: a Dask cluster on 127.0.0.1
 def test_a_point_that_kills_its_workers_is_recorded_as_failed(
     small: sweep.ResolvedSweep, tmp_path: Path, dask_cluster: Any
 ) -> None:

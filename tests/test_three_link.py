@@ -199,6 +199,7 @@ def test_path_joint_ranges_hold_the_initial_pose() -> None:
     assert -np.pi <= lo3 <= np.angle(np.exp(1j * q0[2])) <= hi3 <= np.pi
 
 
+@pytest.mark.e2e  # two whole LMI syntheses through the command
 def test_synth_gain_for_the_three_link_arm(tmp_path: Path) -> None:
     """A 3x9 K certified over truth +- 10 %; over the prior box (up to 20 % off) the LMI is refused, exit 1."""
     from typer.testing import CliRunner
@@ -258,6 +259,7 @@ def test_overriding_the_gain_file_takes_its_k(tmp_path: Path) -> None:
     np.testing.assert_array_equal(np.asarray(sc.controller.K), K)
 
 
+@pytest.mark.e2e  # a whole sweep of the 3-link arm
 def test_a_sweep_over_the_three_link_arm_stores_its_parameters(tmp_path: Path) -> None:
     """The store's parameter axis and per-parameter metrics are the arm's (8), equal to a run of the point."""
     from concurrent.futures import ThreadPoolExecutor
