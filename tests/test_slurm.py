@@ -25,10 +25,15 @@ import pytest
 from test_sweep import assert_same_results
 from typer.testing import CliRunner
 
-from robustrack import sweep
+from robustrack import executor, sweep
 from robustrack.cli import app
 
 pytestmark = pytest.mark.component  # the unreachable engines, in-process; the real Slurm's tests are e2e
+
+# dask_jobqueue merges its defaults into dask.config when first imported. Imported here, before any test's
+# dask.config.set: imported inside one, the set's exit removes the whole 'jobqueue' section it found missing,
+# defaults included, and a later test of this process fails with KeyError('interface') (seen under xdist).
+executor.import_jobqueue()
 
 ROOT = Path(__file__).resolve().parents[1]
 STUDY = ROOT / "configs" / "robustness" / "both_sensors.yaml"
