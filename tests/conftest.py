@@ -126,6 +126,10 @@ def layer(item: pytest.Item) -> str | None:
     return next((m.name for m in item.iter_markers() if m.name in LAYERS), None)
 
 
+def _alone(item: pytest.Item | None) -> bool:
+    return item is not None and item.get_closest_marker("alone") is not None
+
+
 def _uses_a_module_fixture(item: pytest.Item) -> bool:
     """Whether the test asks for a module-scoped fixture (an expensive result its module's tests share)."""
     info = getattr(item, "_fixtureinfo", None)
@@ -144,7 +148,7 @@ def pytest_collection_modifyitems(config: pytest.Config, items: list[pytest.Item
             wrong.append(f"{item.nodeid}: no layer")
         elif found != "e2e" and item.get_closest_marker("e2e") is not None:
             wrong.append(f"{item.nodeid}: {found} inside an e2e module ('-m \"not e2e\"' would drop it)")
-        if item.get_closest_marker("alone") is not None:
+        if _alone(item):
             item.add_marker(pytest.mark.xdist_group("alone"))
         elif item.get_closest_marker("xdist_group") is None and _uses_a_module_fixture(item):
             # Its module's fixture is computed once per worker that needs it: these tests share one worker.
@@ -157,10 +161,6 @@ def pytest_collection_modifyitems(config: pytest.Config, items: list[pytest.Item
 
 #: The gate and lock files this worker holds exclusively while it runs a block of consecutive ``alone`` tests.
 _exclusive: list[IO[str]] = []
-
-
-def _alone(item: pytest.Item | None) -> bool:
-    return item is not None and item.get_closest_marker("alone") is not None
 
 
 @pytest.hookimpl(hookwrapper=True)
