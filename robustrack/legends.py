@@ -107,42 +107,52 @@ def _headroom(legend: Legend, renderer: object) -> None:
         a.set_ylim(*scale.inverted().transform(np.asarray([lo, top])))
 
 
-def _place(legend: Legend, renderer: object) -> bool:
-    """Move ``legend`` if it covers data; return whether it moved.
+#: What :func:`_place` did: left the legend, moved it inside its axes (the layout holds), or changed the
+#: layout (raised the axes' top, whose ticks may widen, or put the legend beside the axes).
+KEPT, INSIDE_MOVE, RELAID = 0, 1, 2
+
+
+def _place(legend: Legend, renderer: object) -> int:
+    """Move ``legend`` if it covers data; return :data:`KEPT`, :data:`INSIDE_MOVE` or :data:`RELAID`.
 
     Order: its own place, the other places inside, the top corners after raising the axes' top by the
     legend's height (headroom), beside the axes.
     """
     if legend.get_bbox_to_anchor() is not legend.axes.bbox:
-        return False  # anchored by the figure's code (beside or below the axes): placed on purpose
+        return KEPT  # anchored by the figure's code (beside or below the axes): placed on purpose
     if not covers_data(legend, renderer):
-        return False
+        return KEPT
     first = legend._loc  # matplotlib has set_loc but no public getter
     for loc in INSIDE:
         legend.set_loc(loc)
         if not covers_data(legend, renderer):
-            return True
+            return INSIDE_MOVE
     if legend.axes.get_aspect() == "auto":  # an equal-aspect axes (a path) would change its shape instead
         limits = [a.get_ylim() for a in _stack(legend.axes)]
         _headroom(legend, renderer)
         for loc in (first, "upper right", "upper left", "upper center"):
             legend.set_loc(loc)
             if not covers_data(legend, renderer):
-                return True
+                return RELAID
         for a, lim in zip(_stack(legend.axes), limits, strict=True):
             a.set_ylim(*lim)
     _outside(legend, renderer)
-    return True
+    return RELAID
 
 
-def clear_legends(fig: Figure, rounds: int = 3) -> None:
-    """Move every axes legend of ``fig`` off its data (see the module docstring)."""
+def clear_legends(fig: Figure, rounds: int = 3) -> bool:
+    """Move every axes legend of ``fig`` off its data (see the module docstring).
+
+    Returns whether the layout of the last draw is final: no move since changed it (a legend moved inside
+    its axes leaves every position as it was), so the figure can be written without laying it out again.
+    """
     for _ in range(rounds):
         fig.draw_without_rendering()  # runs the layout, so positions are final
         renderer = fig.canvas.get_renderer()
         legends = [a.get_legend() for a in fig.axes if a.get_legend() is not None and a.get_visible()]
-        if not any([_place(leg, renderer) for leg in legends]):
-            return
+        if max([_place(leg, renderer) for leg in legends], default=KEPT) < RELAID:
+            return True
+    return False
 
 
 def below(fig: Figure, handles: list, names: list[str], most: int = 4) -> Legend:

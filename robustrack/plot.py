@@ -404,7 +404,8 @@ def save_figure(fig: Figure, path: Path, fmt: str, dpi: int = DPI) -> None:
     key = "Software" if fmt == "png" else "Creator"
     with claim(path, _is_figure, "figure") as c, interrupt.on_hard_exit(c.discard):
         try:
-            clear_legends(fig)
+            if clear_legends(fig):  # its layout is final: savefig would lay the figure out a second time
+                fig.set_layout_engine(None)  # keeps every position the layout set
             fig.savefig(c.partial, format=fmt, dpi=dpi, metadata={key: MARKER})
         except OSError as exc:
             reason = write_failure(exc)

@@ -115,7 +115,7 @@ def saved(inputs: dict[str, Path], tmp_path_factory: pytest.TempPathFactory) -> 
     for name, make in _figures(inputs):
         fig = make()
         plot.save_figure(fig, d / f"{name}.png", "png")
-        FigureCanvasAgg(fig).draw()  # save_figure closed it (pyplot let go of its canvas): a canvas to measure on
+        FigureCanvasAgg(fig)  # save_figure closed it (pyplot let go of its canvas): a canvas to measure on
         out.append((name, fig, d / f"{name}.png"))
     return out
 
