@@ -664,27 +664,41 @@ def certify_polytopic(K: np.ndarray, I_tilde: np.ndarray, decay: float = 0.0, bi
     K = np.asarray(K, dtype=float)
     n = I_tilde.shape[-1]
     A, _ = control.error_dynamics_matrices(n)
+    B = _state_B(I_tilde)
+    lmis: dict[tuple[int, ...], tuple[cp.Problem, cp.Variable, cp.Variable, cp.Parameter]] = {}
+    start = _initial_active(I_tilde)
 
-    def margin(alpha: float) -> tuple[float, int]:
-        active = _initial_active(I_tilde)
-        for _ in range(ACTIVE_ROUNDS):
+    def lmi(active: np.ndarray) -> tuple[cp.Problem, cp.Variable, cp.Variable, cp.Parameter]:
+        """The LMI at ``active``, alpha a parameter: compiled once, re-solved at every alpha of the bisection."""
+        key = tuple(int(i) for i in active)
+        if key not in lmis:
             S = cp.Variable((3 * n, 3 * n), symmetric=True, name="S")
             t = cp.Variable(name="t")
+            a = cp.Parameter(name="alpha")
             cons = [S >> 0, cp.trace(S) == 1]
-            for Bi in _state_B(I_tilde[active]):
-                X = (A + alpha * np.eye(3 * n) + Bi @ K) @ S
+            for Bi in B[active]:
+                X = (A + Bi @ K) @ S + a * S
                 cons.append(0.5 * ((X + X.T) + (X + X.T).T) << -t * np.eye(3 * n))
-            prob = cp.Problem(cp.Maximize(t), cons)
+            lmis[key] = (cp.Problem(cp.Maximize(t), cons), S, t, a)
+        return lmis[key]
+
+    def margin(alpha: float) -> tuple[float, int]:
+        nonlocal start
+        active = start
+        for _ in range(ACTIVE_ROUNDS):
+            prob, S, t, a = lmi(active)
+            a.value = alpha
             # Any S will do: the margin returned is the one checked here, whatever the solver's status.
             _solve(prob, "the polytopic LMI certificate of K", accept_inaccurate=True)
             Sv = 0.5 * (S.value + S.value.T)
             Sv = Sv / np.trace(Sv)
             if np.linalg.eigvalsh(Sv)[0] <= 0.0:
                 return -np.inf, len(active)
-            X = (A + alpha * np.eye(3 * n) + _state_B(I_tilde) @ K) @ Sv
+            X = (A + alpha * np.eye(3 * n) + B @ K) @ Sv
             worst = np.linalg.eigvalsh(X + np.swapaxes(X, -1, -2))[:, -1]
             grown = _grow(active, worst, max(-float(t.value), -float(worst[active].max())) + 1e-9)
             if grown is None:
+                start = active  # the next alpha starts from this set: most of the bisection then grows none
                 return -float(worst.max()), len(active)
             active = grown
         return -np.inf, len(active)
