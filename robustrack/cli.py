@@ -708,6 +708,9 @@ def reproduce(
     duration: Annotated[float, typer.Option(help="simulated time per run [s]")] = 100.0,
     configs: Annotated[Path, typer.Option(help="directory holding the four case files")] = Path("configs"),
     backend: Annotated[str, typer.Option(help="auto, numpy or jax, as for 'run'")] = "auto",
+    samples: Annotated[
+        int, typer.Option(help="Monte Carlo samples of the uncertain input matrix for both gains, 10 .. 1e6")
+    ] = 10_000,
     force: Annotated[
         bool, typer.Option("--force", help="replace the files of an earlier reproduction in --out")
     ] = False,
@@ -724,6 +727,8 @@ def reproduce(
         _fail(f"--duration: {duration} must be a number of seconds in (0, 1e6]")
     if not configs.is_dir():
         _fail(f"--configs: {printable(configs)} is not a directory (it holds the four case files)")
+    if not 10 <= samples <= 1_000_000:
+        _fail(f"--samples: {samples} is outside 10 .. 1000000 (10 or more span a hull in 4 dimensions)")
     done: list[Path] = []
 
     def work() -> tuple[Path, list[tuple[str, ...]]]:
@@ -743,6 +748,7 @@ def reproduce(
             done=done,
             backend=backend,
             force=force,
+            samples=samples,
         )
 
     def message() -> str:

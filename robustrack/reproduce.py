@@ -335,7 +335,9 @@ def _report_md(
         "",
         f"K2, K1, K0 = {synth['K'][0][0]:.4f}, {synth['K'][0][2]:.4f}, {synth['K'][0][4]:.4f} (times I); "
         f"LMI (15) certified: {synth['certificate']['feasible']}; slowest pole {synth['poles']['slowest']:.3f}, "
-        f"fastest {synth['poles']['fastest']:.3f}, min damping {synth['poles']['min_damping']:.3f}.",
+        f"fastest {synth['poles']['fastest']:.3f}, min damping {synth['poles']['min_damping']:.3f}; "
+        f"over {synth['samples']['n']} Monte Carlo samples of the uncertain input matrix (seed "
+        f"{synth['samples']['seed']}), as the paper's K's poles.",
         "",
         "## Runs",
         "",
@@ -363,8 +365,12 @@ def reproduce(
     done: list[Path] | None = None,
     backend: str = "numpy",
     force: bool = False,
+    samples: int = 10_000,
 ) -> tuple[Path, list[Row]]:
     """Synthesise the gain, run the four cases, plot everything, write ``out/report.md``.
+
+    Both gains (the default synthesis and the paper's K) are designed and checked over ``samples`` Monte Carlo
+    samples of the uncertain input matrix.
 
     Every output is checked and locked before the work (robustrack.outpath);
     one that exists already is an OutputError unless ``force`` (an earlier
@@ -391,9 +397,9 @@ def reproduce(
     with claim(report, _is_report, "report"):  # held for the whole run: a second reproduce here is refused
         base = Scenario()
         say("synth-gain: default synthesis and the paper's K")
-        synth, synth_poles = gain.design(base)
+        synth, synth_poles = gain.design(base, samples)
         _write_gain(out, "gain", synth, synth_poles, done)
-        paper, paper_poles = gain.design(base, given_K=np.asarray(control.PAPER_K))
+        paper, paper_poles = gain.design(base, samples, given_K=np.asarray(control.PAPER_K))
         paper["method"]["source"] = "paper"
         _write_gain(out, "paper_gain", paper, paper_poles, done)
         runs: dict[str, dict[str, Any]] = {}

@@ -306,6 +306,8 @@ def test_sigint_during_reproduce_names_the_complete_outputs(tmp_path: Path) -> N
         str(ROOT / "configs"),
         "--backend",
         "numpy",
+        "--samples",
+        "1000",
     )
     # Gains and the perfect case done, the both-sensor run (2 trials of 10 s) begun.
     _wait_for(lambda: (out / "both_sensors.h5.partial").exists(), timeout=120, proc=proc)

@@ -33,7 +33,8 @@ def logs(tmp_path_factory: pytest.TempPathFactory) -> dict[str, Path]:
 
 
 def test_every_figure_kind_is_written(logs: dict[str, Path], tmp_path: Path) -> None:
-    res = runner.invoke(app, ["plot", *map(str, logs.values()), "--out", str(tmp_path)])
+    # At 100 dpi: which files are written does not depend on it (test_figures.py checks 300 dpi and --dpi).
+    res = runner.invoke(app, ["plot", *map(str, logs.values()), "--dpi", "100", "--out", str(tmp_path)])
     assert res.exit_code == 0, res.output
     names = {p.name for p in tmp_path.iterdir()}
     for stem in ("both", "joint"):

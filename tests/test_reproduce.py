@@ -19,10 +19,14 @@ runner = CliRunner()
 def test_reproduce_end_to_end_short(tmp_path: Path) -> None:
     res = runner.invoke(
         app,
-        ["reproduce", "--out", str(tmp_path), "--trials", "2", "--duration", "2", "--configs", str(ROOT / "configs")],
+        [
+            *("reproduce", "--out", str(tmp_path), "--trials", "2", "--duration", "2", "--samples", "2000"),
+            *("--configs", str(ROOT / "configs")),
+        ],
     )
     assert res.exit_code == 0, res.output
     report = (tmp_path / "report.md").read_text()
+    assert "over 2000 Monte Carlo samples of the uncertain input matrix (seed 0)" in report
     assert "| claim | paper | measured | verdict (criterion) |" in report
     for claim in ("Fig. 2: slowest uncertain pole", "Fig. 3: torques below 0.3 N m", "joint only: L1, L2 stay"):
         assert claim in report
@@ -54,6 +58,13 @@ def test_reproduce_end_to_end_short(tmp_path: Path) -> None:
 def test_reproduce_needs_the_case_files(tmp_path: Path) -> None:
     res = runner.invoke(app, ["reproduce", "--configs", str(tmp_path), "--out", str(tmp_path / "o")])
     assert res.exit_code == 2 and "missing case file" in res.output
+
+
+@pytest.mark.parametrize("samples", ["9", "1000001"])
+def test_reproduce_refuses_a_sample_count_outside_its_range(tmp_path: Path, samples: str) -> None:
+    res = runner.invoke(app, ["reproduce", "--samples", samples, "--out", str(tmp_path / "o")])
+    assert res.exit_code == 2 and f"--samples: {samples} is outside 10 .. 1000000" in res.output
+    assert not (tmp_path / "o").exists()
 
 
 def test_reproduce_refuses_an_arm_case_before_any_work(tmp_path: Path) -> None:
