@@ -189,6 +189,21 @@ def test_no_legend_covers_data(saved: list[tuple[str, Figure, Path]]) -> None:
             assert not _covered(leg, fig), (name, leg.axes.get_title(), _covered(leg, fig))
 
 
+def test_every_legend_and_axes_lies_inside_the_figure(saved: list[tuple[str, Figure, Path]]) -> None:
+    """Nothing is cut off at the figure's edge: a legend moved beside its axes made the layout narrow them (a
+    figure written with the layout of before the move would have its legend past the right edge)."""
+    for name, fig, _ in saved:
+        r = fig.canvas.get_renderer()
+        page = fig.bbox.padded(1.0)  # a pixel of rounding
+        for leg in _legends(fig):
+            box = leg.get_window_extent(r)
+            assert page.containsx(box.x0) and page.containsx(box.x1), (name, "legend", box, fig.bbox)
+            assert page.containsy(box.y0) and page.containsy(box.y1), (name, "legend", box, fig.bbox)
+        for a in fig.axes:
+            box = a.get_tightbbox(r)
+            assert box is None or (page.x0 <= box.x0 and box.x1 <= page.x1 and page.y0 <= box.y0), (name, box)
+
+
 def test_the_three_link_path_legend_is_beside_its_panel(saved: list[tuple[str, Figure, Path]]) -> None:
     fig = next(f for n, f, _ in saved if n == "three_link_tracking")
     a = fig.axes[0]
