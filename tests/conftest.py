@@ -157,6 +157,33 @@ def pytest_collection_modifyitems(config: pytest.Config, items: list[pytest.Item
         raise pytest.UsageError(
             "every test needs one layer marker (" + ", ".join(LAYERS) + "):\n  " + "\n  ".join(wrong)
         )
+    items[:] = _longest_first(items)
+
+
+def _unit(item: pytest.Item) -> str:
+    """What xdist schedules as one piece under ``--dist loadgroup``: the test's group, else the test."""
+    mark = item.get_closest_marker("xdist_group")
+    return str(mark.args[0] if mark.args else mark.kwargs.get("name", "")) if mark else item.nodeid
+
+
+def _longest_first(items: list[pytest.Item]) -> list[pytest.Item]:
+    """Items by scheduling unit (each unit's items together and in order): the real Slurm's group first (it mostly
+    waits on jobs, beside the other worker's tests), then units with an e2e test (the long ones), then the rest,
+    and the ``alone`` group last. xdist hands units out in this order as workers come free, so the long ones start
+    early and the short ones even out the end; and the ``alone`` block, which waits for the other worker's test
+    in progress before it starts, waits behind a short test."""
+    units: dict[str, list[pytest.Item]] = {}
+    for item in items:
+        units.setdefault(_unit(item), []).append(item)
+
+    def rank(name: str) -> int:
+        if name == "alone":
+            return 3
+        if name == "slurm":
+            return 0
+        return 1 if any(layer(i) == "e2e" for i in units[name]) else 2
+
+    return [item for name in sorted(units, key=rank) for item in units[name]]
 
 
 #: The gate and lock files this worker holds exclusively while it runs a block of consecutive ``alone`` tests.
