@@ -93,7 +93,8 @@ def _outside(legend: Legend, renderer: object) -> None:
     right = max(a.get_tightbbox(renderer, for_layout_only=True).x1 for a in _stack(ax))
     gap_points = (max(right, frame.x1) - frame.x1) * 72.0 / ax.get_figure().dpi + 4.0
     legend.set_loc("upper left")
-    legend.set_bbox_to_anchor((1.0, 1.0), transform=offset_copy(ax.transAxes, ax.get_figure(), x=gap_points))
+    beside = offset_copy(ax.transAxes, ax.get_figure(), x=gap_points, units="points")  # offset_copy's default: inches
+    legend.set_bbox_to_anchor((1.0, 1.0), transform=beside)
 
 
 def _headroom(legend: Legend, renderer: object) -> None:

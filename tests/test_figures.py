@@ -190,8 +190,9 @@ def test_no_legend_covers_data(saved: list[tuple[str, Figure, Path]]) -> None:
 
 
 def test_every_legend_and_axes_lies_inside_the_figure(saved: list[tuple[str, Figure, Path]]) -> None:
-    """Nothing is cut off at the figure's edge: a legend moved beside its axes made the layout narrow them (a
-    figure written with the layout of before the move would have its legend past the right edge)."""
+    """Nothing is cut off at the figure's edge or drawn over another panel: a legend moved beside its axes made the
+    layout narrow them (a figure written with the layout of before the move would have its legend over the next
+    panel, or past the right edge)."""
     for name, fig, _ in saved:
         r = fig.canvas.get_renderer()
         page = fig.bbox.padded(1.0)  # a pixel of rounding
@@ -199,9 +200,33 @@ def test_every_legend_and_axes_lies_inside_the_figure(saved: list[tuple[str, Fig
             box = leg.get_window_extent(r)
             assert page.containsx(box.x0) and page.containsx(box.x1), (name, "legend", box, fig.bbox)
             assert page.containsy(box.y0) and page.containsy(box.y1), (name, "legend", box, fig.bbox)
+            if leg.axes is None:
+                continue  # a figure legend: below every panel by construction
+            own = leg.axes.get_position().bounds
+            others = [a for a in fig.axes if a.get_visible() and not np.allclose(a.get_position().bounds, own)]
+            assert not [a for a in others if a.get_window_extent(r).overlaps(box)], (name, "legend over a panel")
         for a in fig.axes:
             box = a.get_tightbbox(r)
             assert box is None or (page.x0 <= box.x0 and box.x1 <= page.x1 and page.y0 <= box.y0), (name, box)
+
+
+def test_a_legend_put_beside_its_panel_is_laid_out_before_the_figure_is_written(tmp_path: Path) -> None:
+    """A band over the whole left panel leaves its legend no free place inside, even with headroom: clear_legends
+    puts it beside the panel, and the figure must be laid out again (the panels narrowed) before it is written,
+    else the legend lies over the right panel."""
+    import matplotlib.pyplot as plt
+
+    fig, (left, right) = plt.subplots(1, 2, figsize=(7.0, 3.0), layout="constrained")
+    x = np.linspace(0.0, 1.0, 50)
+    left.fill_between(x, -10.0, 10.0, label="a band over everything")
+    left.set_ylim(0.0, 1.0)
+    left.legend()
+    right.plot(x, x)
+    plot.save_figure(fig, tmp_path / "f.png", "png")
+    r = FigureCanvasAgg(fig).get_renderer()
+    box = left.get_legend().get_window_extent(r)
+    assert box.x0 >= left.get_window_extent(r).x1  # beside its panel
+    assert not box.overlaps(right.get_window_extent(r)) and box.x1 <= fig.bbox.x1 + 1.0
 
 
 def test_the_three_link_path_legend_is_beside_its_panel(saved: list[tuple[str, Figure, Path]]) -> None:
