@@ -333,6 +333,16 @@ def test_output_similarity_makes_every_symmetric_part_positive() -> None:
     )
 
 
+def test_the_largest_certified_decay_of_one_sample_is_its_slowest_pole(samples: gain.UncertaintySamples) -> None:
+    """One system has a quadratic Lyapunov function with decay alpha exactly when every pole has Re s < -alpha: the
+    bisection of certify_polytopic ends within its step (5/1024 over [0, 5]) below the slowest pole's -Re s."""
+    K3 = np.kron(PAPER_K[:1, ::2], np.eye(3))
+    for K, one in ((PAPER_K, samples.I_tilde[:1]), (PAPER_K, samples.I_tilde[7:8]), (K3, 0.6 * np.eye(3)[None])):
+        slowest = -gain.pole_cloud(K, one).real.max()
+        found = gain.certify_polytopic(K, one)["max_certified_decay"]
+        assert slowest - 5 / 1024 <= found <= slowest, (found, slowest)
+
+
 def test_polytopic_certificate_rejects_a_destabilising_gain_and_accepts_the_papers(
     samples: gain.UncertaintySamples,
 ) -> None:
