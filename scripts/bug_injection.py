@@ -430,6 +430,31 @@ BUGS = [
         '                    dashboard_address="127.0.0.1:8787" if dashboard else None,',
         "the local cluster's HTTP server on Dask's 8787 without --dashboard (None is Dask's default)",
     ),
+    # Tests in minutes (issue 20): what the speed-ups changed.
+    Bug(
+        "robustrack/gain.py",
+        "                X = (A + Bi @ K) @ S + a * S",
+        "                X = (A + Bi @ K) @ S + 0 * a * S",
+        "the polytopic certificate's compiled LMI ignores the decay it is re-solved at",
+    ),
+    Bug(
+        "robustrack/legends.py",
+        "        if max([_place(leg, renderer) for leg in legends], default=KEPT) < RELAID:",
+        "        if max([_place(leg, renderer) for leg in legends], default=KEPT) <= RELAID:",
+        "clear_legends calls its layout final after a move that changes it (a legend beside its axes)",
+    ),
+    Bug(
+        "robustrack/legends.py",
+        'beside = offset_copy(ax.transAxes, ax.get_figure(), x=gap_points, units="points")',
+        "beside = offset_copy(ax.transAxes, ax.get_figure(), x=gap_points)",
+        "a legend put beside its axes is gap inches away, not gap points",
+    ),
+    Bug(
+        "robustrack/reproduce.py",
+        "        synth, synth_poles = gain.design(base, samples)",
+        "        synth, synth_poles = gain.design(base)",
+        "reproduce --samples leaves the synthesised gain at 10,000 samples",
+    ),
 ]
 
 
