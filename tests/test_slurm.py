@@ -345,14 +345,20 @@ def test_ctrl_c_while_waiting_for_a_worker_job_leaves_no_store_and_no_job(tmp_pa
     """SIGINT to the real CLI while its only job pends in the DOWN partition: exit 130, one line, nothing left."""
     store = tmp_path / "d.zarr"
     args = ["sweep", str(_sweep_file(tmp_path)), "--out", str(store), "--cluster", "slurm", "--worker-timeout", "300"]
-    proc = _start_sweep(args, tmp_path, job_name, DASK_JOBQUEUE__SLURM__QUEUE="down")
+    # PYTHONFAULTHANDLER: a sweep that outlives the signal prints every thread's stack on SIGABRT (below).
+    proc = _start_sweep(args, tmp_path, job_name, DASK_JOBQUEUE__SLURM__QUEUE="down", PYTHONFAULTHANDLER="1")
     try:
         deadline = time.monotonic() + 120
         while not _jobs(job_name) and proc.poll() is None and time.monotonic() < deadline:
             time.sleep(0.2)
         assert _jobs(job_name), "no worker job was submitted"
         proc.send_signal(signal.SIGINT)
-        _, err = proc.communicate(timeout=60)
+        try:
+            _, err = proc.communicate(timeout=60)
+        except subprocess.TimeoutExpired:
+            proc.send_signal(signal.SIGABRT)
+            _, err = proc.communicate(timeout=30)
+            raise AssertionError(f"the sweep outlived SIGINT by 60 s; its threads then:\n{err}") from None
     finally:
         if proc.poll() is None:
             proc.kill()
