@@ -40,6 +40,19 @@ def short_filter() -> Scenario:
     return Scenario().with_overrides(simulation={"duration_s": 2.0})
 
 
+#: ``python -m robustrack`` as a process with SIGINT's default disposition, whatever the test runner's is. A
+#: background job of a non-interactive shell starts with SIGINT ignored, an ignored signal survives exec, and
+#: robustrack keeps it ignored (as a background job's should be), so a test that sends SIGINT starts the CLI
+#: through this: a small Python restores the default, then execs the CLI. No preexec_fn: it would force a plain
+#: fork of this multi-threaded test process.
+CLI_DEFAULT_SIGINT = [
+    sys.executable,
+    "-c",
+    "import os, signal, sys; signal.signal(signal.SIGINT, signal.SIG_DFL); "
+    "os.execv(sys.executable, [sys.executable, '-m', 'robustrack', *sys.argv[1:]])",
+]
+
+
 @dataclasses.dataclass(frozen=True)
 class CliResult:
     """What a finished CLI call left: like ``subprocess.CompletedProcess`` (text), for in-process calls."""

@@ -39,7 +39,7 @@ from pathlib import Path
 import h5py
 import numpy as np
 import pytest
-from conftest import cli, one_error
+from conftest import CLI_DEFAULT_SIGINT, cli, one_error
 
 pytestmark = pytest.mark.component
 
@@ -63,20 +63,9 @@ def _md5(path: Path) -> str:
     return hashlib.md5(path.read_bytes()).hexdigest()
 
 
-#: Starts the CLI with SIGINT's default disposition, whatever the test runner's is (a background job's is
-#: SIG_IGN): set in a small Python that then execs the CLI (exec keeps SIG_DFL). No preexec_fn: it would force a
-#: plain fork of this multi-threaded test process.
-DEFAULT_SIGINT = [
-    sys.executable,
-    "-c",
-    "import os, signal, sys; signal.signal(signal.SIGINT, signal.SIG_DFL); "
-    "os.execv(sys.executable, [sys.executable, '-m', 'robustrack', *sys.argv[1:]])",
-]
-
-
 def _start(*args: str, env: dict[str, str] | None = None) -> subprocess.Popen:
     return subprocess.Popen(
-        [*DEFAULT_SIGINT, *args],
+        [*CLI_DEFAULT_SIGINT, *args],
         stdout=subprocess.PIPE,
         stderr=subprocess.PIPE,
         text=True,

@@ -4,14 +4,13 @@ from __future__ import annotations
 
 import json
 import subprocess
-import sys
 import time
 from pathlib import Path
 
 import numpy as np
 import pytest
 import yaml
-from conftest import CliResult, cli
+from conftest import CLI_DEFAULT_SIGINT, CliResult, cli
 
 pytestmark = pytest.mark.component
 
@@ -243,14 +242,8 @@ def test_sigint_stops_a_study_with_exit_130_and_keeps_only_its_store(tmp_path: P
 
     path = write(tmp_path / "s.yaml", {"uncertainty": {"parameters": PCT10}, "simulation": {"duration_s": 50.0}})
     out = tmp_path / "out"
-    start = [
-        sys.executable,
-        "-c",
-        "import os, signal, sys; signal.signal(signal.SIGINT, signal.SIG_DFL); "
-        "os.execv(sys.executable, [sys.executable, '-m', 'robustrack', *sys.argv[1:]])",
-    ]
     args = [command, str(path), "--metric", "tracking_error_final_m", "--seeds", "2", "--out", str(out)]
-    proc = subprocess.Popen([*start, *args], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    proc = subprocess.Popen([*CLI_DEFAULT_SIGINT, *args], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     # Past the imports, into the closed-loop runs: the study's store appears (written aside, then renamed) just
     # before its first task. A signal during the imports also gives 130, and would test less.
     deadline = time.monotonic() + 120

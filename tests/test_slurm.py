@@ -22,6 +22,7 @@ from typing import Any
 
 import numpy as np
 import pytest
+from conftest import CLI_DEFAULT_SIGINT
 from test_sweep import assert_same_results
 from typer.testing import CliRunner
 
@@ -273,7 +274,7 @@ def _done_points(store: Path) -> int:
 def _start_sweep(args: list[str], cwd: Path, job_name: str, **env: str) -> subprocess.Popen[str]:
     """The real CLI as a process whose worker jobs are called ``job_name`` (``env``: more Dask settings)."""
     return subprocess.Popen(
-        [sys.executable, "-m", "robustrack", *args],
+        [*CLI_DEFAULT_SIGINT, *args],  # SIGINT's default disposition, also under a runner that ignores it
         cwd=cwd,  # Slurm writes the jobs' output files (slurm-<id>.out) here
         stdout=subprocess.PIPE,
         stderr=subprocess.PIPE,
@@ -356,9 +357,11 @@ def test_ctrl_c_while_waiting_for_a_worker_job_leaves_no_store_and_no_job(tmp_pa
         try:
             _, err = proc.communicate(timeout=60)
         except subprocess.TimeoutExpired:
+            status = Path(f"/proc/{proc.pid}/status").read_text().splitlines()
+            signals = [line for line in status if line.startswith(("SigPnd", "ShdPnd", "SigBlk", "SigIgn"))]
             proc.send_signal(signal.SIGABRT)
             _, err = proc.communicate(timeout=30)
-            raise AssertionError(f"the sweep outlived SIGINT by 60 s; its threads then:\n{err}") from None
+            raise AssertionError(f"the sweep outlived SIGINT by 60 s ({signals}); its threads then:\n{err}") from None
     finally:
         if proc.poll() is None:
             proc.kill()

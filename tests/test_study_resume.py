@@ -12,24 +12,19 @@ from __future__ import annotations
 import json
 import signal
 import subprocess
-import sys
 import time
 from pathlib import Path
 
 import numpy as np
 import pytest
 import yaml
-from conftest import cli
+from conftest import CLI_DEFAULT_SIGINT, cli
 
 pytestmark = pytest.mark.e2e
 
 PCT10 = {n: {"pct": 10} for n in ("a", "b", "d", "L1_m", "L2_m")}
 #: Attributes that record the run rather than the study (the sweep's store has them too).
 PROVENANCE = {"created_utc", "history", "command"}
-STARTER = (
-    "import os, signal, sys; signal.signal(signal.SIGINT, signal.SIG_DFL); "
-    "os.execv(sys.executable, [sys.executable, '-m', 'robustrack', *sys.argv[1:]])"
-)
 
 
 def points_done(store: Path) -> int:
@@ -43,9 +38,7 @@ def points_done(store: Path) -> int:
 
 def interrupt_at(args: list[str], store: Path, at: int) -> tuple[int, str]:
     """Run the CLI with ``args``, SIGINT once ``store`` has ``at`` points done; (points kept, stderr)."""
-    proc = subprocess.Popen(
-        [sys.executable, "-c", STARTER, *args], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True
-    )
+    proc = subprocess.Popen([*CLI_DEFAULT_SIGINT, *args], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     deadline = time.monotonic() + 300
     while points_done(store) < at:
         assert proc.poll() is None, proc.communicate()

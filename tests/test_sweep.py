@@ -16,7 +16,7 @@ from typing import Any
 import numpy as np
 import pytest
 import yaml
-from conftest import cli
+from conftest import CLI_DEFAULT_SIGINT, cli
 
 from robustrack import interrupt, sweep
 from robustrack.config import ScenarioError
@@ -455,14 +455,8 @@ def test_sigint_stops_the_cli_sweep_keeps_finished_points_and_the_rerun_complete
     text = text.replace("task_trial_steps: 1000", "task_trial_steps: 2100")  # one point (4 x 500 steps) a task
     path = _write(tmp_path, text)
     store = tmp_path / "s.zarr"
-    starter = (
-        "import os, signal, sys; signal.signal(signal.SIGINT, signal.SIG_DFL); "
-        "os.execv(sys.executable, [sys.executable, '-m', 'robustrack', *sys.argv[1:]])"
-    )
     command = ["sweep", str(path), "--out", str(store), "--workers", "2"]
-    proc = subprocess.Popen(
-        [sys.executable, "-c", starter, *command], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True
-    )
+    proc = subprocess.Popen([*CLI_DEFAULT_SIGINT, *command], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
 
     def done_points() -> int:
         try:
