@@ -20,7 +20,7 @@ import math
 import os
 import re
 import types
-from collections.abc import Iterable, Sequence
+from collections.abc import Iterable, Iterator, Sequence
 from pathlib import Path
 from typing import Annotated, Any, Literal, Union, get_args, get_origin
 
@@ -1052,15 +1052,13 @@ class Scenario(_Model):
         stds = [p.std for p in self.prior.param_priors()]
         return np.asarray([*self.prior.q_std_rad, *self.prior.w_std_rad_s, *stds], dtype=float)
 
-    def with_overrides(self, **sections: dict[str, Any]) -> Scenario:
-        """A re-validated copy with some fields replaced, e.g. ``simulation={"trials": 10}``."""
-        data = self.model_dump(exclude_none=False)
-        for section, values in sections.items():
-            base = dict(data[section] or {})
-            if section == "controller" and values.get("gain_file") is not None and "K" not in values:
-                base.pop("K", None)  # a new gain file brings its own K (the resolved one would contradict it)
-            data[section] = {**base, **values}
-        return validate_scenario(data, source="<overrides>")
+    def with_overrides(self, **sections: Any) -> Scenario:
+        """A re-validated copy with some fields replaced, e.g. ``simulation={"trials": 10}``.
+
+        The sections merge as a sweep's overrides do (:func:`merge_overrides`): ``sensors={"joint": {"enabled":
+        False}}`` turns the encoders off and keeps their noise and rate.
+        """
+        return validate_scenario(merge_overrides(self.model_dump(), sections), source="<overrides>")
 
     def to_yaml(self) -> str:
         """The fully resolved scenario as YAML (loads back to an equal scenario)."""
@@ -1110,6 +1108,69 @@ def _problems(exc: ValidationError) -> list[tuple[str, str]]:
         else:
             out.append((loc, msg))
     return out
+
+
+def merge_overrides(data: dict[str, Any], overrides: dict[str, Any]) -> dict[str, Any]:
+    """A copy of the scenario mapping ``data`` with ``overrides`` merged in: what an override means everywhere.
+
+    A key may be a dotted path (``sensors.joint.std_rad``, a tuple element by its index: ``plant.q0_rad.1``); a
+    mapping merges into the section it names key by key, at any depth (``Scenario.with_overrides``, a sweep's
+    ``overrides`` and its axes mean the same); any other value replaces. A prior's ``offset_pct`` and
+    ``estimate`` replace each other, and a new ``controller.gain_file`` without a ``controller.K`` drops the
+    resolved K (the file brings its own).
+    """
+    out = _mutable(data)
+    leaves = list(_leaves(overrides))
+    for path, value in leaves:
+        set_path(out, path, value)
+    paths = {path for path, _ in leaves}
+    if "controller.gain_file" in paths and "controller.K" not in paths and isinstance(out.get("controller"), dict):
+        out["controller"].pop("K", None)
+    return out
+
+
+def _mutable(value: Any) -> Any:
+    """A copy with every mapping a dict and every sequence a list (validation turns them back into tuples)."""
+    if isinstance(value, dict):
+        return {k: _mutable(v) for k, v in value.items()}
+    if isinstance(value, list | tuple):
+        return [_mutable(v) for v in value]
+    return value
+
+
+def _leaves(overrides: dict[str, Any], prefix: str = "") -> Iterator[tuple[str, Any]]:
+    """The (dotted path, value) pairs of a nested mapping of overrides; an empty mapping sets nothing."""
+    for key, value in overrides.items():
+        path = f"{prefix}{key}"
+        if isinstance(value, dict):
+            yield from _leaves(value, f"{path}.")
+        else:
+            yield path, value
+
+
+def set_path(data: dict[str, Any], path: str, value: Any) -> None:
+    """Set a dotted ``path`` in a scenario mapping (sections made as needed); a prior's ``offset_pct`` and
+    ``estimate`` replace each other. ValueError when the path runs through a value that is not a section."""
+    parts = path.split(".")
+    node: Any = data
+    for part in parts[:-1]:
+        if isinstance(node, list):
+            node = node[int(part)]
+        elif isinstance(node, dict):
+            if node.get(part) is None:
+                node[part] = {}
+            node = node[part]
+        else:
+            raise ValueError(path)
+    last = parts[-1]
+    if isinstance(node, list):
+        node[int(last)] = value
+        return
+    if not isinstance(node, dict):
+        raise ValueError(path)
+    if parts[0] == "prior" and len(parts) == 3 and last in ("offset_pct", "estimate") and value is not None:
+        node.pop("estimate" if last == "offset_pct" else "offset_pct", None)
+    node[last] = value
 
 
 def validate_scenario(data: Any, source: str = "<scenario>", base_dir: Path | None = None) -> Scenario:

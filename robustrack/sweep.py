@@ -23,7 +23,6 @@ only this process writes the store (:mod:`robustrack.store`).
 
 from __future__ import annotations
 
-import copy
 import hashlib
 import itertools
 import json
@@ -47,6 +46,7 @@ from robustrack.config import (
     ScenarioError,
     did_you_mean,
     load_scenario,
+    merge_overrides,
     name_problem,
     parse_yaml,
     read_text,
@@ -276,38 +276,6 @@ def _unwrap(annotation: Any) -> Any:
     return getattr(annotation, "__origin__", None) if hasattr(annotation, "__metadata__") else annotation
 
 
-def set_path(data: dict[str, Any], path: str, value: Any) -> None:
-    """Set a dotted ``path`` in a scenario mapping; a prior's ``offset_pct`` and ``estimate`` replace each other."""
-    parts = path.split(".")
-    node = data
-    for part in parts[:-1]:
-        if isinstance(node, list):
-            node = node[int(part)]
-            continue
-        node = node.setdefault(part, {})
-        if isinstance(node, tuple):
-            raise ValueError(path)
-    last = parts[-1]
-    if isinstance(node, list):
-        node[int(last)] = value
-        return
-    if parts[0] == "prior" and len(parts) == 3 and last in ("offset_pct", "estimate"):
-        node.pop("estimate" if last == "offset_pct" else "offset_pct", None)
-    node[last] = value
-
-
-def _merge(base: dict[str, Any], extra: dict[str, Any]) -> dict[str, Any]:
-    out = copy.deepcopy(base)
-    for key, value in extra.items():
-        if "." in key:
-            set_path(out, key, value)
-        elif isinstance(value, dict) and isinstance(out.get(key), dict):
-            out[key] = _merge(out[key], value)
-        else:
-            out[key] = value
-    return out
-
-
 # --- loading ----------------------------------------------------------------------------------------------
 
 
@@ -359,13 +327,13 @@ def resolve(spec: SweepSpec, source: str, text: str, base_dir: Path) -> Resolved
         raise ScenarioError(source, problems)
     base_path = None if spec.base is None else (base_dir / spec.base)
     base = load_scenario(base_path)
-    base_data = _merge(base.model_dump(mode="json"), spec.overrides)
+    base_data = merge_overrides(base.model_dump(mode="json"), spec.overrides)
     base = _validated(base_data, source, "overrides", base_dir)
     combos = list(_design(spec))
     seeds = point_seeds(spec.seed, len(combos), spec.trials)
     points = []
     for i, (coords, settings) in enumerate(combos):
-        data = _merge(base_data, settings)
+        data = merge_overrides(base_data, settings)
         data["simulation"] = {**data.get("simulation", {}), "trials": spec.trials, "seed": seeds[i]}
         label = ", ".join(f"{k} = {_show(v)}" for k, v in coords.items())
         points.append(Point(i, coords, settings, seeds[i], _validated(data, source, f"point {i} ({label})", base_dir)))

@@ -455,6 +455,12 @@ BUGS = [
         "        synth, synth_poles = gain.design(base)",
         "reproduce --samples leaves the synthesised gain at 10,000 samples",
     ),
+    Bug(
+        "robustrack/config.py",
+        '            yield from _leaves(value, f"{path}.")',
+        "            yield path, value",
+        "an override's nested section replaces the whole section (its other fields back to their defaults)",
+    ),
 ]
 
 

@@ -34,6 +34,28 @@ def test_offset_percent_resolves_against_truth() -> None:
     assert list(sc.prior_mean()[4:]) == pytest.approx([0.68475, 0.1375, 0.14625, 0.45, 0.55])
 
 
+def test_an_override_merges_into_its_section_and_means_the_same_in_a_sweep(tmp_path: Path) -> None:
+    """with_overrides, a sweep's overrides and its dotted axis paths: one merge, key by key at any depth."""
+    from robustrack import sweep
+
+    base = Scenario().with_overrides(sensors={"joint": {"std_rad": 0.02}}, prior={"a": {"std": 0.07}})
+    nested = {"sensors": {"joint": {"enabled": False}}, "prior": {"a": {"offset_pct": 5.0}}, "plant": {"m2_kg": 1.2}}
+    sc = base.with_overrides(**nested)
+    # What was not named keeps its value: the encoders' noise, the prior's std, the other plant fields.
+    assert not sc.sensors.joint.enabled and sc.sensors.joint.std_rad == 0.02
+    assert sc.prior.a.offset_pct == 5.0 and sc.prior.a.estimate is None and sc.prior.a.std == 0.07
+    assert sc.plant.m2_kg == 1.2 and sc.plant.m1_kg == Scenario().plant.m1_kg
+    assert base.with_overrides(**{"sensors": {"joint.enabled": False}}).sensors.joint == sc.sensors.joint
+    base_file = tmp_path / "base.yaml"
+    base_file.write_text(base.to_yaml())
+    for overrides in (nested, {"sensors.joint.enabled": False, "prior.a.offset_pct": 5.0, "plant.m2_kg": 1.2}):
+        spec = {"base": "base.yaml", "overrides": overrides, "trials": 1, "seed": 0}
+        spec["axes"] = [{"path": "simulation.duration_s", "values": [1.0]}]
+        (tmp_path / "s.yaml").write_text(yaml.safe_dump(spec))
+        point = sweep.load_sweep(tmp_path / "s.yaml").points[0]
+        assert point.scenario == sc.with_overrides(simulation={"duration_s": 1.0, "seed": point.seed}), overrides
+
+
 @pytest.mark.parametrize("name", sorted(p.name for p in (ROOT / "configs").glob("*.yaml")))
 def test_config_files_load_and_round_trip(name: str) -> None:
     sc = load_scenario(ROOT / "configs" / name)
