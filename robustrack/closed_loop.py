@@ -34,6 +34,7 @@ from __future__ import annotations
 
 import dataclasses
 from dataclasses import dataclass
+from enum import IntEnum
 from typing import Any
 
 import numpy as np
@@ -50,11 +51,8 @@ from robustrack.records import SHARED as SHARED_RECORDS  # records without a tri
 from robustrack.sensors import Sensor
 
 __all__ = [
-    "COVARIANCE_NOT_PD",
-    "DIVERGED",
-    "FAILURE_LABELS",
-    "JACOBIAN_SINGULAR",
     "SHARED_RECORDS",
+    "Failure",
     "LoopParams",
     "TrialParams",
     "fires",
@@ -65,14 +63,28 @@ __all__ = [
 ]
 
 Array = Any
-COVARIANCE_NOT_PD, DIVERGED, JACOBIAN_SINGULAR = 1, 2, 3
-#: Every failure code and its name: the one definition the logs, stores and reports read.
-FAILURE_LABELS = {
-    0: "ok",
-    COVARIANCE_NOT_PD: "covariance_not_pd",
-    DIVERGED: "diverged",
-    JACOBIAN_SINGULAR: "jacobian_singular",
-}
+
+
+class Failure(IntEnum):
+    """Why a trial stopped counting (0: it did not): the one definition the loop, logs, stores and reports use.
+
+    The loop records the first failure of each trial and the step it happened at.
+    """
+
+    OK = 0
+    COVARIANCE_NOT_PD = 1
+    DIVERGED = 2
+    JACOBIAN_SINGULAR = 3
+
+    @property
+    def label(self) -> str:
+        """The name in logs, stores' flag meanings and reports, e.g. 'covariance_not_pd'."""
+        return self.name.lower()
+
+    @classmethod
+    def labels(cls) -> dict[int, str]:
+        """Every code and its label."""
+        return {int(f): f.label for f in cls}
 
 
 @dataclass(frozen=True)
@@ -278,7 +290,7 @@ def noise_key(name: str) -> str:
 
 def _fail(xp: Any, failure: Array, failure_step: Array, mask: Array, code: int, k: Array) -> tuple[Array, Array]:
     new = mask & (failure == 0)
-    return xp.where(new, xp.asarray(code, dtype=failure.dtype), failure), xp.where(new, k, failure_step)
+    return xp.where(new, xp.asarray(int(code), dtype=failure.dtype), failure), xp.where(new, k, failure_step)
 
 
 def _measure(
@@ -312,7 +324,7 @@ def _measure(
         x_hat = xp.where(fire[..., None], xu, x_hat)
         C = xp.where(fire[..., None, None], Cu, C)
         if ok is not None:
-            failure, failure_step = _fail(xp, failure, failure_step, fire & ~ok, COVARIANCE_NOT_PD, k)
+            failure, failure_step = _fail(xp, failure, failure_step, fire & ~ok, Failure.COVARIANCE_NOT_PD, k)
         rec[sensor.record] = xp.where(fire[..., None], y, xp.full(y.shape, xp.nan, dtype=x.dtype))
     return x_hat, C, failure, failure_step
 
@@ -358,7 +370,7 @@ def step(
         )
         err = x_hat - layout.augment(x, truth)
         diverged = ~xp.all(xp.abs(err) <= trial.bound, axis=-1)  # also NaN
-        failure, failure_step = _fail(xp, failure, failure_step, diverged, DIVERGED, k)
+        failure, failure_step = _fail(xp, failure, failure_step, diverged, Failure.DIVERGED, k)
         alive = failure == 0
         # A failed trial keeps its last good estimate, so its numbers stay finite.
         x_hat = xp.where(alive[..., None], x_hat, carry["x_hat"])
@@ -374,7 +386,7 @@ def step(
     u, singular, z_hat, ctrl_next = controller(params, K).step(
         ctrl_state, z_ref, dz_ref, ddz_ref, est_q, est_w, est_abd, est_L
     )
-    failure, failure_step = _fail(xp, failure, failure_step, singular, JACOBIAN_SINGULAR, k)
+    failure, failure_step = _fail(xp, failure, failure_step, singular, Failure.JACOBIAN_SINGULAR, k)
     alive = failure == 0
     u = xp.where(alive[..., None], u, 0.0 * u)
     rec.update(u=u, **ctrl_state)  # the controller's state as this step used it
@@ -404,7 +416,7 @@ def step(
         Q, Q_root = xp.asarray(params.Q, dtype=x.dtype), xp.asarray(params.Q_root, dtype=x.dtype)
         x_pred, C_pred, sig_pred, ok = est.predict(x_hat, C_in, process, Q, Q_root, chol=chol)
         # A failure in the predict after the last record belongs to no logged step.
-        failure, failure_step = _fail(xp, failure, failure_step, ~ok & ~inp["last"], COVARIANCE_NOT_PD, k)
+        failure, failure_step = _fail(xp, failure, failure_step, ~ok & ~inp["last"], Failure.COVARIANCE_NOT_PD, k)
         alive = failure == 0
         new.update(
             failure=failure,

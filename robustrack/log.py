@@ -247,7 +247,7 @@ class LogWriter:
             "true model parameters, as the root attribute model_params names them"
         )
         tg.create_dataset("failure", data=failure).attrs["description"] = ", ".join(
-            f"{code} {name}" for code, name in closed_loop.FAILURE_LABELS.items()
+            f"{code} {name}" for code, name in closed_loop.Failure.labels().items()
         )
         tg.create_dataset("failure_step", data=failure_step).attrs["description"] = "step of failure, -1 if none"
         tg.create_dataset("status", data=np.asarray(status, dtype=object), dtype=h5py.string_dtype())

@@ -39,7 +39,6 @@ from collections.abc import Callable, Sequence
 from concurrent.futures import Executor, Future
 from concurrent.futures.process import BrokenProcessPool
 from dataclasses import dataclass, field
-from enum import IntEnum
 from typing import Any
 
 import numpy as np
@@ -61,18 +60,8 @@ __all__ = [
 ]
 
 
-class Failure(IntEnum):
-    """Why a trial stopped counting (0: it did not)."""
-
-    OK = 0
-    COVARIANCE_NOT_PD = closed_loop.COVARIANCE_NOT_PD
-    DIVERGED = closed_loop.DIVERGED
-    JACOBIAN_SINGULAR = closed_loop.JACOBIAN_SINGULAR
-
-    @property
-    def label(self) -> str:
-        return closed_loop.FAILURE_LABELS[int(self)]
-
+#: Why a trial stopped counting (defined in robustrack.closed_loop, where the loop records it).
+Failure = closed_loop.Failure
 
 Sink = driver.Sink
 

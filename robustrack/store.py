@@ -47,7 +47,7 @@ __all__ = [
 ]
 
 STORE_FORMAT = 1
-FAILURE_FLAGS = {-1: "not_run", **closed_loop.FAILURE_LABELS}
+FAILURE_FLAGS = {-1: "not_run", **closed_loop.Failure.labels()}
 POINT_FLAGS = {0: "pending", 1: "done", 2: "done_with_failed_trials", 3: "failed"}
 #: Bytes per chunk of a (point, trial) variable: a task's write reads and rewrites about this much per variable.
 CHUNK_BYTES = 64 << 10

@@ -212,7 +212,7 @@ def test_srukf_survives_where_the_ukf_loses_positive_definiteness(backend: str) 
         pytest.importorskip("jax")
     sc = Scenario().with_overrides(**PRECISE_ENCODERS)
     plain = simulate.run(sc, backend=backend)
-    np.testing.assert_array_equal(plain.failure, closed_loop.COVARIANCE_NOT_PD)
+    np.testing.assert_array_equal(plain.failure, closed_loop.Failure.COVARIANCE_NOT_PD)
     np.testing.assert_array_equal(plain.failure_step, 0)
     sr = _records(sc.with_overrides(filter={"kind": "srukf"}), backend=backend)
     np.testing.assert_array_equal(sr.result.failure, 0)
@@ -230,7 +230,7 @@ def test_srukf_reports_a_forced_failure_for_that_trial_only(backend: str) -> Non
     sc = Scenario().with_overrides(simulation={"duration_s": 1.0, **FULL_COV}, filter={"kind": "srukf"})
     clean = _records(sc, backend=backend)
     forced = _records(sc, backend=backend, force_covariance_failure={1: 20})
-    assert list(forced.result.failure) == [0, closed_loop.COVARIANCE_NOT_PD, 0]
+    assert list(forced.result.failure) == [0, closed_loop.Failure.COVARIANCE_NOT_PD, 0]
     assert forced.result.failure_step[1] == 20
     np.testing.assert_array_equal(forced["x_hat"][:, [0, 2]], clean["x_hat"][:, [0, 2]])
     # The failed trial keeps its last estimate and a finite covariance.

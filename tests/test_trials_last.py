@@ -87,4 +87,4 @@ def test_closed_loop_step_equals_batch_first_run(kind: str, forms: str) -> None:
             # Both runs take the same forms; the layouts sum in different orders, so rounding differs.
             np.testing.assert_allclose(got, want, rtol=1e-9, atol=1e-12, err_msg=f"{name} at step {k}")
     np.testing.assert_array_equal(_as_batch_first(last["failure"], T), ref["failure"])
-    assert ref["failure"][2] == closed_loop.COVARIANCE_NOT_PD and ref["failure_step"][2] == 25
+    assert ref["failure"][2] == closed_loop.Failure.COVARIANCE_NOT_PD and ref["failure_step"][2] == 25
