@@ -242,6 +242,9 @@ def test_dataset_layout_units_and_provenance(small: sweep.ResolvedSweep, tmp_pat
     assert ds["sensors.position.std_m"].attrs["path"] == "sensors.position.std_m"
     assert json.loads(ds["sensor_group"].attrs["paths"])["sensors.joint.enabled"] == [True, False, True]
     assert list(ds["point_status"].values) == [1] * 6 and list(ds["point_message"].values) == [""] * 6
+    # CF flags: the codes the loop records (robustrack.closed_loop.Failure), and -1 for a trial not run.
+    assert list(ds["failure"].attrs["flag_values"]) == [-1, 0, 1, 2, 3]
+    assert ds["failure"].attrs["flag_meanings"] == "not_run ok covariance_not_pd diverged jacobian_singular"
     assert ds.attrs["sweep_yaml"] == small.text and ds.attrs["fingerprint"] == small.fingerprint
     assert yaml.safe_load(ds.attrs["base_scenario_yaml"])["simulation"]["duration_s"] == 1.5
     versions = json.loads(ds.attrs["versions"])
