@@ -32,7 +32,7 @@ from collections.abc import Callable, Iterator
 from concurrent.futures import FIRST_COMPLETED, Executor, Future, wait
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Annotated, Any, Literal
+from typing import Annotated, Any, Literal, get_args, get_origin
 
 import numpy as np
 import yaml
@@ -172,6 +172,12 @@ class SweepSpec(_Model):
     )
     trials: Annotated[int, Field(ge=1, le=MAX_TRIALS)] = Field(20, description="Monte Carlo trials per point")
     seed: Annotated[int, Field(ge=0, lt=SEED_LIMIT)] = Field(0, description="seed of the point seeds and the design")
+    seeds: Literal["per_point", "common"] = Field(
+        "per_point",
+        description="'per_point': each point its own seed, from SeedSequence(seed).spawn; 'common': every point "
+        "the trial seeds seed .. seed + trials - 1 (common random numbers, as worst-case and sensitivity use: the "
+        "points differ by their settings only, not by their noise)",
+    )
     design: Literal["grid", "zip", "sobol", "lhs", "random"] = Field("grid", description="how axes combine")
     points: Annotated[int, Field(ge=1, le=1_000_000)] | None = Field(
         None, description="samples of the range axes (sobol, lhs, random; sobol wants a power of two)"
@@ -260,6 +266,9 @@ def check_path(path: str) -> str | None:
             if i != len(parts) - 1:
                 return f"'{'.'.join(parts[: i + 1])}' is a number, not a section"
             return None
+        if get_origin(model) is dict:  # a mapping by name (uncertainty.at): the point's validation checks the name
+            model = _unwrap(get_args(model)[1])
+            continue
         annotation, known = _field_of(model, part)
         if annotation is None:
             where = ".".join(parts[:i]) or "the scenario"
@@ -330,7 +339,7 @@ def resolve(spec: SweepSpec, source: str, text: str, base_dir: Path) -> Resolved
     base_data = merge_overrides(base.model_dump(mode="json"), spec.overrides)
     base = _validated(base_data, source, "overrides", base_dir)
     combos = list(_design(spec))
-    seeds = point_seeds(spec.seed, len(combos), spec.trials)
+    seeds = point_seeds(spec.seed, len(combos), spec.trials) if spec.seeds == "per_point" else [spec.seed] * len(combos)
     points = []
     for i, (coords, settings) in enumerate(combos):
         data = merge_overrides(base_data, settings)
@@ -340,7 +349,8 @@ def resolve(spec: SweepSpec, source: str, text: str, base_dir: Path) -> Resolved
     resolved_json = json.dumps(
         {
             "format": SWEEP_FORMAT,
-            "spec": spec.model_dump(mode="json"),
+            # A per-point sweep's fingerprint as before 'seeds' existed: its stores resume.
+            "spec": spec.model_dump(mode="json", exclude={"seeds"} if spec.seeds == "per_point" else None),
             "base": base.model_dump(mode="json"),
         },
         sort_keys=True,

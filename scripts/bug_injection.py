@@ -461,6 +461,18 @@ BUGS = [
         "            yield path, value",
         "an override's nested section replaces the whole section (its other fields back to their defaults)",
     ),
+    Bug(
+        "robustrack/sweep.py",
+        'spec.trials) if spec.seeds == "per_point" else [spec.seed] * len(combos)',
+        "spec.trials)",
+        "a sweep's 'seeds: common' ignored: every point its own seed",
+    ),
+    Bug(
+        "robustrack/sweep.py",
+        '"spec": spec.model_dump(mode="json", exclude={"seeds"} if spec.seeds == "per_point" else None),',
+        '"spec": spec.model_dump(mode="json"),',
+        "the 'seeds' option in every sweep's fingerprint: stores written before it do not resume",
+    ),
 ]
 
 

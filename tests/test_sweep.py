@@ -19,7 +19,7 @@ import yaml
 from conftest import CLI_DEFAULT_SIGINT, cli
 
 from robustrack import interrupt, sweep
-from robustrack.config import ScenarioError
+from robustrack.config import Scenario, ScenarioError
 from robustrack.runner import execute
 from robustrack.store import StoreError
 
@@ -229,6 +229,56 @@ def test_a_point_equals_robustrack_run_of_its_scenario(small: sweep.ResolvedSwee
         assert ds["param_error_final_L1"].values[k, trial] == m["param_error_final"]["L1"]
     # The same from the store alone (the sweep file could be gone).
     assert sweep.point_scenario(tmp_path / "s.zarr", k) == sc
+
+
+COMMON = """
+overrides:
+  simulation.duration_s: 1.5
+  uncertainty:
+    parameters: {a: {pct: 10}, L1_m: {pct: 10}}
+    at: {a: 0.6225, L1_m: 0.5}
+trials: 3
+seed: 7
+seeds: common
+axes:
+  - path: uncertainty.at.a
+    values: [0.57, 0.6225, 0.68]
+"""
+
+
+def test_common_seeds_over_the_uncertainty_box_give_each_point_its_own_run(tmp_path: Path) -> None:
+    """seeds: common, an axis over uncertainty.at: every point the trial seeds 7, 8, 9, and each point's numbers
+    those of robustrack run on its scenario (the paper's plant with a set to the point's value)."""
+    resolved = sweep.load_sweep(_write(tmp_path, COMMON))
+    with ThreadPoolExecutor(2) as ex:
+        sweep.run_sweep(resolved, tmp_path / "c.zarr", ex)
+    ds = sweep.open_store(tmp_path / "c.zarr")
+    assert list(ds["seed"].values) == [7, 7, 7]
+    runs = []
+    for k, a in enumerate((0.57, 0.6225, 0.68)):
+        sc = Scenario().with_overrides(
+            simulation={"duration_s": 1.5, "trials": 3, "seed": 7},
+            uncertainty={"parameters": {"a": {"pct": 10}, "L1_m": {"pct": 10}}, "at": {"a": a, "L1_m": 0.5}},
+        )
+        assert sc.true_params()[0] == a
+        runs.append(execute(sc, None)["per_trial"])
+        for trial, m in enumerate(runs[-1]):
+            for name in ("tracking_error_final_m", "torque_max_Nm", "nees_mean"):
+                assert ds[name].values[k, trial] == m[name], (k, name)  # bit-identical on numpy
+    # The same noise at every point: the points differ by a alone (per-point seeds would differ by far more).
+    assert runs[0][0]["tracking_error_final_m"] != runs[2][0]["tracking_error_final_m"]
+    per_point = sweep.load_sweep(_write(tmp_path, COMMON.replace("seeds: common", "seeds: per_point"), "p.yaml"))
+    assert len({p.seed for p in per_point.points}) == 3 and per_point.fingerprint != resolved.fingerprint
+
+
+def test_a_per_point_sweep_keeps_the_fingerprint_it_had_before_seeds_existed(tmp_path: Path) -> None:
+    """Stores written before the 'seeds' option resume: the fingerprint (of the paper's Scenario() as base) is
+    the one robustrack computed then. A change to the scenario's fields changes it too, and so refuses those
+    stores: update it only for a change that means to."""
+    text = "trials: 2\nseed: 3\naxes:\n  - path: sensors.position.std_m\n    values: [0.02, 0.08]\n"
+    before = "d283528ea9be9453daff97651d4f0b018fe483232acfad04b5805151986ef4f3"
+    assert sweep.load_sweep(_write(tmp_path, text)).fingerprint == before
+    assert sweep.load_sweep(_write(tmp_path, text + "seeds: per_point\n", "p.yaml")).fingerprint == before
 
 
 def test_dataset_layout_units_and_provenance(small: sweep.ResolvedSweep, tmp_path: Path) -> None:
