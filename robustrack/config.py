@@ -1110,23 +1110,58 @@ def _problems(exc: ValidationError) -> list[tuple[str, str]]:
     return out
 
 
-def merge_overrides(data: dict[str, Any], overrides: dict[str, Any]) -> dict[str, Any]:
+def merge_overrides(data: dict[str, Any], overrides: dict[str, Any], source: str = "<overrides>") -> dict[str, Any]:
     """A copy of the scenario mapping ``data`` with ``overrides`` merged in: what an override means everywhere.
 
-    A key may be a dotted path (``sensors.joint.std_rad``, a tuple element by its index: ``plant.q0_rad.1``); a
-    mapping merges into the section it names key by key, at any depth (``Scenario.with_overrides``, a sweep's
-    ``overrides`` and its axes mean the same); any other value replaces. A prior's ``offset_pct`` and
-    ``estimate`` replace each other, and a new ``controller.gain_file`` without a ``controller.K`` drops the
-    resolved K (the file brings its own).
+    A key may be a dotted path (``sensors.joint.std_rad``, a tuple element by its index: ``plant.q0_rad.1``, an
+    entry of a table by its name: ``uncertainty.at.a``). A mapping given for a section (``sensors``,
+    ``sensors.joint``, ``prior.a``) merges into it field by field, at any depth; any other value replaces,
+    a table (``uncertainty.parameters``, ``uncertainty.at``, ``arm.prior.params``) given as a mapping among
+    them. ``Scenario.with_overrides``, a sweep's ``overrides`` and its axes mean the same. A prior's
+    ``offset_pct`` and ``estimate`` replace each other (unless both are given: validation refuses that), and a
+    new ``controller.gain_file`` without a ``controller.K`` drops the resolved K (the file brings its own).
+    ScenarioError (from ``source``) for a path through something that is not a section or a list.
     """
     out = _mutable(data)
-    leaves = list(_leaves(overrides))
-    for path, value in leaves:
-        set_path(out, path, value)
-    paths = {path for path, _ in leaves}
-    if "controller.gain_file" in paths and "controller.K" not in paths and isinstance(out.get("controller"), dict):
-        out["controller"].pop("K", None)
+    leaves = dict(_leaves(overrides))
+    for path, value in leaves.items():
+        try:
+            set_path(out, path, _mutable(value))
+        except (ValueError, IndexError, TypeError):
+            raise ScenarioError(source, [(path, "no such field or list element to set")]) from None
+    for path, value in leaves.items():
+        parent, _, last = path.rpartition(".")
+        other = {"offset_pct": "estimate", "estimate": "offset_pct"}.get(last)
+        if other and value is not None and f"{parent}.{other}" not in leaves and field_type(parent) is ParamPrior:
+            set_path(out, f"{parent}.{other}", None)
+    if leaves.get("controller.gain_file") is not None and "controller.K" not in leaves:
+        out["controller"].pop("K", None)  # made by set_path above
     return out
+
+
+def field_type(path: str) -> Any:
+    """The type of the scenario field at a dotted ``path`` (Optional and Annotated removed), or None if unknown.
+
+    A table's entries (``uncertainty.at.a``) have its value type; a tuple's elements are not followed.
+    """
+    model: Any = Scenario
+    for part in path.split(".") if path else ():
+        if get_origin(model) is dict:
+            model = unwrap_annotation(get_args(model)[1])
+            continue
+        fields = getattr(model, "model_fields", None)
+        if not isinstance(model, type) or fields is None or part not in fields:
+            return None
+        model = unwrap_annotation(fields[part].annotation)
+    return model
+
+
+def unwrap_annotation(annotation: Any) -> Any:
+    """Optional[X] -> X; Annotated[X, ...] -> X."""
+    args = getattr(annotation, "__args__", None)
+    if args and type(None) in args:
+        annotation = next(a for a in args if a is not type(None))
+    return getattr(annotation, "__origin__", None) if hasattr(annotation, "__metadata__") else annotation
 
 
 def _mutable(value: Any) -> Any:
@@ -1139,18 +1174,22 @@ def _mutable(value: Any) -> Any:
 
 
 def _leaves(overrides: dict[str, Any], prefix: str = "") -> Iterator[tuple[str, Any]]:
-    """The (dotted path, value) pairs of a nested mapping of overrides; an empty mapping sets nothing."""
+    """The (dotted path, value) pairs of a nested mapping of overrides: a mapping for a section is walked into
+    (an empty one sets nothing), any other value, a table's mapping among them, is a leaf."""
     for key, value in overrides.items():
         path = f"{prefix}{key}"
-        if isinstance(value, dict):
+        target = field_type(path)
+        if isinstance(value, dict) and isinstance(target, type) and issubclass(target, BaseModel):
             yield from _leaves(value, f"{path}.")
         else:
             yield path, value
 
 
 def set_path(data: dict[str, Any], path: str, value: Any) -> None:
-    """Set a dotted ``path`` in a scenario mapping (sections made as needed); a prior's ``offset_pct`` and
-    ``estimate`` replace each other. ValueError when the path runs through a value that is not a section."""
+    """Set a dotted ``path`` in a scenario mapping, making the sections on the way as needed.
+
+    ValueError, IndexError or TypeError when the path runs through a value that is neither a section nor a list.
+    """
     parts = path.split(".")
     node: Any = data
     for part in parts[:-1]:
@@ -1168,8 +1207,6 @@ def set_path(data: dict[str, Any], path: str, value: Any) -> None:
         return
     if not isinstance(node, dict):
         raise ValueError(path)
-    if parts[0] == "prior" and len(parts) == 3 and last in ("offset_pct", "estimate") and value is not None:
-        node.pop("estimate" if last == "offset_pct" else "offset_pct", None)
     node[last] = value
 
 

@@ -145,7 +145,10 @@ def build_dataset(resolved: Any, command: str, backend: str) -> Any:
     data["seed"] = (
         ("point",),
         np.asarray([p.seed for p in resolved.points], dtype=np.int64),
-        {"long_name": "the point's base seed: trial j uses seed + j (SeedSequence(sweep seed).spawn)"},
+        {
+            "long_name": "the point's base seed: trial j uses seed + j (SeedSequence(sweep seed).spawn, or with "
+            "seeds: common the sweep seed)"
+        },
     )
     data["point_status"] = (
         ("point",),

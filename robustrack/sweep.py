@@ -50,6 +50,7 @@ from robustrack.config import (
     name_problem,
     parse_yaml,
     read_text,
+    unwrap_annotation,
     validate_scenario,
     wrong_kind,
 )
@@ -267,22 +268,14 @@ def check_path(path: str) -> str | None:
                 return f"'{'.'.join(parts[: i + 1])}' is a number, not a section"
             return None
         if get_origin(model) is dict:  # a mapping by name (uncertainty.at): the point's validation checks the name
-            model = _unwrap(get_args(model)[1])
+            model = unwrap_annotation(get_args(model)[1])
             continue
         annotation, known = _field_of(model, part)
         if annotation is None:
             where = ".".join(parts[:i]) or "the scenario"
             return f"no field '{part}' in {where}{known}"
-        model = _unwrap(annotation)
+        model = unwrap_annotation(annotation)
     return None
-
-
-def _unwrap(annotation: Any) -> Any:
-    """Optional[X] -> X; Annotated[X, ...] -> X."""
-    args = getattr(annotation, "__args__", None)
-    if args and type(None) in args:
-        annotation = next(a for a in args if a is not type(None))
-    return getattr(annotation, "__origin__", None) if hasattr(annotation, "__metadata__") else annotation
 
 
 # --- loading ----------------------------------------------------------------------------------------------
@@ -336,13 +329,13 @@ def resolve(spec: SweepSpec, source: str, text: str, base_dir: Path) -> Resolved
         raise ScenarioError(source, problems)
     base_path = None if spec.base is None else (base_dir / spec.base)
     base = load_scenario(base_path)
-    base_data = merge_overrides(base.model_dump(mode="json"), spec.overrides)
+    base_data = merge_overrides(base.model_dump(mode="json"), spec.overrides, f"{source}: overrides")
     base = _validated(base_data, source, "overrides", base_dir)
     combos = list(_design(spec))
     seeds = point_seeds(spec.seed, len(combos), spec.trials) if spec.seeds == "per_point" else [spec.seed] * len(combos)
     points = []
     for i, (coords, settings) in enumerate(combos):
-        data = merge_overrides(base_data, settings)
+        data = merge_overrides(base_data, settings, f"{source}: point {i}")
         data["simulation"] = {**data.get("simulation", {}), "trials": spec.trials, "seed": seeds[i]}
         label = ", ".join(f"{k} = {_show(v)}" for k, v in coords.items())
         points.append(Point(i, coords, settings, seeds[i], _validated(data, source, f"point {i} ({label})", base_dir)))

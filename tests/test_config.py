@@ -56,6 +56,27 @@ def test_an_override_merges_into_its_section_and_means_the_same_in_a_sweep(tmp_p
         assert point.scenario == sc.with_overrides(simulation={"duration_s": 1.0, "seed": point.seed}), overrides
 
 
+def test_an_override_replaces_a_table_whole_and_refuses_what_contradicts_itself() -> None:
+    """A table by name (uncertainty.parameters, arm.prior.params) given as a mapping replaces the table; one
+    entry or field of it by its dotted path changes that alone; a prior given both forms is refused."""
+    box = Scenario().with_overrides(uncertainty={"parameters": {"a": {"pct": 10}, "L1_m": {"pct": 10}}})
+    assert list(box.with_overrides(uncertainty={"parameters": {"b": {"pct": 5}}}).uncertainty.parameters) == ["b"]
+    ranged = box.with_overrides(uncertainty={"parameters": {"a": {"range": [0.6, 0.65]}}}).uncertainty.parameters
+    assert list(ranged) == ["a"] and ranged["a"].range == (0.6, 0.65) and ranged["a"].pct is None
+    one = box.with_overrides(**{"uncertainty.parameters.a.pct": 5.0}).uncertainty.parameters
+    assert one["a"].pct == 5.0 and one["L1_m"].pct == 10.0
+    three = load_scenario(ROOT / "configs" / "three_link.yaml")
+    a1 = three.with_overrides(**{"arm.prior.params.a1.estimate": 0.5}).arm.prior.params["a1"]
+    assert a1.estimate == 0.5 and a1.offset_pct is None and a1.std == three.arm.prior.params["a1"].std
+    with pytest.raises(ScenarioError, match="give exactly one of 'estimate'"):
+        Scenario().with_overrides(prior={"a": {"offset_pct": 5.0, "estimate": 0.7}})
+    with pytest.raises(ScenarioError, match=r"plant\.q0_rad\.5: no such field or list element"):
+        Scenario().with_overrides(**{"plant.q0_rad.5": 1.0})
+    q0 = [0.0, 1.0]
+    assert Scenario().with_overrides(plant={"q0_rad": q0, "q0_rad.1": 1.2}).plant.q0_rad == (0.0, 1.2)
+    assert q0 == [0.0, 1.0]  # the caller's list is not changed
+
+
 @pytest.mark.parametrize("name", sorted(p.name for p in (ROOT / "configs").glob("*.yaml")))
 def test_config_files_load_and_round_trip(name: str) -> None:
     sc = load_scenario(ROOT / "configs" / name)
