@@ -456,12 +456,26 @@ def test_two_dask_workers_give_the_same_dataset_as_one_process(
 
 
 @pytest.mark.e2e  # an engine: a Dask cluster on 127.0.0.1
-def test_a_point_that_kills_its_workers_is_recorded_as_failed(
-    small: sweep.ResolvedSweep, tmp_path: Path, dask_cluster: Any
-) -> None:
-    from robustrack.executor import dask_executor
+def test_a_point_that_kills_its_workers_is_recorded_as_failed(small: sweep.ResolvedSweep, tmp_path: Path) -> None:
+    """The task of point 1 kills its worker; Dask retries it once (two deaths) on three workers.
 
-    with dask_executor(scheduler=dask_cluster.scheduler_address) as run:
+    A worker that dies while its nanny is still starting it is not restarted (distributed's Nanny logs "Failed
+    to restart worker"), so the retries of a killing task can leave a cluster with no worker, and a sweep
+    waiting on it for ever: with robustrack's 3 retries on 2 workers that happened once in 7 full runs on a
+    loaded machine. Two deaths on three workers always leave one.
+    """
+    import dask
+    import distributed
+
+    from robustrack.executor import WORKER_CONFIG, dask_executor
+
+    with (
+        dask.config.set({**WORKER_CONFIG, "distributed.scheduler.allowed-failures": 1}),
+        distributed.LocalCluster(
+            n_workers=3, threads_per_worker=1, processes=True, host="127.0.0.1", dashboard_address="127.0.0.1:0"
+        ) as cluster,
+        dask_executor(scheduler=cluster.scheduler_address) as run,
+    ):
         prog = sweep.run_sweep(small, tmp_path / "k.zarr", run.executor, fault={"kill_worker_at_point": 1})
     ds = sweep.open_store(tmp_path / "k.zarr")
     status = ds["point_status"].values
