@@ -231,8 +231,8 @@ def test_a_sweep_files_misspelt_key_and_path_get_the_closest_name(tmp_path: Path
     f.write_text("trails: 2\naxes:\n  - path: sensors.position.std_m\n    values: [0.01]\n")
     one_line_error(
         ["sweep", str(f), "--point", "0"],
-        f"{f}: trails: unknown field; did you mean 'trials'? (known: base, overrides, trials, seed, design, points, "
-        "axes, task_trial_steps, task_trials)",
+        f"{f}: trails: unknown field; did you mean 'trials'? (known: base, overrides, trials, seed, seeds, design, "
+        "points, axes, task_trial_steps, task_trials)",
     )
     f.write_text("overrides: {sensor: {}}\naxes:\n  - path: sensors.position.std_m\n    values: [0.01]\n")
     code, _, err = cli("sweep", str(f), "--point", "0")
