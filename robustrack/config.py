@@ -1139,21 +1139,36 @@ def merge_overrides(data: dict[str, Any], overrides: dict[str, Any], source: str
     return out
 
 
-def field_type(path: str) -> Any:
-    """The type of the scenario field at a dotted ``path`` (Optional and Annotated removed), or None if unknown.
+def resolve_path(path: str) -> tuple[Any, str | None]:
+    """The type of the scenario field at a dotted ``path`` (Optional and Annotated removed) and None, or None and
+    why the path names no field.
 
-    A table's entries (``uncertainty.at.a``) have its value type; a tuple's elements are not followed.
+    A table's entries (``uncertainty.at.a``: any name, the scenario's validation checks it) have its value type;
+    a tuple's element by its index (``plant.q0_rad.1``) is a field whose type is not followed (None).
     """
     model: Any = Scenario
-    for part in path.split(".") if path else ():
+    parts = path.split(".") if path else []
+    for i, part in enumerate(parts):
+        if getattr(model, "__origin__", None) is tuple or str(model).startswith("tuple"):
+            if not part.isdigit():
+                return None, f"'{'.'.join(parts[:i])}' is a list: index it by a number"
+            if i != len(parts) - 1:
+                return None, f"'{'.'.join(parts[: i + 1])}' is a number, not a section"
+            return None, None
         if get_origin(model) is dict:
             model = unwrap_annotation(get_args(model)[1])
             continue
         fields = getattr(model, "model_fields", None)
-        if not isinstance(model, type) or fields is None or part not in fields:
-            return None
+        if fields is None or part not in fields:
+            where = ".".join(parts[:i]) or "the scenario"
+            return None, f"no field '{part}' in {where}{did_you_mean(part, sorted(fields or ()))}"
         model = unwrap_annotation(fields[part].annotation)
-    return model
+    return model, None
+
+
+def field_type(path: str) -> Any:
+    """The type of the scenario field at a dotted ``path``, or None (see :func:`resolve_path`)."""
+    return resolve_path(path)[0]
 
 
 def unwrap_annotation(annotation: Any) -> Any:

@@ -32,7 +32,7 @@ from collections.abc import Callable, Iterator
 from concurrent.futures import FIRST_COMPLETED, Executor, Future, wait
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Annotated, Any, Literal, get_args, get_origin
+from typing import Annotated, Any, Literal
 
 import numpy as np
 import yaml
@@ -50,7 +50,7 @@ from robustrack.config import (
     name_problem,
     parse_yaml,
     read_text,
-    unwrap_annotation,
+    resolve_path,
     validate_scenario,
     wrong_kind,
 )
@@ -249,33 +249,9 @@ class ResolvedSweep:
 # --- paths into a scenario ------------------------------------------------------------------------------------
 
 
-def _field_of(model: Any, name: str) -> Any:
-    fields = getattr(model, "model_fields", None)
-    if fields is None or name not in fields:
-        return None, did_you_mean(name, sorted(fields or ()))
-    return fields[name].annotation, None
-
-
 def check_path(path: str) -> str | None:
     """None when ``path`` names a scenario field (tuple elements by index, 'plant.q0_rad.1'), else why not."""
-    model: Any = Scenario
-    parts = path.split(".")
-    for i, part in enumerate(parts):
-        if getattr(model, "__origin__", None) is tuple or str(model).startswith("tuple"):
-            if not part.isdigit():
-                return f"'{'.'.join(parts[:i])}' is a list: index it by a number"
-            if i != len(parts) - 1:
-                return f"'{'.'.join(parts[: i + 1])}' is a number, not a section"
-            return None
-        if get_origin(model) is dict:  # a mapping by name (uncertainty.at): the point's validation checks the name
-            model = unwrap_annotation(get_args(model)[1])
-            continue
-        annotation, known = _field_of(model, part)
-        if annotation is None:
-            where = ".".join(parts[:i]) or "the scenario"
-            return f"no field '{part}' in {where}{known}"
-        model = unwrap_annotation(annotation)
-    return None
+    return resolve_path(path)[1]
 
 
 # --- loading ----------------------------------------------------------------------------------------------
