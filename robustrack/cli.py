@@ -964,8 +964,6 @@ def _study_scenario(scenario: Path, duration: float | None, seed: int | None) ->
             sc = sc.with_overrides(simulation=overrides)
         except ScenarioError as exc:
             _fail(str(exc).replace("<overrides>", f"{scenario} with command-line overrides"))
-    if sc.arm is not None:  # Scenario refuses arm + uncertainty: the advice below would lead to that error
-        _fail(f"{scenario}: worst-case and sensitivity studies take the paper's 2-link plant, not an arm section yet")
     if sc.uncertainty is None:
         _fail(
             f"{scenario}: has no uncertainty section; add 'uncertainty: parameters:' listing the true parameters "
@@ -1328,16 +1326,26 @@ def worst_case_command(
         show(_worst_case_table(report))
         cert = report.get("certificate")
         if cert is not None:
-            show(
-                f"LMI certificate of K: {'covers' if cert['covered'] else 'does not cover'} the worst case (cover "
-                f"bound max ||F|| = {cert['cover_bound_at_worst']:.3g} there, {'<=' if cert['inside_cover'] else '>'} "
-                f"1; LMI {'feasible' if cert['lmi_feasible'] else 'infeasible'}); error-dynamics poles at the worst "
-                f"case: slowest {cert['poles_at_worst']['max_real']:.3g} 1/s, "
-                f"{100 * cert['poles_at_worst']['stable_fraction']:.4g} % of {cert['samples']} estimate samples stable"
-            )
+            show(_certificate_line(cert))
         show(f"replay: robustrack run {report['outputs']['scenario']}; results: {report['outputs']['store']}")
     if interrupt.requested():
         interrupt.hard_exit()
+
+
+def _certificate_line(cert: dict[str, Any]) -> str:
+    """worst-case's line on the LMI certificate at the worst case (the paper's cover, or an arm's polytopic LMI)."""
+    how = f"LMI {'feasible' if cert['lmi_feasible'] else 'infeasible'}"
+    if "inside_cover" in cert:
+        bound, side = cert["cover_bound_at_worst"], "<=" if cert["inside_cover"] else ">"
+        how = f"cover bound max ||F|| = {bound:.3g} there, {side} 1; {how}"
+    else:
+        how = f"polytopic {how} over the samples there"
+    poles = cert["poles_at_worst"]
+    return (
+        f"LMI certificate of K: {'covers' if cert['covered'] else 'does not cover'} the worst case ({how}); "
+        f"error-dynamics poles at the worst case: slowest {poles['max_real']:.3g} 1/s, "
+        f"{100 * poles['stable_fraction']:.4g} % of {cert['samples']} estimate samples stable"
+    )
 
 
 def _check_logs(out_dir: Path) -> None:

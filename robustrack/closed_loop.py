@@ -165,8 +165,8 @@ class TrialParams:
         std0 = layout.from_full(sc.prior_std())
         sensors = sensors_mod.from_scenario(sc, layout)
         std = {s.name: np.asarray(s.std, dtype=float) for s in sensors}
-        # The uncertainty section may give each trial its own joint and position noise std.
-        for name, v in zip(("joint", "position"), uncertainty.trial_noise_std(sc), strict=True):
+        # The uncertainty section may give each trial its own noise std of a sensor.
+        for name, v in uncertainty.trial_noise_std(sc).items():
             if name in std:
                 std[name] = np.multiply.outer(v, np.ones_like(std[name]))
         return cls(

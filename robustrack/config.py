@@ -21,6 +21,7 @@ import os
 import re
 import types
 from collections.abc import Iterable, Iterator, Sequence
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Annotated, Any, Literal, Union, get_args, get_origin
 
@@ -106,28 +107,9 @@ PATH_CHECK_POINTS = 2_000_001
 SEED_LIMIT = 2**63
 PARAM_NAMES = ("a", "b", "d", "L1", "L2")
 STATE_NAMES = ("q1", "q2", "w1", "w2", *PARAM_NAMES)
-#: Names an ``uncertainty`` section may vary: the grouped dynamic parameters (eq. 18), or the physical ones they
-#: are made of (not both), the link lengths (kinematics, and a, b when physical), and the sensors' noise stds.
-UNCERTAIN_GROUPED = ("a", "b", "d")
-UNCERTAIN_PHYSICAL = ("m1_kg", "m2_kg", "r1_m", "r2_m", "I1_kgm2", "I2_kgm2")
-UNCERTAIN_LENGTHS = ("L1_m", "L2_m")
-UNCERTAIN_NOISE = ("joint_std_rad", "position_std_m")
-UNCERTAIN_NAMES = (*UNCERTAIN_GROUPED, *UNCERTAIN_PHYSICAL, *UNCERTAIN_LENGTHS, *UNCERTAIN_NOISE)
-UNCERTAIN_UNITS = {
-    "a": "kg m^2",
-    "b": "kg m^2",
-    "d": "kg m^2",
-    "m1_kg": "kg",
-    "m2_kg": "kg",
-    "r1_m": "m",
-    "r2_m": "m",
-    "I1_kgm2": "kg m^2",
-    "I2_kgm2": "kg m^2",
-    "L1_m": "m",
-    "L2_m": "m",
-    "joint_std_rad": "rad",
-    "position_std_m": "m",
-}
+#: A sensor's noise-std field -> its unit; an ``uncertainty`` section names it ``<sensor>_<field>``
+#: (``joint_std_rad``, ``position_std_m``): ArmSpec.uncertain_units.
+NOISE_UNITS = {"std_rad": "rad", "std_m": "m", "std_rad_s": "rad/s"}
 
 
 def available_memory_bytes() -> int | None:
@@ -562,7 +544,10 @@ class Uncertainty(_Model):
     """
 
     parameters: dict[str, UncertainParam] = Field(
-        description="uncertain parameter -> its range: any of " + ", ".join(UNCERTAIN_NAMES)
+        description="uncertain parameter -> its range: the grouped parameters (the paper's a, b, d; an arm's base "
+        "parameters a1, b2, a2, ...) or the links' physical m1_kg, r1_m, I1_kgm2, m2_kg, ..., the lengths L1_m, ..., "
+        "and the sensors' noise stds joint_std_rad, position_std_m, tachometer_std_rad_s, orientation_std_rad "
+        "(3 links) (docs/robustness.md)"
     )
     at: dict[str, Num] | None = Field(
         None,
@@ -657,6 +642,105 @@ class Arm(_Model):
         if out:
             raise ValueError("; ".join(out))
         return self
+
+
+@dataclass(frozen=True)
+class ArmSpec:
+    """The one description of an arm that the rest of robustrack reads, whichever way the file gives it.
+
+    The paper's ``plant`` and ``prior`` sections and an ``arm`` section are both translated into it
+    (:meth:`Scenario.spec`): the true links, the model's parameter names and nominal values (the paper:
+    ``a, b, d, L1, L2`` from eq. 18; an n-link chain: its base parameters and lengths, docs/arm_model.md),
+    the initial state, the filter's prior and which parameters it estimates. Units: SI, angles [rad].
+    """
+
+    links: tuple[Link, ...]
+    names: tuple[str, ...]
+    nominal: tuple[float, ...]
+    q0: tuple[float, ...]
+    w0: tuple[float, ...]
+    prior_q: tuple[float, ...]
+    prior_q_std: tuple[float, ...]
+    prior_w: tuple[float, ...]
+    prior_w_std: tuple[float, ...]
+    param_priors: tuple[ParamPrior, ...]
+    estimated: tuple[str, ...]
+    noise_var: tuple[float, ...]
+    #: Where the file gives a parameter's prior, for messages: ``prior.`` or ``arm.prior.params.``.
+    prior_path: str
+
+    @property
+    def n(self) -> int:
+        return len(self.links)
+
+    @property
+    def grouped_names(self) -> tuple[str, ...]:
+        """The dynamics' base parameters (the paper: a, b, d), the first ``2n - 1`` model parameters."""
+        return self.names[: 2 * self.n - 1]
+
+    @classmethod
+    def from_plant(cls, plant: Plant, prior: Prior, tuning: FilterTuning) -> ArmSpec:
+        """The paper's 2-link arm of Table 2 with the prior of Table 5."""
+        p = plant
+        links = tuple(
+            Link(mass_kg=m, length_m=L, com_m=r, inertia_kgm2=i)
+            for m, L, r, i in ((p.m1_kg, p.L1_m, p.r1_m, p.I1_kgm2), (p.m2_kg, p.L2_m, p.r2_m, p.I2_kgm2))
+        )
+        return cls(
+            links, PARAM_NAMES, p.params(), p.q0_rad, p.w0_rad_s, prior.q_rad, prior.q_std_rad, prior.w_rad_s,
+            prior.w_std_rad_s, prior.param_priors(), tuple(tuning.estimated_params),
+            tuple(tuning.param_noise_var.values()), "prior.",
+        )  # fmt: skip
+
+    @classmethod
+    def from_arm(cls, arm: Arm) -> ArmSpec:
+        """An ``arm`` section's n-link chain and its prior."""
+        names, ch, pr, zeros = arm.names(), arm.chain(), arm.prior, (0.0,) * arm.n
+        nominal = tuple(float(v) for v in (*ch.base_parameters(), *ch.lengths))
+        return cls(
+            arm.links, names, nominal, arm.q0_rad, arm.w0_rad_s or zeros, pr.q_rad, pr.q_std_rad,
+            pr.w_rad_s or zeros, pr.w_std_rad_s, tuple(pr.params[n] for n in names),
+            names if arm.estimated_params is None else arm.estimated_params,
+            tuple(arm.param_noise_var.get(n, 1e-12) for n in names), "arm.prior.params.",
+        )  # fmt: skip
+
+    def uncertain_units(self, sensors: Sensors) -> dict[str, str]:
+        """The names an ``uncertainty`` section may vary for this arm -> their units, in order: the base
+        parameters (the paper: a, b, d), the links' physical parameters (``m1_kg``, ``r1_m``, ``I1_kgm2``, ...),
+        the lengths (``L1_m``, ...) and the noise std of each sensor the arm can carry (``joint_std_rad``, ...)."""
+        k = range(1, self.n + 1)
+        out = {n: "kg m^2" for n in self.grouped_names}
+        out |= {f"m{i}_kg": "kg" for i in k} | {f"r{i}_m": "m" for i in k} | {f"I{i}_kgm2": "kg m^2" for i in k}
+        out |= {f"L{i}_m": "m" for i in k}
+        for name, field in type(sensors).model_fields.items():
+            if name == "orientation" and self.n != 3:  # the pose task's orientation: a 3-link arm only
+                continue
+            for f in type(field.default).model_fields:
+                if f.startswith("std_"):
+                    out[f"{name}_{f}"] = NOISE_UNITS[f]
+        return out
+
+    def chain(self) -> Any:
+        """The nominal arm as a :class:`robustrack.chain.PlanarChain`."""
+        from robustrack.chain import PlanarChain
+
+        L = self.links
+        return PlanarChain(
+            [k.mass_kg for k in L], [k.length_m for k in L], [k.com_m for k in L], [k.inertia_kgm2 for k in L]
+        )
+
+    def physical_names(self) -> tuple[str, ...]:
+        """The links' masses, centre-of-mass distances and inertias, as an ``uncertainty`` section names them."""
+        k = range(1, self.n + 1)
+        return (*(f"m{i}_kg" for i in k), *(f"r{i}_m" for i in k), *(f"I{i}_kgm2" for i in k))
+
+    def physical_nominal(self) -> dict[str, float]:
+        """Nominal physical parameters and lengths of the links, by their uncertainty names."""
+        out: dict[str, float] = {}
+        for i, link in enumerate(self.links, start=1):
+            out |= {f"m{i}_kg": link.mass_kg, f"r{i}_m": link.com_m, f"I{i}_kgm2": link.inertia_kgm2}
+            out[f"L{i}_m"] = link.length_m
+        return out
 
 
 class Simulation(_Model):
@@ -850,16 +934,16 @@ class Scenario(_Model):
             out.append(
                 "filter: with an arm section give param_noise_var and estimated_params in arm (its parameter names)"
             )
-        if self.uncertainty is not None:
-            out.append("uncertainty: worst-case and sensitivity studies take the paper's 2-link plant, not an arm yet")
         return out
 
     def _check_controller(self) -> list[str]:
         K = np.asarray(self.controller.K, dtype=float)
-        n_task = 3 if self.arm is not None and self.arm.n == 3 else 2
+        n = self.n_joints
+        n_task = 3 if n == 3 else 2
         if K.shape != (n_task, 3 * n_task):
-            arm = f"a {self.arm.n}-link arm" if self.arm is not None else "the 2-link plant"
-            return [f"controller.K: {arm} has {n_task} task outputs, so K is {n_task}x{3 * n_task}; got {K.shape}"]
+            return [
+                f"controller.K: a {n}-link arm has {n_task} task outputs, so K is {n_task}x{3 * n_task}; got {K.shape}"
+            ]
         A, B0 = control.error_dynamics_matrices(n_task)
         poles = np.linalg.eigvals(A + B0 @ K)
         if np.max(poles.real) >= 0.0:
@@ -882,12 +966,10 @@ class Scenario(_Model):
         sim = self.simulation
         # Every step, up to a grid of PATH_CHECK_POINTS (the path is smooth: a finer one finds nothing more).
         t = np.linspace(0.0, sim.duration_s, min(sim.n_steps + 1, PATH_CHECK_POINTS))
-        path = self.reference.path()
-        # The plant's own lengths (uncertainty.at may be incomplete here: _check_uncertainty reports it).
-        L = np.asarray((self.plant.L1_m, self.plant.L2_m)) if self.arm is None else self.true_params()[-self.n_joints :]
-        r, what = reference.radius(t, path), "its radius"
-        if self.n_joints == 3:  # the wrist (joint 3) must reach: the end effector minus the last link along theta
-            r = np.linalg.norm(reference.wrist(t, path, L[2]), axis=-1)
+        # The nominal lengths (uncertainty.at may be incomplete here: _check_uncertainty reports it).
+        L = np.asarray(self.spec().nominal[-self.n_joints :])
+        r, what = self._reach_radius(t, L), "its radius"
+        if self.n_joints == 3:
             what = "the wrist's distance from the base (the pose with the last link along theta)"
         lo, hi = abs(L[0] - L[1]), L[0] + L[1]
         bad = np.flatnonzero((r <= lo) | (r >= hi))
@@ -899,9 +981,17 @@ class Scenario(_Model):
             ]
         return []
 
+    def _reach_radius(self, t: np.ndarray, L: np.ndarray) -> np.ndarray:
+        """What must stay in the annulus (|L1 - L2|, L1 + L2) along the path at times ``t`` (N,) [s]: the end
+        effector's distance from the base, or for 3 links the wrist's (the last link along theta), (N,) [m]."""
+        path = self.reference.path()
+        if self.n_joints == 3:
+            return np.linalg.norm(reference.wrist(t, path, L[2]), axis=-1)
+        return reference.radius(t, path)
+
     def _check_prior(self) -> list[str]:
         out = []
-        where = "arm.prior.params." if self.arm is not None else "prior."
+        where = self.spec().prior_path
         mean = self.prior_mean()[2 * self.n_joints :]
         for name, m in zip(self.model_param_names(), mean, strict=True):
             if m <= 0.0:
@@ -912,21 +1002,19 @@ class Scenario(_Model):
         unc = self.uncertainty
         if unc is None:
             return []
-        names = list(unc.parameters)
+        names, known, spec = list(unc.parameters), list(self.uncertain_units()), self.spec()
         if not names:
-            return ["uncertainty.parameters: lists no parameter; name at least one of " + ", ".join(UNCERTAIN_NAMES)]
-        unknown = [n for n in names if n not in UNCERTAIN_NAMES]
+            return ["uncertainty.parameters: lists no parameter; name at least one of " + ", ".join(known)]
+        unknown = [n for n in names if n not in known]
         if unknown:
-            return [
-                f"uncertainty.parameters.{n}: not an uncertain parameter" + did_you_mean(n, UNCERTAIN_NAMES)
-                for n in unknown
-            ]
-        grouped = [n for n in names if n in UNCERTAIN_GROUPED]
-        physical = [n for n in names if n in UNCERTAIN_PHYSICAL]
+            return [f"uncertainty.parameters.{n}: not an uncertain parameter" + did_you_mean(n, known) for n in unknown]
+        grouped = [n for n in names if n in spec.grouped_names]
+        physical = [n for n in names if n in spec.physical_names()]
         if grouped and physical:
             return [
-                f"uncertainty.parameters: {', '.join(grouped)} are made of {', '.join(physical)} (eq. 18): vary "
-                "either the grouped a, b, d or the physical masses, inertias and centre-of-mass distances"
+                f"uncertainty.parameters: {', '.join(grouped)} are made of {', '.join(physical)} (eq. 18, "
+                f"docs/arm_model.md): vary either the grouped {', '.join(spec.grouped_names)} or the physical "
+                "masses, inertias and centre-of-mass distances"
             ]
         out = []
         if unc.at is not None:
@@ -946,37 +1034,53 @@ class Scenario(_Model):
 
     def _check_box(self) -> list[str]:
         """Every point of the box a physical arm that reaches the path (checked at the box's corners)."""
-        names = list(self.uncertainty.parameters)  # type: ignore[union-attr]
-        b = self.uncertain_bounds()
-        corners = np.stack(np.meshgrid(*b, indexing="ij"), axis=-1).reshape(-1, len(names))
         from robustrack import uncertainty as unc_mod
 
-        p = unc_mod.true_params_at(self, corners)
-        a, bb, d, L1, L2 = p.T
-        out = []
-        if np.any(a * d - d**2 - bb**2 <= 0.0):
+        names, spec = list(self.uncertainty.parameters), self.spec()  # type: ignore[union-attr]
+        corners = np.stack(np.meshgrid(*self.uncertain_bounds(), indexing="ij"), axis=-1).reshape(-1, len(names))
+        p = np.unique(unc_mod.true_params_at(self, corners), axis=0)  # the noise stds' corners repeat the arm's
+        nb, out = 2 * spec.n - 1, []
+        if any(n in spec.grouped_names for n in names) and not unc_mod.positive_definite(p[:, :nb], p[:, nb:]):
             out.append(
                 "uncertainty.parameters: at a corner of the box the mass matrix is not positive definite for every "
-                "elbow angle (a d - d^2 - b^2 <= 0); narrow the ranges of a, b, d"
+                f"joint angle (2 links: a d - d^2 - b^2 <= 0); narrow the ranges of {', '.join(spec.grouped_names)}"
             )
         t = np.linspace(0.0, self.simulation.duration_s, min(self.simulation.n_steps + 1, 10_001))
-        r = reference.radius(t, self.reference.path())
-        if np.any(np.abs(L1 - L2) >= r.min()) or np.any(r.max() >= L1 + L2):
-            out.append(
-                f"uncertainty.parameters: at a corner of the box the path (radius {r.min():.4g} to {r.max():.4g} m) "
-                "leaves the arm's reachable annulus (|L1 - L2|, L1 + L2); narrow the ranges of L1_m, L2_m"
-            )
+        for L in np.unique(p[:, nb:], axis=0):
+            r = self._reach_radius(t, L)
+            if np.any(np.abs(L[0] - L[1]) >= r.min()) or np.any(r.max() >= L[0] + L[1]):
+                lengths = ", ".join(f"L{i}_m" for i in range(1, spec.n + 1))
+                return [
+                    *out,
+                    f"uncertainty.parameters: at a corner of the box the path ({r.min():.4g} to {r.max():.4g} m from "
+                    "the base) leaves the arm's reachable annulus (|L1 - L2|, L1 + L2); narrow the ranges of "
+                    + lengths,
+                ]
         return out
 
     # --- resolved numbers -------------------------------------------------
 
+    def spec(self) -> ArmSpec:
+        """The arm as robustrack reads it (:class:`ArmSpec`): the ``arm`` section's, or the paper's plant and prior
+        (the one place that tells the two forms of the file apart)."""
+        if self.arm is None:
+            return ArmSpec.from_plant(self.plant, self.prior, self.filter)
+        return ArmSpec.from_arm(self.arm)
+
+    def uncertain_units(self) -> dict[str, str]:
+        """The names this scenario's ``uncertainty`` section may vary -> their units (ArmSpec.uncertain_units)."""
+        return self.spec().uncertain_units(self.sensors)
+
     def uncertain_nominal(self) -> np.ndarray:
         """Nominal value of each uncertain parameter (k,), in the uncertainty section's order."""
-        a, b, d = self.plant.abd()
-        values = {"a": a, "b": b, "d": d, "joint_std_rad": self.sensors.joint.std_rad}
-        values["position_std_m"] = self.sensors.position.std_m
+        spec = self.spec()
+        values = dict(zip(spec.grouped_names, spec.nominal, strict=False)) | spec.physical_nominal()
+        for name in self.uncertain_units():
+            sensor, _, field = name.partition("_")
+            if field.startswith("std_"):
+                values[name] = getattr(getattr(self.sensors, sensor), field)
         names = list(self.uncertainty.parameters) if self.uncertainty is not None else []
-        return np.asarray([values[n] if n in values else getattr(self.plant, n) for n in names], dtype=float)
+        return np.asarray([values[n] for n in names], dtype=float)
 
     def uncertain_bounds(self) -> np.ndarray:
         """[low, high] of each uncertain parameter (k, 2)."""
@@ -991,66 +1095,50 @@ class Scenario(_Model):
 
     @property
     def n_joints(self) -> int:
-        return 2 if self.arm is None else self.arm.n
+        return self.spec().n
 
     def model_param_names(self) -> tuple[str, ...]:
         """The model's parameter vector: ``(a, b, d, L1, L2)`` for the paper's plant, an arm's base parameters
         and lengths otherwise."""
-        return PARAM_NAMES if self.arm is None else self.arm.names()
+        return self.spec().names
 
     def estimated_params(self) -> tuple[str, ...]:
         """The parameters the filter estimates, in state order."""
-        if self.arm is None:
-            return tuple(self.filter.estimated_params)
-        est = self.arm.estimated_params  # [] is none estimated, as filter.estimated_params: []
-        return self.arm.names() if est is None else est
+        return self.spec().estimated
 
     def param_noise_var(self) -> np.ndarray:
         """Random-walk variance per step of every model parameter (n_model,)."""
-        if self.arm is None:
-            return np.asarray(self.filter.param_noise_var.values(), dtype=float)
-        return np.asarray([self.arm.param_noise_var.get(n, 1e-12) for n in self.arm.names()], dtype=float)
+        return np.asarray(self.spec().noise_var, dtype=float)
 
     def initial_state(self) -> np.ndarray:
         """True initial plant state ``[q, w]`` (2n,) [rad, rad/s]."""
-        if self.arm is None:
-            return np.asarray([*self.plant.q0_rad, *self.plant.w0_rad_s], dtype=float)
-        w0 = self.arm.w0_rad_s or (0.0,) * self.arm.n
-        return np.asarray([*self.arm.q0_rad, *w0], dtype=float)
+        spec = self.spec()
+        return np.asarray([*spec.q0, *spec.w0], dtype=float)
 
     def true_params(self) -> np.ndarray:
-        """True model parameters (n_model,) (the paper: ``[a, b, d, L1, L2]``): the plant's (an arm's base
+        """True model parameters (n_model,) (the paper: ``[a, b, d, L1, L2]``): the nominal arm's (an arm's base
         parameters and lengths), or at ``uncertainty.at`` when given."""
-        if self.arm is not None:
-            ch = self.arm.chain()
-            return np.concatenate([ch.base_parameters(), np.asarray(ch.lengths)])
         if self.uncertainty is not None and self.uncertainty.at is not None:
             from robustrack import uncertainty as unc_mod
 
             x = [self.uncertainty.at[n] for n in self.uncertainty.parameters]
             return unc_mod.true_params_at(self, np.asarray([x], dtype=float))[0]
-        return np.asarray(self.plant.params(), dtype=float)
+        return np.asarray(self.spec().nominal, dtype=float)
 
     def prior_mean(self) -> np.ndarray:
-        """Initial estimate of [q, w] and of every model parameter (2n + n_model,), offsets resolved against the truth.
+        """Initial estimate of [q, w] and of every model parameter (2n + n_model,), offsets resolved against the
+        nominal arm (not a box point: docs/robustness.md).
 
         The paper's 9 states; the filter takes the entries of its layout (:meth:`StateLayout.from_full`).
         """
-        if self.arm is not None:
-            pr, truth = self.arm.prior, self.true_params()
-            params = [pr.params[n].mean(t) for n, t in zip(self.arm.names(), truth, strict=True)]
-            return np.asarray([*pr.q_rad, *(pr.w_rad_s or (0.0,) * self.arm.n), *params], dtype=float)
-        params = [p.mean(t) for p, t in zip(self.prior.param_priors(), self.plant.params(), strict=True)]
-        return np.asarray([*self.prior.q_rad, *self.prior.w_rad_s, *params], dtype=float)
+        spec = self.spec()
+        params = [p.mean(t) for p, t in zip(spec.param_priors, spec.nominal, strict=True)]
+        return np.asarray([*spec.prior_q, *spec.prior_w, *params], dtype=float)
 
     def prior_std(self) -> np.ndarray:
         """Initial standard deviations of [q, w] and of every model parameter (2n + n_model,), as :meth:`prior_mean`."""
-        if self.arm is not None:
-            pr = self.arm.prior
-            stds = [pr.params[n].std for n in self.arm.names()]
-            return np.asarray([*pr.q_std_rad, *pr.w_std_rad_s, *stds], dtype=float)
-        stds = [p.std for p in self.prior.param_priors()]
-        return np.asarray([*self.prior.q_std_rad, *self.prior.w_std_rad_s, *stds], dtype=float)
+        spec = self.spec()
+        return np.asarray([*spec.prior_q_std, *spec.prior_w_std, *(p.std for p in spec.param_priors)], dtype=float)
 
     def with_overrides(self, **sections: Any) -> Scenario:
         """A re-validated copy with some fields replaced, e.g. ``simulation={"trials": 10}``.

@@ -60,13 +60,9 @@ CASES = {
     "worst": "worst case",
     "nominal": "nominal plant",
 }
-#: An uncertainty section's names (robustrack.config.UNCERTAIN_NAMES) that are not a parameter's symbol.
-UNCERTAIN_TEXT = {
-    "joint_std_rad": "joint noise std",
-    "position_std_m": "position noise std",
-    "I1_kgm2": "$I_{1}$",
-    "I2_kgm2": "$I_{2}$",
-}
+#: An uncertainty section's names (robustrack.config.ArmSpec.uncertain_units) that are not a parameter's symbol:
+#: a sensor's noise std, and a link's inertia.
+UNCERTAIN_PATTERNS = ((re.compile(r"([a-z]+)_std_[a-z_]+"), r"\1 noise std"), (re.compile(r"I(\d+)_kgm2"), r"$I_{\1}$"))
 
 #: The shipped sweeps' named axes: (words, unit or None).
 AXES: dict[str, tuple[str, str | None]] = {
@@ -100,8 +96,9 @@ def param(name: str) -> str:
 def uncertain(name: str) -> str:
     """An uncertain parameter (an uncertainty section's name) in words: 'L1_m' -> '$L_1$', 'joint_std_rad' ->
     'joint noise std'; the unit is left out (it is the axis's or the table's)."""
-    if name in UNCERTAIN_TEXT:
-        return UNCERTAIN_TEXT[name]
+    for pattern, text in UNCERTAIN_PATTERNS:
+        if pattern.fullmatch(name):
+            return pattern.sub(text, name)
     stem, _, suffix = name.rpartition("_")
     return param(stem) if stem and suffix.lower() in _SUFFIX_UNITS else param(name) if "_" not in name else case(name)
 

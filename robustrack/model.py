@@ -99,6 +99,12 @@ class TwoLink(ArmModel):
         """The plant state ``[q, w]`` (..., 4) after ``dt`` [s] under torque ``u`` held constant."""
         return arm.rk4_step(x, u, beta, dt, substeps)
 
+    def base_parameters(self, masses: Array, lengths: Array, com: Array, inertias: Array) -> Array:
+        """``[a, b, d]`` (..., 3) [kg m^2] from the links' physical parameters, each (..., 2): eq. (18)."""
+        m, r, i, L = masses, com, inertias, lengths
+        a, b, d = arm.abd_from_physical(L[..., 0], r[..., 0], r[..., 1], m[..., 0], m[..., 1], i[..., 0], i[..., 1])
+        return stack([a, b, d], axis=-1)
+
     def forward_kinematics(self, q: Array, lengths: Array) -> Array:
         return arm.forward_kinematics(q, lengths)
 
@@ -138,6 +144,10 @@ class Chain(ArmModel):
             return stack([*(w[..., k] for k in range(n)), *(dw[..., k] for k in range(n))], axis=-1)
 
         return rk4(deriv, x, dt, substeps)
+
+    def base_parameters(self, masses: Array, lengths: Array, com: Array, inertias: Array) -> Array:
+        """``beta`` (..., 2n - 1) [kg m^2] from the links' physical parameters, each (..., n) (docs/arm_model.md)."""
+        return chain.base_parameters(masses, lengths, com, inertias)
 
     def forward_kinematics(self, q: Array, lengths: Array) -> Array:
         return chain.forward_kinematics(q, lengths, self.task)

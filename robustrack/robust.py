@@ -23,7 +23,7 @@ from typing import Any
 import numpy as np
 
 from robustrack import interrupt, sensitivity, uncertainty
-from robustrack.config import PARAM_NAMES, Scenario, did_you_mean
+from robustrack.config import Scenario, did_you_mean
 from robustrack.eta import ScheduleEta
 from robustrack.metrics import METRICS, PARAM_METRICS, POSE_ONLY
 
@@ -331,10 +331,9 @@ def _units(metric: str) -> tuple[str, str]:
 
 def evaluation_vars(sc: Scenario, ev: Evaluation) -> tuple[dict[str, Any], dict[str, Any]]:
     """The design's variables (point, seed) and coordinates, as in a sweep store."""
-    from robustrack.config import UNCERTAIN_UNITS
     from robustrack.store import FAILURE_FLAGS
 
-    names = uncertainty.names(sc)
+    names, param_units = uncertainty.names(sc), sc.uncertain_units()
     data: dict[str, Any] = {
         "X": (("point", "param"), ev.X, {"long_name": "the point's true value of each uncertain parameter"}),
         "failure": (
@@ -345,7 +344,10 @@ def evaluation_vars(sc: Scenario, ev: Evaluation) -> tuple[dict[str, Any], dict[
         "true_params": (
             ("point", "abdL"),
             uncertainty.true_params_at(sc, ev.X),
-            {"long_name": "the point's true a, b, d [kg m^2], L1, L2 [m]"},
+            {
+                "long_name": "the point's true model parameters (coordinate abdL: the paper's a, b, d [kg m^2], L1, L2 "
+                "[m]; an arm's base parameters [kg m^2] and lengths [m])"
+            },
         ),
     }
     for j, m in enumerate(ev.metrics):
@@ -356,8 +358,8 @@ def evaluation_vars(sc: Scenario, ev: Evaluation) -> tuple[dict[str, Any], dict[
         "seed_index": np.arange(len(ev.seeds)),
         "seed": (("seed_index",), ev.seeds, {"long_name": "noise seed, the same for every point (CRN)"}),
         "param": list(names),
-        "param_units": (("param",), [UNCERTAIN_UNITS[n] for n in names]),
-        "abdL": list(PARAM_NAMES),
+        "param_units": (("param",), [param_units[n] for n in names]),
+        "abdL": list(sc.model_param_names()),
         "lower": (("param",), sc.uncertain_bounds()[:, 0]),
         "upper": (("param",), sc.uncertain_bounds()[:, 1]),
     }
@@ -659,6 +661,8 @@ def certificate_at(sc: Scenario, x: np.ndarray, n: int = 2000, seed: int = 0) ->
     """
     from robustrack import gain
 
+    if sc.n_joints != 2:
+        return _chain_certificate_at(sc, x, n, seed)
     K = np.asarray(sc.controller.K, dtype=float)
     nominal = uncertainty.at_scenario(sc, sc.uncertain_nominal())
     cover = gain.fit_cover(gain.sample_uncertainty(nominal, n, seed).I_tilde, check=False)
@@ -674,6 +678,32 @@ def certificate_at(sc: Scenario, x: np.ndarray, n: int = 2000, seed: int = 0) ->
         "lmi_feasible": bool(cert["feasible"]),
         "lmi_margin": cert["margin"],
         "covered": bool(inside and cert["feasible"]),
+        "poles_at_worst": {k: poles[k] for k in ("max_real", "fastest", "min_damping", "stable_fraction")},
+        "samples": n,
+    }
+
+
+def _chain_certificate_at(sc: Scenario, x: np.ndarray, n: int, seed: int) -> dict[str, Any]:
+    """An n >= 3 arm's certificate at box point ``x``: synth-gain's polytopic LMI for an arm
+    (:func:`robustrack.gain.certify_polytopic`) over ``I~`` samples with the truth at ``x``, the estimates in the
+    prior's box, joints 2..n over the path's ranges; and the poles of ``A + B(I~) K`` there."""
+    from robustrack import gain, model
+
+    K = np.asarray(sc.controller.K, dtype=float)
+    center, half = gain.estimate_box(sc)
+    truth = uncertainty.true_params_at(sc, np.atleast_2d(x))[0]
+    ranges = gain.path_joint_ranges(sc)
+    task = model.from_scenario(sc).task
+    s = gain.sample_chain_uncertainty(
+        sc.spec().chain(), task, ranges, n, seed, hat_center=center, hat_half=half, true_params=truth
+    )
+    cert = gain.certify_polytopic(K, s.I_tilde, bisect=False)
+    poles = gain.pole_stats(gain.pole_cloud(K, s.I_tilde), K)
+    return {
+        "method": "polytopic LMI over the samples at the worst case (synth-gain's certificate for an arm)",
+        "lmi_feasible": bool(cert["feasible"]),
+        "lmi_margin": cert["margin"],
+        "covered": bool(cert["feasible"]),
         "poles_at_worst": {k: poles[k] for k in ("max_real", "fastest", "min_damping", "stable_fraction")},
         "samples": n,
     }

@@ -1,11 +1,12 @@
 """A scenario's uncertainty box: its points as true parameters and noise levels, and draws from it.
 
 A point ``x`` (k,) gives a value to each uncertain parameter of the scenario's ``uncertainty`` section, in
-its order (robustrack.config.Uncertainty). The closed loop needs the true ``[a, b, d, L1, L2]``
-(:func:`true_params_at`: grouped values directly, physical ones through eq. 18, the others the plant's) and
-the sensors' noise stds (:func:`noise_std_at`). Draws (:func:`sample`) map uniform numbers of each trial's
-truth stream through each parameter's inverse CDF (:func:`from_unit`), so trial k's truth depends only on
-its seed, as without the section.
+its order (robustrack.config.Uncertainty), for any arm (robustrack.config.ArmSpec names them). The closed loop
+needs the true model parameters (:func:`true_params_at`: the paper's ``[a, b, d, L1, L2]``, an n-link chain's
+base parameters and lengths; grouped values directly, physical ones through the model's own map, eq. 18 for
+the paper's arm, the others the nominal arm's) and the sensors' noise stds (:func:`noise_std_at`). Draws
+(:func:`sample`) map uniform numbers of each trial's truth stream through each parameter's inverse CDF
+(:func:`from_unit`), so trial k's truth depends only on its seed, as without the section.
 """
 
 from __future__ import annotations
@@ -15,20 +16,26 @@ from typing import Any
 import numpy as np
 from scipy import stats
 
-from robustrack import arm
-from robustrack.config import UNCERTAIN_GROUPED, UNCERTAIN_PHYSICAL, Scenario
+from robustrack import chain
+from robustrack import model as model_mod
+from robustrack.config import Scenario
 
 __all__ = [
     "at_scenario",
     "from_unit",
     "names",
+    "noise_names",
     "noise_std_at",
     "points",
+    "positive_definite",
     "sample",
     "trial_noise_std",
     "true_params_at",
     "varies_noise",
 ]
+
+#: Joint-angle grid (per joint 2..n) on which an n >= 3 chain's mass matrix is checked positive definite.
+PD_GRID = 24
 
 
 def names(sc: Scenario) -> tuple[str, ...]:
@@ -42,40 +49,60 @@ def _columns(sc: Scenario, X: np.ndarray) -> dict[str, np.ndarray]:
 
 
 def true_params_at(sc: Scenario, X: np.ndarray) -> np.ndarray:
-    """True ``[a, b, d, L1, L2]`` (N, 5) at the box points ``X`` (N, k)."""
+    """True model parameters (N, n_model) at the box points ``X`` (N, k) (the paper: ``[a, b, d, L1, L2]``).
+
+    Listed grouped (base) parameters are taken as they are; otherwise any listed physical parameter or length
+    gives the base parameters through the arm model's map (eq. 18 for the paper's arm); the rest are nominal.
+    """
     X = np.atleast_2d(np.asarray(X, dtype=float))
-    col = _columns(sc, X)
-    p = sc.plant
-    N = X.shape[0]
+    col, spec, N = _columns(sc, X), sc.spec(), X.shape[0]
+    nominal = spec.physical_nominal()
 
-    def get(name: str) -> np.ndarray:
-        return col[name] if name in col else np.full(N, float(getattr(p, name)))
+    def get(*keys: str) -> np.ndarray:
+        return np.stack([col[k] if k in col else np.full(N, nominal[k]) for k in keys], axis=1)
 
-    L1, L2 = get("L1_m"), get("L2_m")
-    if any(n in col for n in UNCERTAIN_GROUPED):
-        a0, b0, d0 = p.abd()
-        abd = [col.get(n, np.full(N, v)) for n, v in zip(UNCERTAIN_GROUPED, (a0, b0, d0), strict=True)]
-    elif any(n in col for n in (*UNCERTAIN_PHYSICAL, "L1_m")):
-        physical = (get(n) for n in ("r1_m", "r2_m", "m1_kg", "m2_kg", "I1_kgm2", "I2_kgm2"))
-        abd = list(arm.abd_from_physical(L1, *physical))
+    k = range(1, spec.n + 1)
+    L = get(*(f"L{i}_m" for i in k))
+    grouped, beta0 = spec.grouped_names, spec.nominal[: 2 * spec.n - 1]
+    if any(n in col for n in grouped):
+        beta = np.stack([col[n] if n in col else np.full(N, v) for n, v in zip(grouped, beta0, strict=True)], axis=1)
+    elif any(n in col for n in (*spec.physical_names(), *(f"L{i}_m" for i in k))):
+        masses, com, inertias = (get(*(f"{s}{i}_{u}" for i in k)) for s, u in (("m", "kg"), ("r", "m"), ("I", "kgm2")))
+        beta = model_mod.from_scenario(sc).base_parameters(masses, L, com, inertias)
     else:
-        abd = [np.full(N, v) for v in p.abd()]
-    return np.stack([*abd, L1, L2], axis=1)
+        beta = np.broadcast_to(np.asarray(beta0, dtype=float), (N, len(beta0)))
+    return np.concatenate([beta, L], axis=1)
 
 
-def noise_std_at(sc: Scenario, X: np.ndarray) -> np.ndarray:
-    """Joint [rad] and position [m] noise stds (N, 2) at the box points ``X`` (N, k)."""
-    X = np.atleast_2d(np.asarray(X, dtype=float))
+def positive_definite(beta: np.ndarray, lengths: np.ndarray) -> bool:
+    """Whether the mass matrix of every arm ``beta`` (N, 2n - 1) [kg m^2], ``lengths`` (N, n) [m] is positive
+    definite at every joint angle: for 2 links the closed form ``a d - d^2 - b^2 > 0`` (and ``d > 0``), beyond on a
+    grid of :data:`PD_GRID` angles per joint 2..n (M does not depend on q1)."""
+    n = lengths.shape[-1]
+    if n == 2:
+        a, b, d = beta.T
+        return bool(np.all(a * d - d**2 - b**2 > 0.0) and np.all(d > 0.0))
+    grid = np.linspace(-np.pi, np.pi, PD_GRID, endpoint=False)
+    q = np.stack(np.meshgrid(*([grid] * (n - 1)), indexing="ij"), axis=-1).reshape(-1, n - 1)
+    q = np.concatenate([np.zeros((q.shape[0], 1)), q], axis=1)
+    M = chain.mass_matrix(q[:, None, :], beta[None], lengths[None])  # (G, N, n, n)
+    return bool(np.all(np.linalg.eigvalsh(M)[..., 0] > 0.0))
+
+
+def noise_names(sc: Scenario) -> tuple[str, ...]:
+    """The sensors' noise-std names an uncertainty section may list (``joint_std_rad``, ``position_std_m``, ...)."""
+    return tuple(n for n in sc.uncertain_units() if "_std_" in n)
+
+
+def noise_std_at(sc: Scenario, X: np.ndarray) -> dict[str, np.ndarray]:
+    """Sensor -> its noise std (N,) [its unit] at the box points ``X`` (N, k), for each sensor the section varies."""
     col = _columns(sc, X)
-    N = X.shape[0]
-    joint = col.get("joint_std_rad", np.full(N, sc.sensors.joint.std_rad))
-    pos = col.get("position_std_m", np.full(N, sc.sensors.position.std_m))
-    return np.stack([joint, pos], axis=1)
+    return {n.partition("_")[0]: col[n] for n in noise_names(sc) if n in col}
 
 
 def varies_noise(sc: Scenario) -> bool:
     """Whether the section lists a sensor noise std."""
-    return any(n in names(sc) for n in ("joint_std_rad", "position_std_m"))
+    return any(n in names(sc) for n in noise_names(sc))
 
 
 def from_unit(sc: Scenario, U: np.ndarray) -> np.ndarray:
@@ -113,14 +140,14 @@ def points(sc: Scenario) -> np.ndarray:
     return sample(sc)
 
 
-def trial_noise_std(sc: Scenario) -> tuple[np.ndarray, np.ndarray]:
-    """The trials' joint and position noise stds: shared () arrays, or (T,) when the section varies them."""
+def trial_noise_std(sc: Scenario) -> dict[str, np.ndarray]:
+    """Sensor -> the trials' noise std of each sensor the section varies: shared () under truth 'fixed', else (T,)."""
     if not varies_noise(sc):
-        return np.asarray(sc.sensors.joint.std_rad, dtype=float), np.asarray(sc.sensors.position.std_m, dtype=float)
+        return {}
     stds = noise_std_at(sc, points(sc))
     if sc.simulation.truth == "fixed":
-        return np.asarray(stds[0, 0]), np.asarray(stds[0, 1])
-    return stds[:, 0].copy(), stds[:, 1].copy()
+        return {n: np.asarray(v[0]) for n, v in stds.items()}
+    return {n: v.copy() for n, v in stds.items()}
 
 
 def at_scenario(sc: Scenario, x: np.ndarray, trials: int | None = None, seed: int | None = None) -> Scenario:

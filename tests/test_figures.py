@@ -23,7 +23,7 @@ from typer.testing import CliRunner
 
 from robustrack import labels, plot, plot_robust, plot_sweep, store, sweep
 from robustrack.cli import app
-from robustrack.config import UNCERTAIN_NAMES, Scenario, load_scenario
+from robustrack.config import Scenario, load_scenario
 from robustrack.log import read_log, read_pole_cloud
 from robustrack.metrics import METRICS
 from robustrack.runner import execute
@@ -279,7 +279,8 @@ def test_labels_in_words_with_units() -> None:
     assert labels.tex_unit("m/s^2") == "m/s$^{2}$" and labels.tex_unit("1") == "-"
     for name in METRICS:  # a new metric needs its words here
         assert name in labels.METRIC_TEXT and labels.metric_unit(name) == METRICS[name][0]
-    for name in UNCERTAIN_NAMES:
+    arms = (Scenario(), load_scenario(ROOT / "configs" / "three_link.yaml"))
+    for name in {n for sc in arms for n in sc.uncertain_units()}:  # every name an uncertainty section may give
         assert not CODE_NAME.search(_words(labels.uncertain(name))), name
 
 

@@ -63,9 +63,9 @@ def test_no_or_empty_uncertainty_section_gives_one_line_and_exit_2(tmp_path: Pat
 
 
 @pytest.mark.parametrize("command", ["sensitivity", "worst-case"])
-def test_an_arm_scenario_is_refused_in_one_line(command: str) -> None:
-    """Not 'add an uncertainty section', which an arm scenario then refuses."""
-    one_error(cli(command, str(ROOT / "configs" / "three_link.yaml")), "not an arm section yet")
+def test_an_arm_scenario_without_a_box_is_told_to_add_one(command: str) -> None:
+    """The advice an arm scenario can follow (the 3-link arm takes an uncertainty section of its own names)."""
+    one_error(cli(command, str(ROOT / "configs" / "three_link.yaml")), "has no uncertainty section")
 
 
 def test_sensitivity_option_errors(study: Path, tmp_path: Path) -> None:
@@ -164,6 +164,38 @@ def test_worst_case_on_the_paper_beats_random_and_its_yaml_replays_the_number(tm
     assert cert["covered"] == (cert["inside_cover"] and cert["lmi_feasible"]) and cert["cover_bound_at_worst"] > 0
     for name in ("convergence.png", "tracking.png"):
         assert (out / name).read_bytes()[:4] == b"\x89PNG"
+
+
+def test_both_studies_take_the_3_link_arm_in_its_own_names(tmp_path: Path) -> None:
+    """configs/robustness/three_link.yaml (masses and lengths +- 10 %), 0.5 s, one seed: the worst case replays
+    bit for bit, and each stored point's truth is the base parameters of a PlanarChain built with its links."""
+    import xarray as xr
+
+    from robustrack.chain import PlanarChain
+    from robustrack.config import load_scenario
+
+    study, out = ROOT / "configs" / "robustness" / "three_link.yaml", tmp_path / "wc"
+    common = ["--duration", "0.5", "--seeds", "1", "--metric", "tracking_error_max_m", "--json"]
+    res = cli("worst-case", str(study), *common, "--budget", "24", "--out", str(out))
+    assert res.returncode == 0, res.stderr
+    report = json.loads(res.stdout)
+    worst, nominal = report["worst"], report["nominal"]
+    assert list(worst["parameters"]) == ["m1_kg", "m2_kg", "m3_kg", "L1_m", "L2_m", "L3_m"]
+    assert report["corners"]["points"] == 64 and worst["metric"] > nominal["metric"]
+    assert np.allclose(report["bounds"], [[0.9 * v, 1.1 * v] for v in (1.0, 0.8, 0.5, 0.5, 0.4, 0.25)])
+    again = json.loads(cli("run", str(out / "worst.yaml"), "--json", "--no-log").stdout)
+    assert again["summary"]["tracking_error_max_m"]["mean"] == worst["metric"]
+    cert = report["certificate"]
+    assert cert["method"].startswith("polytopic") and cert["covered"] == cert["lmi_feasible"]
+    res = cli("sensitivity", str(study), *common, "--n", "2", "--out", str(tmp_path / "sens"))
+    assert res.returncode == 0, res.stderr
+    for store in (out / "worst_case.zarr", tmp_path / "sens" / "sensitivity.zarr"):
+        ds = xr.open_zarr(store)
+        assert list(ds["abdL"].values) == list(load_scenario(study).model_param_names())
+        for x, truth in zip(ds["X"].values[:12], ds["true_params"].values[:12], strict=True):
+            m, L = x[:3], x[3:]
+            links = PlanarChain(m, L, (0.25, 0.2, 0.125), (0.0208333, 0.0106667, 0.0026042))
+            assert np.allclose(truth, [*links.base_parameters(), *L], rtol=1e-14, atol=0)
 
 
 @pytest.fixture(scope="module")

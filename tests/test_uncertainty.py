@@ -2,15 +2,18 @@
 
 from __future__ import annotations
 
+from pathlib import Path
+
 import numpy as np
 import pytest
 import yaml
 from scipy import stats
 
-from robustrack import arm, robust, runner, simulate, uncertainty
-from robustrack.config import Scenario, ScenarioError, validate_scenario
+from robustrack import arm, chain, robust, runner, simulate, uncertainty
+from robustrack.config import Scenario, ScenarioError, load_scenario, validate_scenario
 
 pytestmark = pytest.mark.unit
+ROOT = Path(__file__).resolve().parents[1]
 
 PCT10 = {n: {"pct": 10} for n in ("a", "b", "d", "L1_m", "L2_m")}
 
@@ -93,7 +96,8 @@ def test_a_box_point_written_as_yaml_loads_back_to_the_same_numbers() -> None:
     x = uncertainty.points(sc)[2]
     replay = validate_scenario(yaml.safe_load(uncertainty.at_scenario(sc, x).to_yaml()))
     assert np.array_equal(replay.true_params(), simulate.sample_truth(sc)[2])
-    assert float(uncertainty.trial_noise_std(replay)[1]) == uncertainty.trial_noise_std(sc)[1][2]
+    assert float(uncertainty.trial_noise_std(replay)["position"]) == uncertainty.trial_noise_std(sc)["position"][2]
+    assert set(uncertainty.trial_noise_std(sc)) == {"position"}  # the joint noise is not in the box
 
 
 def test_a_design_in_one_batch_equals_each_point_run_alone_as_a_plain_scenario() -> None:
@@ -124,3 +128,99 @@ def test_groups_bound_the_tasks_and_keep_every_point_once() -> None:
     assert [i for g in groups for i in g] == list(range(1000))
     assert max(len(g) for g in groups) * 4 <= robust.TASK_TRIALS and len(groups) >= 4
     assert len(robust._groups(10, 4, workers=8)) == 1  # not cut below MIN_TASK_TRIALS
+
+
+# --- any arm: the 3-link arm's names (configs/three_link.yaml) -------------------------------------------------
+
+
+def three_link(parameters: dict, **sections: dict) -> Scenario:
+    data = load_scenario(ROOT / "configs" / "three_link.yaml").model_dump(mode="json")
+    for name in ("plant", "prior"):
+        data.pop(name)
+    for name in ("param_noise_var", "estimated_params"):
+        data["filter"].pop(name)
+    data["uncertainty"] = {"parameters": parameters}
+    for key, value in sections.items():
+        data[key] = {**data.get(key, {}), **value}
+    return validate_scenario(data)
+
+
+def test_an_arms_physical_box_enters_through_its_own_chain() -> None:
+    """Each point's truth equals the base parameters of a PlanarChain built with that point's links."""
+    params = {"m2_kg": {"pct": 20}, "r3_m": {"pct": 10}, "I1_kgm2": {"pct": 30}, "L2_m": {"pct": 5}}
+    sc = three_link(params, simulation={"truth": "sampled", "trials": 20})
+    X, truth = uncertainty.points(sc), simulate.sample_truth(sc)
+    for (m2, r3, i1, l2), t in zip(X, truth, strict=True):  # the links of configs/three_link.yaml
+        ch = chain.PlanarChain((1.0, m2, 0.5), (0.5, l2, 0.25), (0.25, 0.2, r3), (i1, 0.0106667, 0.0026042))
+        assert np.allclose(t, [*ch.base_parameters(), *ch.lengths], rtol=1e-14, atol=0)
+    assert sc.model_param_names() == ("a1", "b2", "a2", "b3", "a3", "L1", "L2", "L3")
+    # The filter's prior is resolved against the nominal arm, not the box point.
+    assert np.array_equal(sc.prior_mean(), load_scenario(ROOT / "configs" / "three_link.yaml").prior_mean())
+
+
+def test_an_arms_base_parameters_vary_directly_and_the_rest_stay_nominal() -> None:
+    sc = three_link({"b3": {"pct": 3}, "L3_m": {"pct": 5}}, uncertainty={"at": {"b3": 0.0255, "L3_m": 0.26}})
+    base = load_scenario(ROOT / "configs" / "three_link.yaml").true_params()
+    assert np.array_equal(sc.true_params(), [*base[:3], 0.0255, base[4], 0.5, 0.4, 0.26])
+
+
+@pytest.mark.parametrize(
+    ("parameters", "message"),
+    [
+        ({"a": {"pct": 10}}, r"parameters.a: not an uncertain parameter; did you mean 'a\d'\? \(known: a1, b2, "),
+        ({"m4_kg": {"pct": 10}}, "not an uncertain parameter"),
+        ({"a1": {"pct": 5}, "m1_kg": {"pct": 5}}, "vary either the grouped a1, b2, a2, b3, a3"),
+        # Slender rods are near the edge of what is physical: +-10 % on each base parameter on its own is not.
+        ({n: {"pct": 10} for n in ("a1", "b2", "a2", "b3", "a3")}, "not positive definite"),
+        ({"L3_m": {"range": [0.2, 0.6]}}, "narrow the ranges of L1_m, L2_m, L3_m"),
+    ],
+)
+def test_an_arms_bad_sections_name_the_field(parameters: dict, message: str) -> None:
+    with pytest.raises(ScenarioError, match=message):
+        three_link(parameters)
+
+
+def test_orientation_noise_is_a_name_of_the_3_link_arm_only() -> None:
+    assert "orientation_std_rad" in three_link({"L1_m": {"pct": 1}}).uncertain_units()
+    with pytest.raises(ScenarioError, match="orientation_std_rad: not an uncertain parameter"):
+        scenario({"orientation_std_rad": {"pct": 10}})
+
+
+def test_the_3_link_mass_matrix_check_agrees_with_a_finer_grid() -> None:
+    """Against the smallest eigenvalue of M on a grid 4 times finer, at corners of +-10 % and +-5 %."""
+    base, L = chain.PlanarChain.three_link().base_parameters(), np.array([0.5, 0.4, 0.25])
+    grid = np.linspace(-np.pi, np.pi, 96, endpoint=False)
+    q = np.stack(np.meshgrid(grid, grid, indexing="ij"), axis=-1).reshape(-1, 2)
+    q = np.concatenate([np.zeros((len(q), 1)), q], axis=1)
+    for signs, pct in [((-1, 1, -1, 1, -1), 10), ((-1, 1, -1, 1, -1), 5), ((1, 1, 1, 1, 1), 10)]:
+        beta = base * (1 + np.asarray(signs) * pct / 100)
+        fine = np.linalg.eigvalsh(chain.mass_matrix(q, beta, L))[:, 0].min() > 0
+        assert uncertainty.positive_definite(beta[None], L[None]) == fine, (signs, pct)
+    assert not uncertainty.positive_definite((base * [0.9, 1.1, 0.9, 1.1, 0.9])[None], L[None])
+
+
+def test_an_arm_design_in_one_batch_equals_each_point_run_alone_as_a_plain_arm() -> None:
+    """Points of a mass, a length and the orientation noise against arm scenarios that set those fields."""
+    params = {"m3_kg": {"pct": 20}, "L2_m": {"pct": 5}, "orientation_std_rad": {"pct": 50}}
+    sensors = {"orientation": {"enabled": True}}
+    sc = three_link(params, sensors=sensors, simulation={"duration_s": 0.3, "seed": 2})
+    X = uncertainty.from_unit(sc, np.array([[0.1, 0.9, 0.3], [0.8, 0.0, 1.0]]))
+    metrics = ("tracking_error_max_m", "param_error_final_b3")
+    ev = robust.evaluate(sc, X, metrics, seeds=2)
+    for i, (m3, L2, std) in enumerate(X):
+        data = load_scenario(ROOT / "configs" / "three_link.yaml").model_dump(mode="json")
+        data = {k: data[k] for k in ("arm", "controller", "filter", "reference")}
+        for name in ("param_noise_var", "estimated_params"):
+            data["filter"].pop(name)
+        data["arm"]["links"][2]["mass_kg"], data["arm"]["links"][1]["length_m"] = m3, L2
+        data["sensors"] = {"orientation": {"enabled": True, "std_rad": std}}
+        data["simulation"] = {"duration_s": 0.3, "seed": 2, "trials": 2}
+        # The prior's offsets are resolved against the nominal arm in the study: the plain arm gives them absolute.
+        data["arm"]["prior"]["params"] = {
+            n: {"estimate": float(m), "std": float(s)}
+            for n, m, s in zip(sc.model_param_names(), sc.prior_mean()[6:], sc.prior_std()[6:], strict=True)
+        }
+        rep = runner.execute(validate_scenario(data), None, backend="numpy", workers=1)
+        for j, name in enumerate(metrics):
+            alone = [t[name] if name in t else abs(t["param_error_final"]["b3"]) for t in rep["per_trial"]]
+            assert np.array_equal(ev.values[i, :, j], alone), (i, name)
