@@ -568,7 +568,8 @@ def synth_gain(
         from robustrack.outpath import check as check_path
 
         sc = _load(scenario)
-        decay_s = decay if decay is not None else (gain.CHAIN_DECAY if sc.arm is not None else 0.25)
+        form = sc.spec().form
+        decay_s = decay if decay is not None else (gain.CHAIN_DECAY if form == "chain" else 0.25)
         _check_gain_options(samples, seed, decay_s, max_pole, min_damping, objective, structure)
         if box_pct is not None and not (math.isfinite(box_pct) and 0.0 < box_pct < 100.0):
             _fail(f"--box-pct: {box_pct} must be a percentage strictly between 0 and 100")
@@ -597,10 +598,8 @@ def synth_gain(
         try:
             if given is not None and given.shape != (n_task, 3 * n_task):
                 _fail(f"--check: K is {given.shape[0]}x{given.shape[1]}; this arm needs {n_task}x{3 * n_task}")
-            if sc.arm is None:
-                report, poles = gain.design(sc, samples, seed, opts, given_K=given, box_pct=box_pct)
-            else:
-                report, poles = gain.design_for_scenario_arm(sc, samples, seed, opts, given_K=given, box_pct=box_pct)
+            design = gain.design if form == "paper" else gain.design_for_scenario_arm
+            report, poles = design(sc, samples, seed, opts, given_K=given, box_pct=box_pct)
         except gain.CoverError as exc:
             _fail(f"uncertainty cover: {exc}", code=EXIT_FAILED)
         except gain.LMIError as exc:

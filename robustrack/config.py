@@ -668,6 +668,13 @@ class ArmSpec:
     noise_var: tuple[float, ...]
     #: Where the file gives a parameter's prior, for messages: ``prior.`` or ``arm.prior.params.``.
     prior_path: str
+    #: ``"paper"``: the paper's parameterisation (a, b, d), run in its closed forms; ``"chain"``: an n-link chain.
+    form: Literal["paper", "chain"]
+
+    @property
+    def label(self) -> str:
+        """The arm in words: ``the paper's arm`` or ``the 3-link arm``."""
+        return "the paper's arm" if self.form == "paper" else f"the {self.n}-link arm"
 
     @property
     def n(self) -> int:
@@ -689,7 +696,7 @@ class ArmSpec:
         return cls(
             links, PARAM_NAMES, p.params(), p.q0_rad, p.w0_rad_s, prior.q_rad, prior.q_std_rad, prior.w_rad_s,
             prior.w_std_rad_s, prior.param_priors(), tuple(tuning.estimated_params),
-            tuple(tuning.param_noise_var.values()), "prior.",
+            tuple(tuning.param_noise_var.values()), "prior.", "paper",
         )  # fmt: skip
 
     @classmethod
@@ -701,7 +708,7 @@ class ArmSpec:
             arm.links, names, nominal, arm.q0_rad, arm.w0_rad_s or zeros, pr.q_rad, pr.q_std_rad,
             pr.w_rad_s or zeros, pr.w_std_rad_s, tuple(pr.params[n] for n in names),
             names if arm.estimated_params is None else arm.estimated_params,
-            tuple(arm.param_noise_var.get(n, 1e-12) for n in names), "arm.prior.params.",
+            tuple(arm.param_noise_var.get(n, 1e-12) for n in names), "arm.prior.params.", "chain",
         )  # fmt: skip
 
     def uncertain_units(self, sensors: Sensors) -> dict[str, str]:

@@ -982,14 +982,14 @@ def design_for_scenario_arm(
 ) -> tuple[dict[str, Any], np.ndarray]:
     """:func:`design_for_chain` for a scenario's ``arm``: the estimates in :func:`estimate_box`, joints 2..n
     over the path (:func:`path_joint_ranges`)."""
-    arm = scenario.arm
-    if arm is None:
+    spec = scenario.spec()
+    if spec.form != "chain":
         raise ValueError("the scenario has no arm section: use design()")
     center, half = estimate_box(scenario, box_pct)
     ranges = path_joint_ranges(scenario)
-    task: chain.Task = "pose" if arm.n == 3 else "position"
+    task: chain.Task = "pose" if spec.n == 3 else "position"
     report, poles = design_for_chain(
-        arm.chain(),
+        spec.chain(),
         task,
         joint_ranges=ranges,
         n=n,

@@ -167,7 +167,5 @@ class Chain(ArmModel):
 
 def from_scenario(sc: Scenario) -> ArmModel:
     """The scenario's arm: the paper's closed forms, or its ``arm`` section's chain (3 links: the pose task)."""
-    if sc.arm is None:
-        return TwoLink()
-    n = len(sc.arm.links)
-    return Chain(n, "position" if n == 2 else "pose")
+    spec = sc.spec()
+    return TwoLink() if spec.form == "paper" else Chain(spec.n, "position" if spec.n == 2 else "pose")

@@ -384,7 +384,7 @@ def reproduce(
     for case in CASES:
         path = configs / f"{case}.yaml"
         sc = load_scenario(path)
-        if sc.arm is not None:  # the claims are the paper's, on its a, b, d, L1, L2
+        if sc.spec().form != "paper":  # the claims are the paper's, on its a, b, d, L1, L2
             raise ScenarioError(
                 str(path), [("arm", "reproduce runs the paper's 2-link cases; give a file without arm")]
             )

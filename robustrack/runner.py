@@ -49,8 +49,7 @@ def _model(scenario: Scenario) -> tuple[str, str]:
 
     params = closed_loop.LoopParams.from_scenario(scenario)
     static = tuple(getattr(params, f) for f in STATIC_FIELDS[closed_loop.LoopParams])
-    label = "the paper's arm" if scenario.arm is None else f"the {scenario.n_joints}-link arm"
-    return backend_costs.model_key(static), label
+    return backend_costs.model_key(static), scenario.spec().label
 
 
 def choose_backend(scenario: Scenario, backend: str, workers: int | None = None) -> tuple[str, str]:
@@ -74,7 +73,7 @@ def choose_backend(scenario: Scenario, backend: str, workers: int | None = None)
     data = backend_costs.read(cache_dir())
     cached = backend_costs.in_cache(data, cache_dir(), backend_costs.program_key(key, T, D))
     mine = backend_costs.measured(data, key)
-    costs = backend_costs.DEFAULTS["paper" if scenario.arm is None else "chain"]
+    costs = backend_costs.DEFAULTS[scenario.spec().form]
     numpy_s, jax_s = backend_costs.predict(steps, T, D, costs, cached, mine)
     once = "loading its program from the compilation cache" if cached else "compiling its program"
     basis = "measured here before" if mine != backend_costs.Measured() else "this project's VM's figures"

@@ -473,6 +473,36 @@ BUGS = [
         '"spec": spec.model_dump(mode="json"),',
         "the 'seeds' option in every sweep's fingerprint: stores written before it do not resume",
     ),
+    Bug(
+        "robustrack/uncertainty.py",
+        '(("m", "kg"), ("r", "m"), ("I", "kgm2"))',
+        '(("m", "kg"), ("I", "kgm2"), ("r", "m"))',
+        "an arm's box point takes the inertias for the centres of mass in its base parameters",
+    ),
+    Bug(
+        "robustrack/uncertainty.py",
+        "return bool(np.all(np.linalg.eigvalsh(M)[..., 0] > 0.0))",
+        "return bool(np.all(np.linalg.eigvalsh(M)[..., -1] > 0.0))",
+        "the 3-link box check tests the largest eigenvalue of M, not the smallest",
+    ),
+    Bug(
+        "robustrack/config.py",
+        'if name == "orientation" and self.n != 3:',
+        'if name == "orientation" and self.n == 3:',
+        "orientation noise offered to the 2-link arm's box and refused to the 3-link arm's",
+    ),
+    Bug(
+        "robustrack/config.py",
+        "params = [p.mean(t) for p, t in zip(spec.param_priors, spec.nominal, strict=True)]",
+        "params = [p.mean(t) for p, t in zip(spec.param_priors, self.true_params(), strict=True)]",
+        "a prior's offset_pct resolved against uncertainty.at's truth, not the nominal arm",
+    ),
+    Bug(
+        "robustrack/uncertainty.py",
+        'return {n.partition("_")[0]: col[n] for n in noise_names(sc) if n in col}',
+        'return {n.rpartition("_")[0]: col[n] for n in noise_names(sc) if n in col}',
+        "a box point's sensor noise std keyed by the wrong name: every trial keeps the scenario's",
+    ),
 ]
 
 

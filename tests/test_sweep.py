@@ -19,7 +19,7 @@ import yaml
 from conftest import CLI_DEFAULT_SIGINT, cli
 
 from robustrack import interrupt, sweep
-from robustrack.config import Scenario, ScenarioError
+from robustrack.config import Scenario, ScenarioError, load_scenario
 from robustrack.runner import execute
 from robustrack.store import StoreError
 
@@ -269,6 +269,30 @@ def test_common_seeds_over_the_uncertainty_box_give_each_point_its_own_run(tmp_p
     assert runs[0][0]["tracking_error_final_m"] != runs[2][0]["tracking_error_final_m"]
     per_point = sweep.load_sweep(_write(tmp_path, COMMON.replace("seeds: common", "seeds: per_point"), "p.yaml"))
     assert len({p.seed for p in per_point.points}) == 3 and per_point.fingerprint != resolved.fingerprint
+
+
+def test_a_common_seed_sweep_over_the_3_link_box_gives_each_point_its_own_run(tmp_path: Path) -> None:
+    """The same for the 3-link arm in its own names: an axis over uncertainty.at.L2_m of
+    configs/robustness/three_link.yaml, each point's numbers those of robustrack run with that point's truth."""
+    study = ROOT / "configs" / "robustness" / "three_link.yaml"
+    nominal = {"m1_kg": 1.0, "m2_kg": 0.8, "m3_kg": 0.5, "L1_m": 0.5, "L2_m": 0.4, "L3_m": 0.25}
+    text = (
+        f"base: {study}\noverrides:\n  simulation.duration_s: 0.3\n  uncertainty.at: {nominal}\n"
+        "trials: 2\nseed: 4\nseeds: common\naxes:\n  - path: uncertainty.at.L2_m\n    values: [0.37, 0.43]\n"
+    )
+    resolved = sweep.load_sweep(_write(tmp_path, text))
+    with ThreadPoolExecutor(2) as ex:
+        sweep.run_sweep(resolved, tmp_path / "t.zarr", ex)
+    ds = sweep.open_store(tmp_path / "t.zarr")
+    assert list(ds["param"].values) == ["a1", "b2", "a2", "b3", "a3", "L1", "L2", "L3"]
+    for k, L2 in enumerate((0.37, 0.43)):
+        sc = load_scenario(study).with_overrides(
+            simulation={"duration_s": 0.3, "trials": 2, "seed": 4}, uncertainty={"at": {**nominal, "L2_m": L2}}
+        )
+        assert np.array_equal(ds["true_params"].values[k, 0], sc.true_params()) and sc.true_params()[6] == L2
+        for trial, m in enumerate(execute(sc, None)["per_trial"]):
+            for name in ("tracking_error_final_m", "torque_max_Nm", "nees_mean"):
+                assert ds[name].values[k, trial] == m[name], (k, name)
 
 
 def test_a_per_point_sweep_keeps_the_fingerprint_it_had_before_seeds_existed(tmp_path: Path) -> None:

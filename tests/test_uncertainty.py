@@ -160,8 +160,11 @@ def test_an_arms_physical_box_enters_through_its_own_chain() -> None:
 
 def test_an_arms_base_parameters_vary_directly_and_the_rest_stay_nominal() -> None:
     sc = three_link({"b3": {"pct": 3}, "L3_m": {"pct": 5}}, uncertainty={"at": {"b3": 0.0255, "L3_m": 0.26}})
-    base = load_scenario(ROOT / "configs" / "three_link.yaml").true_params()
+    plain = load_scenario(ROOT / "configs" / "three_link.yaml")
+    base = plain.true_params()
     assert np.array_equal(sc.true_params(), [*base[:3], 0.0255, base[4], 0.5, 0.4, 0.26])
+    # The prior's offsets (+-10 %) are of the nominal arm, not of uncertainty.at's truth (docs/robustness.md).
+    assert np.array_equal(sc.prior_mean(), plain.prior_mean())
 
 
 @pytest.mark.parametrize(
