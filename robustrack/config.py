@@ -462,12 +462,13 @@ class ParamNoise(_Model):
 class FilterTuning(_Model):
     """Augmented UKF tuning; defaults are justified in docs/filter.md."""
 
-    kind: Literal["ukf", "srukf"] = Field(
+    kind: Literal["ukf", "srukf", "ekf"] = Field(
         "ukf",
         description="estimator: 'ukf', the covariance form (the paper's), or 'srukf', the square-root form "
         "(van der Merwe & Wan 2001), which propagates a Cholesky factor of the covariance by QR and rank-one "
         "updates and stays positive definite where rounding makes the covariance form's P indefinite "
-        "(very precise sensors, wide priors); the same numbers otherwise, at a higher cost per step "
+        "(very precise sensors, wide priors); the same numbers otherwise, at a higher cost per step; or 'ekf', "
+        "the extended Kalman filter (Jacobians by central differences; alpha, beta, kappa unused) "
         "(docs/filter.md)",
     )
     alpha: Annotated[float, Field(ge=1e-4, le=1.0), BeforeValidator(_not_bool)] = Field(
@@ -838,6 +839,11 @@ class Scenario(_Model):
             *self._check_uncertainty(),
         ]
         problems += self._check_kappa()
+        if self.filter.kind == "ekf" and self.filter.update_sigma_points == "propagated":
+            problems.append(
+                "filter.update_sigma_points: 'propagated' reuses the UKF's time-update sigma points; the EKF "
+                "linearises each update at the current mean (give 'redraw', or filter.kind 'ukf')"
+            )
         if self.mode == "filter" and not any(getattr(self.sensors, n).enabled for n in type(self.sensors).model_fields):
             problems.append("sensors: mode 'filter' needs at least one enabled sensor")
         if problems:

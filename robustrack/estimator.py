@@ -1,4 +1,4 @@
-"""The estimator interface the loop calls, with the UKF and the square-root UKF behind it.
+"""The estimator interface the loop calls, with the UKF, the square-root UKF and the EKF behind it.
 
 An estimator is a frozen record of its constants (the unscented weights) and
 pure functions of ``(x, C)``: the mean (..., n) and the filter's own
@@ -9,8 +9,9 @@ Cholesky factor S (:class:`SquareRootUKF`). The loop
 covariance's diagonal, the full covariance, or the NEES. Every function takes
 and returns arrays of any namespace, batch-first.
 
-Adding an estimator (an EKF, say): a class with these methods and a name in
-:data:`KINDS`, selected by ``filter.kind``.
+Adding an estimator: a class with these methods and a name in :data:`KINDS`,
+selected by ``filter.kind`` (the EKF is the worked example: :mod:`robustrack.ekf`
+and the :class:`EKF` record here).
 """
 
 from __future__ import annotations
@@ -19,10 +20,10 @@ from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Any, Protocol
 
-from robustrack import srukf, ukf
+from robustrack import ekf, srukf, ukf
 from robustrack._xp import namespace
 
-__all__ = ["KINDS", "UKF", "Estimator", "SquareRootUKF", "from_kind"]
+__all__ = ["EKF", "KINDS", "UKF", "Estimator", "SquareRootUKF", "from_kind"]
 
 Array = Any
 
@@ -174,8 +175,32 @@ class SquareRootUKF:
         return C  # the factor kept
 
 
+@dataclass(frozen=True)
+class EKF(UKF):
+    """The extended Kalman filter (:mod:`robustrack.ekf`), covariance form: ``C`` is P, as the UKF's.
+
+    Its linearisation points stand where the UKF's sigma points do: the central-difference stencil of the
+    state (2n + 1 points) through the same process and measurement functions. The unscented weights are not
+    used, and ``sig`` (the time update's points) is not: each update linearises at the current mean.
+    """
+
+    def initialise(self, x0: Array, P0: Array) -> tuple[Array, Array, Array]:
+        return x0, P0, ekf.stencil(x0, ekf.steps(x0))
+
+    def predict(
+        self, x: Array, C: Array, f: Callable[[Array], Array], Q: Array, Q_root: Array, chol: Any = None
+    ) -> tuple[Array, Array, Array, Array]:
+        ok = (ukf.cholesky(C) if chol is None else chol)[1]
+        return (*ekf.predict(x, C, f, Q), ok)
+
+    def update_unscented(
+        self, x: Array, C: Array, h: Callable[[Array], Array], y: Array, std: Array, sig: Array | None
+    ) -> tuple[Array, Array, Array]:
+        return ekf.update(x, C, h, y, self.noise(x, std))
+
+
 #: ``filter.kind`` -> estimator class.
-KINDS: dict[str, type] = {"ukf": UKF, "srukf": SquareRootUKF}
+KINDS: dict[str, type] = {"ukf": UKF, "srukf": SquareRootUKF, "ekf": EKF}
 
 
 def from_kind(kind: str, weights: ukf.UKFWeights) -> Estimator:

@@ -503,6 +503,30 @@ BUGS = [
         'return {n.rpartition("_")[0]: col[n] for n in noise_names(sc) if n in col}',
         "a box point's sensor noise std keyed by the wrong name: every trial keeps the scenario's",
     ),
+    Bug(
+        "robustrack/ekf.py",
+        "J_T = (Y[..., 1 : n + 1, :] - Y[..., n + 1 :, :]) / (2.0 * d[..., :, None])",
+        "J_T = (Y[..., 1 : n + 1, :] - Y[..., n + 1 :, :]) / d[..., :, None]",
+        "the EKF's central differences divided by the step, not twice the step",
+    ),
+    Bug(
+        "robustrack/ekf.py",
+        "return x_pred, symmetrise(matmul(matmul(F, P), xp.matrix_transpose(F)) + Q), Y",
+        "return x_pred, symmetrise(matmul(matmul(F, P), xp.matrix_transpose(F))), Y",
+        "the EKF's time update without the process noise Q",
+    ),
+    Bug(
+        "robustrack/ekf.py",
+        "P_new = matmul(matmul(IKH, P), xp.matrix_transpose(IKH)) + matmul(matmul(K, R), xp.matrix_transpose(K))",
+        "P_new = matmul(matmul(IKH, P), xp.matrix_transpose(IKH))",
+        "the EKF's Joseph update without its K R K^T term",
+    ),
+    Bug(
+        "robustrack/estimator.py",
+        "return ekf.update(x, C, h, y, self.noise(x, std))",
+        "return ekf.update(x, C, h, y, _diag(namespace(x, std), std))",
+        "the EKF's measurement noise R set to sigma instead of sigma^2",
+    ),
 ]
 
 
