@@ -17,10 +17,11 @@ throughout, so the same code also runs with the trials stored last (the JAX
 driver's ``TrialsLast``). Sizes come from the scenario's
 :class:`~robustrack.layout.StateLayout` (n joints, ``n_state`` estimated
 states, ``n_sigma`` sigma points; the paper: 2, 9, 19). carry: ``x`` (T, 2n)
-truth, ``x_hat`` (T, n_state), ``P`` (T, n_state, n_state) covariance (filter
-``ukf``) or ``S`` its lower Cholesky factor (filter ``srukf``,
-:mod:`robustrack.srukf`), ``sig`` (T, n_sigma, n_state) sigma points of the
-last time update, ``e_int`` (T, n_task), ``failure`` (T,) int8 codes,
+truth; the estimator's state under its ``state_keys`` (:mod:`robustrack.estimator`:
+``x_hat`` (T, n_state) always, and ``P`` (T, n_state, n_state) with the time
+update's sigma points ``sig`` (T, n_sigma, n_state) for the UKF, ``S`` the
+lower Cholesky factor of P and ``sig`` for the square-root UKF, ``P`` for the
+EKF); the controller's under its ``state_keys`` (``e_int`` (T, n_task)); ``failure`` (T,) int8 codes,
 ``failure_step`` (T,). inputs: ``k`` step index, ``noise_<sensor>`` (T, dim)
 standard normals of each enabled sensor (:func:`noise_key`; its own stream,
 :func:`robustrack.sensors.noise_seed`), ``last`` (scalar), ``corrupt`` (T,)
@@ -240,16 +241,12 @@ BASE_NDIM = {"truth": 1, "x0": 1, "x0_hat": 1, "P0": 2, "bound": 1, "std": 1, "e
 def init_carry(params: LoopParams, trial: TrialParams, xp: Any = np) -> dict[str, Array]:
     """The loop's state before step 0, in namespace ``xp`` (from numpy ``trial`` arrays)."""
     T = trial.trials
-    est = estimator(params)
-    # The first update comes before any predict: its sigma points are the prior's.
-    x_hat, C, sig = est.initialise(
+    est_state = estimator(params).initialise(
         xp.asarray(np.array(trial.full("x0_hat"), dtype=float)), xp.asarray(np.array(trial.full("P0"), dtype=float))
     )
     return {
         "x": xp.asarray(np.array(trial.full("x0"), dtype=float)),
-        "x_hat": x_hat,
-        est.carry_key: C,
-        "sig": sig,
+        **est_state,
         **controller(params).initial_state(T, params.layout.n_task, xp),
         "failure": xp.asarray(np.zeros(T, dtype=np.int8)),
         "failure_step": xp.asarray(np.full(T, -1, dtype=np.int64)),
@@ -269,18 +266,14 @@ def fires(k: Any, every: Array) -> Array:
     return (k % every) == 0
 
 
-#: The carry keys of the controller's own state (:meth:`FeedbackLinearising.initial_state`).
-CONTROLLER_STATE = ("e_int",)
-
-
 def controller(params: LoopParams, K: Array | None = None) -> FeedbackLinearising:
     """The loop's controller (:mod:`robustrack.controller`), with gain ``K`` (default ``params.K``)."""
     return FeedbackLinearising(params.K if K is None else K, params.sin_min, params.dt, params.arm)
 
 
 def estimator(params: LoopParams) -> estimator_mod.Estimator:
-    """The loop's estimator (:mod:`robustrack.estimator`): its carry holds ``P`` (ukf) or the factor ``S`` (srukf)."""
-    return estimator_mod.from_kind(params.kind, params.weights)
+    """The loop's estimator (:mod:`robustrack.estimator`); the carry holds its state under its ``state_keys``."""
+    return estimator_mod.from_kind(params.kind, params.weights, params.reuse_sigma)
 
 
 def noise_key(name: str) -> str:
@@ -298,15 +291,14 @@ def _measure(
     trial: TrialParams,
     carry: dict[str, Array],
     inp: dict[str, Array],
-    x_hat: Array,
-    C: Array,
+    est_state: estimator_mod.State,
     failure: Array,
     failure_step: Array,
     rec: dict[str, Array],
-) -> tuple[Array, Array, Array, Array]:
+) -> tuple[estimator_mod.State, Array, Array]:
     """Every enabled sensor's measurement of the truth and the filter's update with it, in order.
 
-    Returns ``(x_hat, C, failure, failure_step)``; writes each sensor's record into ``rec``.
+    Returns ``(estimator state, failure, failure_step)``; writes each sensor's record into ``rec``.
     """
     x, truth, k = carry["x"], trial.truth, inp["k"]
     xp = namespace(x, truth)
@@ -316,17 +308,14 @@ def _measure(
         y = sensor.h(x, truth, layout, params.arm) + std * inp[noise_key(sensor.name)]
         fire = fires(k, trial.every[sensor.name])
         if sensor.linear:  # ok is None where the update cannot fail
-            xu, Cu, ok = est.update_selected(x_hat, C, y, std, sensor.states)
+            updated, ok = est.update_selected(est_state, y, std, sensor.states)
         else:
-            # The time update's sigma points hold only before any other update of this step.
-            sig = carry["sig"] if params.reuse_sigma and i == 0 else None
-            xu, Cu, ok = est.update_unscented(x_hat, C, _sigma_h(sensor, params), y, std, sig)
-        x_hat = xp.where(fire[..., None], xu, x_hat)
-        C = xp.where(fire[..., None, None], Cu, C)
+            updated, ok = est.update_unscented(est_state, _sigma_h(sensor, params), y, std, i == 0)
+        est_state = estimator_mod.select(fire, updated, est_state)
         if ok is not None:
             failure, failure_step = _fail(xp, failure, failure_step, fire & ~ok, Failure.COVARIANCE_NOT_PD, k)
         rec[sensor.record] = xp.where(fire[..., None], y, xp.full(y.shape, xp.nan, dtype=x.dtype))
-    return x_hat, C, failure, failure_step
+    return est_state, failure, failure_step
 
 
 def _sigma_h(sensor: Sensor, params: LoopParams) -> Any:
@@ -362,30 +351,25 @@ def step(
     }
 
     est = estimator(params)
-    key = est.carry_key
+    est_before = {key: carry[key] for key in est.state_keys}
     if params.filter:
-        # C is the covariance P (ukf) or its lower Cholesky factor S (srukf).
-        x_hat, C, failure, failure_step = _measure(
-            params, trial, carry, inp, carry["x_hat"], carry[key], failure, failure_step, rec
-        )
-        err = x_hat - layout.augment(x, truth)
+        est_state, failure, failure_step = _measure(params, trial, carry, inp, est_before, failure, failure_step, rec)
+        err = est_state["x_hat"] - layout.augment(x, truth)
         diverged = ~xp.all(xp.abs(err) <= trial.bound, axis=-1)  # also NaN
         failure, failure_step = _fail(xp, failure, failure_step, diverged, Failure.DIVERGED, k)
         alive = failure == 0
         # A failed trial keeps its last good estimate, so its numbers stay finite.
-        x_hat = xp.where(alive[..., None], x_hat, carry["x_hat"])
-        C = xp.where(alive[..., None, None], C, carry[key])
+        est_state = estimator_mod.select(alive, est_state, est_before)
+        x_hat = est_state["x_hat"]
         p_hat = layout.model_vector(x_hat, params.nominal)
         est_q, est_w = x_hat[..., layout.q], x_hat[..., layout.w]
         est_abd, est_L = p_hat[..., layout.model_dynamics], p_hat[..., layout.model_lengths]
     else:
         est_q, est_w, est_abd, est_L = x[..., layout.q], x[..., layout.w], abd_true, L_true
 
-    ctrl_state = {name: carry[name] for name in CONTROLLER_STATE}
-    K = xp.asarray(params.K, dtype=x.dtype)
-    u, singular, z_hat, ctrl_next = controller(params, K).step(
-        ctrl_state, z_ref, dz_ref, ddz_ref, est_q, est_w, est_abd, est_L
-    )
+    ctrl = controller(params, xp.asarray(params.K, dtype=x.dtype))
+    ctrl_state = {name: carry[name] for name in ctrl.state_keys}
+    u, singular, z_hat, ctrl_next = ctrl.step(ctrl_state, z_ref, dz_ref, ddz_ref, est_q, est_w, est_abd, est_L)
     failure, failure_step = _fail(xp, failure, failure_step, singular, Failure.JACOBIAN_SINGULAR, k)
     alive = failure == 0
     u = xp.where(alive[..., None], u, 0.0 * u)
@@ -399,9 +383,9 @@ def step(
     }
     if params.filter:
         # The records hold the covariance whichever the filter.
-        rec.update(x_hat=x_hat, P_diag=est.variances(C), z_hat=z_hat)
+        rec.update(x_hat=x_hat, P_diag=est.variances(est_state), z_hat=z_hat)
         if params.full_cov:
-            rec["P"] = est.covariance(C)
+            rec["P"] = est.covariance(est_state)
 
         def process(sig: Array) -> Array:
             # Each sigma point moves with its own dynamics parameters; the parameters are a random walk.
@@ -410,22 +394,17 @@ def step(
             xj = arm.rk4_step(sig[..., layout.joint], u[..., None, :], abd_sig, L_sig, params.dt, 1)
             return xp.concat([xj, sig[..., layout.p]], axis=-1)
 
-        C_in = est.corrupt(C, inp["corrupt"][..., None, None])
-        nees, finite, chol = est.nees_and_factor(err, C_in)
+        corrupted = est.corrupt(est_state, inp["corrupt"][..., None, None])
+        nees, finite, chol = est.nees_and_factor(err, corrupted)
         rec["nees"] = xp.where(alive & finite, nees, xp.nan)
         Q, Q_root = xp.asarray(params.Q, dtype=x.dtype), xp.asarray(params.Q_root, dtype=x.dtype)
-        x_pred, C_pred, sig_pred, ok = est.predict(x_hat, C_in, process, Q, Q_root, chol=chol)
+        predicted, ok = est.predict(corrupted, process, Q, Q_root, chol=chol)
         # A failure in the predict after the last record belongs to no logged step.
         failure, failure_step = _fail(xp, failure, failure_step, ~ok & ~inp["last"], Failure.COVARIANCE_NOT_PD, k)
         alive = failure == 0
-        new.update(
-            failure=failure,
-            failure_step=failure_step,
-            x_hat=xp.where(alive[..., None], x_pred, x_hat),
-            # A dead trial's covariance is reset to the prior (its factor kept) so it stays factorable.
-            **{key: xp.where(alive[..., None, None], C_pred, est.reset(C, trial.P0))},
-            sig=sig_pred,
-        )
+        # A dead trial keeps its estimate, its covariance reset to the prior (its factor kept): it stays factorable.
+        new.update(failure=failure, failure_step=failure_step)
+        new.update(estimator_mod.select(alive, predicted, est.reset(est_state, trial.P0)))
     else:
-        new.update(x_hat=carry["x_hat"], sig=carry["sig"], **{key: carry[key]})
+        new.update(est_before)
     return new, rec

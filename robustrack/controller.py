@@ -6,7 +6,7 @@ the reference and the estimate, the torque, a singularity flag, the
 estimated task-space output and its next state. The loop
 (:func:`robustrack.closed_loop.step`) never looks inside the state.
 
-Adding a controller: a class with :meth:`initial_state` and :meth:`step`;
+Adding a controller: a class with ``state_keys``, :meth:`initial_state` and :meth:`step`;
 the loop builds it in :func:`robustrack.closed_loop.controller`.
 """
 
@@ -39,6 +39,8 @@ class FeedbackLinearising:
     sin_min: float
     dt: float
     arm: ArmModel = _PAPER_ARM
+    #: The carry keys of its state (:meth:`initial_state`), which the loop passes back to :meth:`step`.
+    state_keys: tuple[str, ...] = ("e_int",)
 
     def initial_state(self, trials: int, n_task: int, xp: Any = np) -> dict[str, Array]:
         """The integral error ``e_int`` (T, n_task) [m s], zero before step 0."""

@@ -57,13 +57,12 @@ def jacobian(Y: Array, d: Array) -> tuple[Array, Array]:
     return Y[..., 0, :], xp.matrix_transpose(J_T)
 
 
-def predict(x: Array, P: Array, f: Callable[[Array], Array], Q: Array) -> tuple[Array, Array, Array]:
-    """Time update through ``f`` (maps (..., 2n+1, n) points): ``(x-, P-, f at the stencil)``."""
+def predict(x: Array, P: Array, f: Callable[[Array], Array], Q: Array) -> tuple[Array, Array]:
+    """Time update through ``f`` (maps (..., 2n+1, n) points): ``(x-, P-)``."""
     xp = namespace(x, P)
     d = steps(x)
-    Y = f(stencil(x, d))
-    x_pred, F = jacobian(Y, d)
-    return x_pred, symmetrise(matmul(matmul(F, P), xp.matrix_transpose(F)) + Q), Y
+    x_pred, F = jacobian(f(stencil(x, d)), d)
+    return x_pred, symmetrise(matmul(matmul(F, P), xp.matrix_transpose(F)) + Q)
 
 
 def update(x: Array, P: Array, h: Callable[[Array], Array], y: Array, R: Array) -> tuple[Array, Array, Array]:

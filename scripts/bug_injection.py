@@ -42,8 +42,8 @@ BUGS = [
     # The four of issue 11.
     Bug(
         "robustrack/estimator.py",
-        "return _diag(namespace(x, std), std * std)",
-        "return _diag(namespace(x, std), std)",
+        "return _diag(namespace(y, std), std * std)",
+        "return _diag(namespace(y, std), std)",
         "the sensors' R set to sigma instead of sigma^2 (covariance-form UKF)",
     ),
     Bug(
@@ -511,8 +511,8 @@ BUGS = [
     ),
     Bug(
         "robustrack/ekf.py",
-        "return x_pred, symmetrise(matmul(matmul(F, P), xp.matrix_transpose(F)) + Q), Y",
-        "return x_pred, symmetrise(matmul(matmul(F, P), xp.matrix_transpose(F))), Y",
+        "return x_pred, symmetrise(matmul(matmul(F, P), xp.matrix_transpose(F)) + Q)",
+        "return x_pred, symmetrise(matmul(matmul(F, P), xp.matrix_transpose(F)))",
         "the EKF's time update without the process noise Q",
     ),
     Bug(
@@ -523,8 +523,8 @@ BUGS = [
     ),
     Bug(
         "robustrack/estimator.py",
-        "return ekf.update(x, C, h, y, self.noise(x, std))",
-        "return ekf.update(x, C, h, y, _diag(namespace(x, std), std))",
+        'x, P, ok = ekf.update(s["x_hat"], s["P"], h, y, self.noise(y, std))',
+        'x, P, ok = ekf.update(s["x_hat"], s["P"], h, y, _diag(namespace(y, std), std))',
         "the EKF's measurement noise R set to sigma instead of sigma^2",
     ),
 ]

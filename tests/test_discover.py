@@ -65,7 +65,7 @@ def test_every_leaf_field_is_one_row_with_its_default() -> None:
     assert by_path["sensors.position.std_m"].cells() == ("sensors.position.std_m", "number", "m", "0.05", "(0, 1e3]")
     assert by_path["simulation.dt_s"].cells() == ("simulation.dt_s", "number", "s", "0.01", "[1e-6, 10]")
     assert by_path["simulation.seed"].bounds == "[0, inf)"
-    assert by_path["filter.kind"].type == "ukf|srukf"
+    assert by_path["filter.kind"].type == "ukf|srukf|ekf"
     assert by_path["prior.a.std"].unit == "kg m^2" and by_path["prior.L1.std"].unit == "m"
     assert by_path["arm.links.<i>.mass_kg"].default == "required"
     assert by_path["uncertainty.parameters.<name>.pct"].bounds == "(0, 100)"

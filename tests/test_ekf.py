@@ -61,7 +61,7 @@ def test_the_ekf_is_the_kalman_filter_on_a_linear_gaussian_model() -> None:
     A, H = rng.normal(size=(n, n)) * 0.3 + np.eye(n), rng.normal(size=(m, n))
     Q, R = np.diag(rng.uniform(0.01, 0.1, n)), np.diag(rng.uniform(0.1, 0.3, m))
     x, P, y = rng.normal(size=n), np.eye(n) * 0.5, rng.normal(size=m)
-    xp_, Pp, _ = ekf.predict(x, P, lambda s: s @ A.T, Q)
+    xp_, Pp = ekf.predict(x, P, lambda s: s @ A.T, Q)
     np.testing.assert_allclose(xp_, A @ x, atol=1e-13)
     np.testing.assert_allclose(Pp, A @ P @ A.T + Q, atol=1e-10)
     xu, Pu, ok = ekf.update(xp_, Pp, lambda s: s @ H.T, y, R)
