@@ -77,9 +77,15 @@ class Estimator(Protocol):
 
 
 def select(mask: Array, a: State, b: State) -> State:
-    """``a`` where ``mask`` (...,) else ``b``, key by key (each array's trailing axes broadcast)."""
+    """``a`` where ``mask`` (...,) else ``b``, key by key (each array's trailing axes broadcast).
+
+    An entry both states share (the same array object: an update leaves the UKF's ``sig`` as it was) is
+    taken as it is: no ``where`` to pay for (an identity of objects, not a test of values; traceable).
+    """
 
     def one(x: Array, y: Array) -> Array:
+        if x is y:
+            return x
         return namespace(mask, x, y).where(mask[(..., *([None] * (x.ndim - mask.ndim)))], x, y)
 
     return {k: one(a[k], b[k]) for k in a}
