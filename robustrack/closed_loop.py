@@ -130,7 +130,8 @@ class LoopParams:
             nominal=sc.prior_mean()[layout.n_joint_state :],
             Q=Q,
             Q_root=srukf.matrix_root(Q),
-            weights=ukf.ukf_weights(layout.n_state, f.alpha, f.beta, f.kappa),
+            # The EKF uses no weights: its kappa is not checked, so the weights take kappa's default.
+            weights=ukf.ukf_weights(layout.n_state, f.alpha, f.beta, f.kappa if f.kind != "ekf" else 0.0),
             reuse_sigma=f.update_sigma_points == "propagated",
             full_cov=sc.simulation.log_full_covariance,
         )

@@ -926,7 +926,7 @@ class Scenario(_Model):
         from robustrack.layout import StateLayout
 
         n = StateLayout.from_scenario(self).n_state
-        if self.mode == "filter" and n + self.filter.kappa <= 0.0:
+        if self.mode == "filter" and self.filter.kind != "ekf" and n + self.filter.kappa <= 0.0:
             return [
                 f"filter.kappa: n + kappa must be positive for the n = {n} estimated states; got {self.filter.kappa}"
             ]
@@ -1021,6 +1021,13 @@ class Scenario(_Model):
         unknown = [n for n in names if n not in known]
         if unknown:
             return [f"uncertainty.parameters.{n}: not an uncertain parameter" + did_you_mean(n, known) for n in unknown]
+        inert = [n for n in names if "_std_" in n and not self._measures(n.partition("_")[0])]
+        if inert:
+            return [
+                f"uncertainty.parameters.{n}: the {n.partition('_')[0]} sensor is not used here (sensors."
+                f"{n.partition('_')[0]}.enabled is false, or mode 'perfect'): its noise would change nothing"
+                for n in inert
+            ]
         grouped = [n for n in names if n in spec.grouped_names]
         physical = [n for n in names if n in spec.physical_names()]
         if grouped and physical:
@@ -1045,31 +1052,54 @@ class Scenario(_Model):
                         out.append(f"uncertainty.at.{n}: {v:g} is outside its range [{lo:g}, {hi:g}]")
         return out + self._check_box()
 
+    def _measures(self, sensor: str) -> bool:
+        """Whether the loop uses sensor ``sensor``'s measurements (enabled, and mode 'filter')."""
+        return self.mode == "filter" and getattr(self.sensors, sensor).enabled
+
     def _check_box(self) -> list[str]:
-        """Every point of the box a physical arm that reaches the path (checked at the box's corners)."""
+        """Every point of the box a physical arm (mass matrix checked at the box's corners, where it is extreme:
+        M is linear in the base parameters) that reaches the path (every length of the box, :meth:`_reach_range`)."""
         from robustrack import uncertainty as unc_mod
 
         names, spec = list(self.uncertainty.parameters), self.spec()  # type: ignore[union-attr]
         corners = np.stack(np.meshgrid(*self.uncertain_bounds(), indexing="ij"), axis=-1).reshape(-1, len(names))
         p = np.unique(unc_mod.true_params_at(self, corners), axis=0)  # the noise stds' corners repeat the arm's
         nb, out = 2 * spec.n - 1, []
-        if any(n in spec.grouped_names for n in names) and not unc_mod.positive_definite(p[:, :nb], p[:, nb:]):
+        varied = [n for n in names if n in spec.grouped_names]
+        if varied and not unc_mod.positive_definite(p[:, :nb], p[:, nb:]):
+            a, b, d = spec.grouped_names[:3]
             out.append(
                 "uncertainty.parameters: at a corner of the box the mass matrix is not positive definite for every "
-                f"joint angle (2 links: a d - d^2 - b^2 <= 0); narrow the ranges of {', '.join(spec.grouped_names)}"
+                f"joint angle (2 links: {a} {d} - {d}^2 - {b}^2 <= 0); narrow the ranges of {', '.join(varied)}"
             )
         t = np.linspace(0.0, self.simulation.duration_s, min(self.simulation.n_steps + 1, 10_001))
-        for L in np.unique(p[:, nb:], axis=0):
-            r = self._reach_radius(t, L)
-            if np.any(np.abs(L[0] - L[1]) >= r.min()) or np.any(r.max() >= L[0] + L[1]):
-                lengths = ", ".join(f"L{i}_m" for i in range(1, spec.n + 1))
-                return [
-                    *out,
-                    f"uncertainty.parameters: at a corner of the box the path ({r.min():.4g} to {r.max():.4g} m from "
-                    "the base) leaves the arm's reachable annulus (|L1 - L2|, L1 + L2); narrow the ranges of "
-                    + lengths,
-                ]
+        lo, hi = p[:, nb:].min(axis=0), p[:, nb:].max(axis=0)  # each length's range (the box is a product)
+        r_min, r_max = self._reach_range(t, lo, hi)
+        inner, outer = max(abs(lo[0] - hi[1]), abs(hi[0] - lo[1])), lo[0] + lo[1]
+        if np.any(r_min <= inner) or np.any(r_max >= outer):
+            lengths = ", ".join(f"L{i}_m" for i in range(1, spec.n + 1))
+            out.append(
+                f"uncertainty.parameters: within the box the path ({r_min.min():.4g} to {r_max.max():.4g} m from "
+                f"the base) leaves the arm's reachable annulus (|L1 - L2| up to {inner:.4g} m, L1 + L2 down to "
+                f"{outer:.4g} m); narrow the ranges of {lengths}"
+            )
         return out
+
+    def _reach_range(self, t: np.ndarray, lo: np.ndarray, hi: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """The least and the largest of :meth:`_reach_radius` (N,) [m] at times ``t`` over lengths in [lo, hi] (n,).
+
+        2 links: the radius, whatever the lengths. 3 links: the wrist ``p - L3 u`` (p the end effector, u the
+        orientation's unit vector) is nearest the base at ``L3 = p . u`` clipped to the range (its distance is
+        convex in L3) and farthest at an end of it.
+        """
+        if self.n_joints != 3:
+            r = self._reach_radius(t, lo)
+            return r, r
+        path = self.reference.path()
+        ee, u = reference.wrist(t, path, 0.0), -reference.wrist(t, path, 1.0) + reference.wrist(t, path, 0.0)
+        nearest = np.clip(np.sum(ee * u, axis=-1), lo[2], hi[2])
+        far = [np.linalg.norm(ee - L3 * u, axis=-1) for L3 in (lo[2], hi[2])]
+        return np.linalg.norm(ee - nearest[:, None] * u, axis=-1), np.maximum(*far)
 
     # --- resolved numbers -------------------------------------------------
 

@@ -661,7 +661,7 @@ def certificate_at(sc: Scenario, x: np.ndarray, n: int = 2000, seed: int = 0) ->
     """
     from robustrack import gain
 
-    if sc.n_joints != 2:
+    if sc.spec().form != "paper":  # as synth-gain: an arm section's K is designed and certified as a chain's
         return _chain_certificate_at(sc, x, n, seed)
     K = np.asarray(sc.controller.K, dtype=float)
     nominal = uncertainty.at_scenario(sc, sc.uncertain_nominal())
@@ -684,7 +684,7 @@ def certificate_at(sc: Scenario, x: np.ndarray, n: int = 2000, seed: int = 0) ->
 
 
 def _chain_certificate_at(sc: Scenario, x: np.ndarray, n: int, seed: int) -> dict[str, Any]:
-    """An n >= 3 arm's certificate at box point ``x``: synth-gain's polytopic LMI for an arm
+    """An arm section's certificate at box point ``x``: synth-gain's polytopic LMI for an arm
     (:func:`robustrack.gain.certify_polytopic`) over ``I~`` samples with the truth at ``x``, the estimates in the
     prior's box, joints 2..n over the path's ranges; and the poles of ``A + B(I~) K`` there."""
     from robustrack import gain, model

@@ -527,6 +527,24 @@ BUGS = [
         'x, P, ok = ekf.update(s["x_hat"], s["P"], h, y, _diag(namespace(y, std), std))',
         "the EKF's measurement noise R set to sigma instead of sigma^2",
     ),
+    Bug(
+        "robustrack/config.py",
+        "nearest = np.clip(np.sum(ee * u, axis=-1), lo[2], hi[2])",
+        "nearest = np.full(len(t), lo[2])",
+        "the 3-link reach check tries the ends of L3's range only (its distance is convex in L3)",
+    ),
+    Bug(
+        "robustrack/config.py",
+        'inert = [n for n in names if "_std_" in n and not self._measures(n.partition("_")[0])]',
+        "inert: list[str] = []",
+        "a box over the noise of a sensor that is off accepted: an axis that changes nothing",
+    ),
+    Bug(
+        "robustrack/robust.py",
+        'if sc.spec().form != "paper":',
+        "if sc.n_joints != 2:",
+        "a 2-link arm section's worst case certified through the paper's plant section (its default lengths)",
+    ),
 ]
 
 

@@ -138,3 +138,13 @@ def test_the_ekf_refuses_the_ukfs_propagated_sigma_points_in_one_message() -> No
 
     with pytest.raises(ScenarioError, match=r"filter\.update_sigma_points: 'propagated' reuses the UKF's"):
         validate_scenario({"filter": {"kind": "ekf", "update_sigma_points": "propagated"}})
+
+
+def test_the_ekf_takes_any_kappa_it_does_not_use() -> None:
+    """kappa is the UKF's: a value the UKF refuses (n + kappa <= 0) is the EKF's, with the same numbers."""
+    from robustrack.runner import execute
+
+    base = Scenario().with_overrides(filter={"kind": "ekf"}, simulation={"duration_s": 0.3, "trials": 2})
+    odd = base.with_overrides(filter={"kappa": -10.0})
+    a, b = (execute(sc, None, backend="numpy", workers=1)["per_trial"] for sc in (base, odd))
+    assert a == b

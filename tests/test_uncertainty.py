@@ -80,6 +80,7 @@ def test_physical_parameters_enter_through_eq_18() -> None:
         ({"a": {"pct": 10, "std": 0.01}}, {}, "truncnormal's"),
         ({"L1_m": {"range": [0.2, 0.5]}}, {}, "reachable annulus"),
         ({"b": {"range": [0.1, 0.4]}}, {}, "not positive definite"),
+        ({"tachometer_std_rad_s": {"pct": 10}}, {}, "the tachometer sensor is not used here"),
         ({"a": {"pct": 10}}, {"at": {"a": 0.9}}, "outside its range"),
         ({"a": {"pct": 10}, "b": {"pct": 10}}, {"at": {"a": 0.6}}, "a value for each"),
     ],
@@ -227,3 +228,39 @@ def test_an_arm_design_in_one_batch_equals_each_point_run_alone_as_a_plain_arm()
         for j, name in enumerate(metrics):
             alone = [t[name] if name in t else abs(t["param_error_final"]["b3"]) for t in rep["per_trial"]]
             assert np.array_equal(ev.values[i, :, j], alone), (i, name)
+
+
+def test_a_3_link_box_whose_wrist_nears_the_base_between_its_corners_is_refused() -> None:
+    """The wrist's distance from the base is convex in L3: with the path's position fixed and theta swinging
+    +-0.2 rad about the path's polar angle, L3 in [0.3, 0.72] m puts the wrist on the base at L3 = 0.5 m while
+    at both ends of the range it is farther than |L1 - L2| = 0.1 m, so the box's corners alone would pass it."""
+    still = {"r_amp_m": 0.0, "omega0_rad_s": 0.0, "omega_dot_rad_s": 0.0}
+    sc = three_link({"L3_m": {"range": [0.2, 0.3]}}, reference=still)  # a box that reaches
+    t = np.linspace(0.0, sc.simulation.duration_s, 1001)
+    for L3 in (0.3, 0.72):
+        assert np.all(sc._reach_radius(t, np.array([0.5, 0.4, L3])) > 0.1), L3
+    with pytest.raises(ScenarioError, match=r"within the box the path \(7.85e-17 to"):
+        three_link({"L3_m": {"range": [0.3, 0.72]}}, reference=still)
+
+
+def test_a_2_link_arm_sections_certificate_is_synth_gains_for_an_arm() -> None:
+    """An arm section's worst case is certified as synth-gain designs its K (the chain's polytopic LMI over the
+    path's joint range), not through the paper's plant section, whose default lengths it does not use."""
+    arm_section = {
+        "links": [
+            {"mass_kg": 1.5, "length_m": 0.7, "com_m": 0.2, "inertia_kgm2": 0.15},
+            {"mass_kg": 1.0, "length_m": 0.5, "com_m": 0.25, "inertia_kgm2": 0.1},
+        ],
+        "q0_rad": [0.0, 2.2],
+        "prior": {
+            "q_rad": [0.0, 2.2],
+            "q_std_rad": [0.01, 0.01],
+            "w_std_rad_s": [0.01, 0.01],
+            "params": {n: {"offset_pct": 5, "std": 0.01} for n in ("a1", "b2", "a2", "L1", "L2")},
+        },
+    }
+    sc = validate_scenario(
+        {"arm": arm_section, "reference": {"r_amp_m": 0.05}, "uncertainty": {"parameters": {"m2_kg": {"pct": 10}}}}
+    )
+    cert = robust.certificate_at(sc, sc.uncertain_bounds()[:, 1], n=200)
+    assert cert["method"].startswith("polytopic") and cert["covered"] == cert["lmi_feasible"]
