@@ -1021,12 +1021,14 @@ class Scenario(_Model):
         unknown = [n for n in names if n not in known]
         if unknown:
             return [f"uncertainty.parameters.{n}: not an uncertain parameter" + did_you_mean(n, known) for n in unknown]
-        inert = [n for n in names if "_std_" in n and not self._measures(n.partition("_")[0])]
-        if inert:
+        # Off in a filter scenario: surely a slip. In mode 'perfect' every sensor is unused, and a noise std there
+        # is a known-zero input (its Sobol indices are exactly 0: tests/test_robust_cli.py).
+        off = [n for n in names if "_std_" in n and not getattr(self.sensors, n.partition("_")[0]).enabled]
+        if off and self.mode == "filter":
             return [
-                f"uncertainty.parameters.{n}: the {n.partition('_')[0]} sensor is not used here (sensors."
-                f"{n.partition('_')[0]}.enabled is false, or mode 'perfect'): its noise would change nothing"
-                for n in inert
+                f"uncertainty.parameters.{n}: the {n.partition('_')[0]} sensor is off (sensors."
+                f"{n.partition('_')[0]}.enabled: false), so its noise would change nothing; enable it, or drop {n}"
+                for n in off
             ]
         grouped = [n for n in names if n in spec.grouped_names]
         physical = [n for n in names if n in spec.physical_names()]
@@ -1051,10 +1053,6 @@ class Scenario(_Model):
                     if not lo - 1e-12 * abs(lo) <= v <= hi + 1e-12 * abs(hi):
                         out.append(f"uncertainty.at.{n}: {v:g} is outside its range [{lo:g}, {hi:g}]")
         return out + self._check_box()
-
-    def _measures(self, sensor: str) -> bool:
-        """Whether the loop uses sensor ``sensor``'s measurements (enabled, and mode 'filter')."""
-        return self.mode == "filter" and getattr(self.sensors, sensor).enabled
 
     def _check_box(self) -> list[str]:
         """Every point of the box a physical arm (mass matrix checked at the box's corners, where it is extreme:

@@ -535,8 +535,8 @@ BUGS = [
     ),
     Bug(
         "robustrack/config.py",
-        'inert = [n for n in names if "_std_" in n and not self._measures(n.partition("_")[0])]',
-        "inert: list[str] = []",
+        'off = [n for n in names if "_std_" in n and not getattr(self.sensors, n.partition("_")[0]).enabled]',
+        "off: list[str] = []",
         "a box over the noise of a sensor that is off accepted: an axis that changes nothing",
     ),
     Bug(

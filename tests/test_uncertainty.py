@@ -80,7 +80,7 @@ def test_physical_parameters_enter_through_eq_18() -> None:
         ({"a": {"pct": 10, "std": 0.01}}, {}, "truncnormal's"),
         ({"L1_m": {"range": [0.2, 0.5]}}, {}, "reachable annulus"),
         ({"b": {"range": [0.1, 0.4]}}, {}, "not positive definite"),
-        ({"tachometer_std_rad_s": {"pct": 10}}, {}, "the tachometer sensor is not used here"),
+        ({"tachometer_std_rad_s": {"pct": 10}}, {}, "the tachometer sensor is off"),
         ({"a": {"pct": 10}}, {"at": {"a": 0.9}}, "outside its range"),
         ({"a": {"pct": 10}, "b": {"pct": 10}}, {"at": {"a": 0.6}}, "a value for each"),
     ],
