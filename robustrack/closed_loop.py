@@ -325,87 +325,137 @@ def _sigma_h(sensor: Sensor, params: LoopParams) -> Any:
     return lambda sig: sensor.h(sig, layout.model_vector(sig, nominal), layout, arm)
 
 
+Fails = tuple[Array, Array]  # (failure (T,) codes, failure_step (T,)): the first failure of each trial
+
+
 def step(
     params: LoopParams, trial: TrialParams, carry: dict[str, Array], inp: dict[str, Array]
 ) -> tuple[dict[str, Array], dict[str, Array]]:
     """Advance every trial by one step; return the new carry and this step's record.
 
-    ``trial`` holds the per-trial numbers (true model parameters, priors, sensor noise and rates).
+    ``trial`` holds the per-trial numbers (true model parameters, priors, sensor noise and rates). The order:
+    the sensors and the filter's updates (:func:`_estimate`), the controller on the estimate
+    (:func:`_control`), the plant's RK4 step under its torque, the filter's time update (:func:`_predict`).
     """
-    x = carry["x"]
-    truth = trial.truth
-    xp = namespace(x, truth)
+    x, truth, k = carry["x"], trial.truth, inp["k"]
     layout, arm = params.layout, params.arm
-    failure, failure_step = carry["failure"], carry["failure_step"]
-    k = inp["k"]
     abd_true, L_true = truth[..., layout.model_dynamics], truth[..., layout.model_lengths]
-    t = k * params.dt
-    z_true = arm.forward_kinematics(x[..., layout.q], L_true)
-    z_ref, dz_ref, ddz_ref = reference.task_reference(xp.asarray(t, dtype=x.dtype), params.path, arm.task)
+    refs, rec = _reference(params, x, L_true, k)
+    fails: Fails = (carry["failure"], carry["failure_step"])
+    est = estimator(params)
+    est_before = {key: carry[key] for key in est.state_keys}
+    if params.filter:
+        est_state, err, fails = _estimate(params, trial, carry, inp, est_before, fails, rec)
+        estimate = _model_estimate(params, est_state["x_hat"])
+    else:
+        estimate = (x[..., layout.q], x[..., layout.w], abd_true, L_true)
+    u, z_hat, ctrl_next, fails = _control(params, carry, refs, estimate, fails, k, rec)
+    new: dict[str, Array] = {"x": arm.rk4_step(x, u, abd_true, L_true, params.dt, params.substeps), **ctrl_next}
+    if params.filter:
+        # The records hold the covariance whichever the filter.
+        rec.update(x_hat=est_state["x_hat"], P_diag=est.variances(est_state), z_hat=z_hat)
+        if params.full_cov:
+            rec["P"] = est.covariance(est_state)
+        est_next, fails = _predict(params, trial, inp, est_state, err, u, fails, rec)
+        new.update(est_next)
+    else:
+        new.update(est_before)
+    new["failure"], new["failure_step"] = fails
+    return new, rec
+
+
+def _reference(params: LoopParams, x: Array, L_true: Array, k: Array) -> tuple[tuple[Array, ...], dict[str, Array]]:
+    """The task reference ``(z_ref, dz_ref, ddz_ref)`` at step ``k`` and the step's first records (the truth's
+    joint states and task output, the reference)."""
+    xp, layout, arm = namespace(x), params.layout, params.arm
+    z_ref, dz_ref, ddz_ref = reference.task_reference(xp.asarray(k * params.dt, dtype=x.dtype), params.path, arm.task)
     rec: dict[str, Array] = {
         "q": x[..., layout.q],
         "w": x[..., layout.w],
-        "z": z_true,
+        "z": arm.forward_kinematics(x[..., layout.q], L_true),
         "z_ref": z_ref,
         "dz_ref": dz_ref,
         "ddz_ref": ddz_ref,
     }
+    return (z_ref, dz_ref, ddz_ref), rec
 
-    est = estimator(params)
-    est_before = {key: carry[key] for key in est.state_keys}
-    if params.filter:
-        est_state, failure, failure_step = _measure(params, trial, carry, inp, est_before, failure, failure_step, rec)
-        err = est_state["x_hat"] - layout.augment(x, truth)
-        diverged = ~xp.all(xp.abs(err) <= trial.bound, axis=-1)  # also NaN
-        failure, failure_step = _fail(xp, failure, failure_step, diverged, Failure.DIVERGED, k)
-        alive = failure == 0
-        # A failed trial keeps its last good estimate, so its numbers stay finite.
-        est_state = estimator_mod.select(alive, est_state, est_before)
-        x_hat = est_state["x_hat"]
-        p_hat = layout.model_vector(x_hat, params.nominal)
-        est_q, est_w = x_hat[..., layout.q], x_hat[..., layout.w]
-        est_abd, est_L = p_hat[..., layout.model_dynamics], p_hat[..., layout.model_lengths]
-    else:
-        est_q, est_w, est_abd, est_L = x[..., layout.q], x[..., layout.w], abd_true, L_true
 
+def _estimate(
+    params: LoopParams,
+    trial: TrialParams,
+    carry: dict[str, Array],
+    inp: dict[str, Array],
+    est_before: estimator_mod.State,
+    fails: Fails,
+    rec: dict[str, Array],
+) -> tuple[estimator_mod.State, Array, Fails]:
+    """The sensors' updates and the divergence check: ``(estimator state, error of its mean (T, n_state),
+    fails)``; a trial that failed keeps its last good state, so its numbers stay finite."""
+    x, k = carry["x"], inp["k"]
+    xp = namespace(x, trial.truth)
+    est_state, failure, failure_step = _measure(params, trial, carry, inp, est_before, *fails, rec)
+    err = est_state["x_hat"] - params.layout.augment(x, trial.truth)
+    diverged = ~xp.all(xp.abs(err) <= trial.bound, axis=-1)  # also NaN
+    failure, failure_step = _fail(xp, failure, failure_step, diverged, Failure.DIVERGED, k)
+    return estimator_mod.select(failure == 0, est_state, est_before), err, (failure, failure_step)
+
+
+def _model_estimate(params: LoopParams, x_hat: Array) -> tuple[Array, Array, Array, Array]:
+    """The controller's view of the estimate ``x_hat`` (T, n_state): ``(q, w, dynamics parameters, lengths)``."""
+    lay = params.layout
+    p_hat = lay.model_vector(x_hat, params.nominal)
+    return x_hat[..., lay.q], x_hat[..., lay.w], p_hat[..., lay.model_dynamics], p_hat[..., lay.model_lengths]
+
+
+def _control(
+    params: LoopParams,
+    carry: dict[str, Array],
+    refs: tuple[Array, ...],
+    estimate: tuple[Array, Array, Array, Array],
+    fails: Fails,
+    k: Array,
+    rec: dict[str, Array],
+) -> tuple[Array, Array, dict[str, Array], Fails]:
+    """The controller's torque (zero for a failed trial), estimated task output, next state, and fails."""
+    x = carry["x"]
+    xp = namespace(x)
     ctrl = controller(params, xp.asarray(params.K, dtype=x.dtype))
     ctrl_state = {name: carry[name] for name in ctrl.state_keys}
-    u, singular, z_hat, ctrl_next = ctrl.step(ctrl_state, z_ref, dz_ref, ddz_ref, est_q, est_w, est_abd, est_L)
-    failure, failure_step = _fail(xp, failure, failure_step, singular, Failure.JACOBIAN_SINGULAR, k)
-    alive = failure == 0
-    u = xp.where(alive[..., None], u, 0.0 * u)
+    u, singular, z_hat, ctrl_next = ctrl.step(ctrl_state, *refs, *estimate)
+    failure, failure_step = _fail(xp, *fails, singular, Failure.JACOBIAN_SINGULAR, k)
+    u = xp.where((failure == 0)[..., None], u, 0.0 * u)
     rec.update(u=u, **ctrl_state)  # the controller's state as this step used it
+    return u, z_hat, ctrl_next, (failure, failure_step)
 
-    new: dict[str, Array] = {
-        "x": arm.rk4_step(x, u, abd_true, L_true, params.dt, params.substeps),
-        **ctrl_next,
-        "failure": failure,
-        "failure_step": failure_step,
-    }
-    if params.filter:
-        # The records hold the covariance whichever the filter.
-        rec.update(x_hat=x_hat, P_diag=est.variances(est_state), z_hat=z_hat)
-        if params.full_cov:
-            rec["P"] = est.covariance(est_state)
 
-        def process(sig: Array) -> Array:
-            # Each sigma point moves with its own dynamics parameters; the parameters are a random walk.
-            p_sig = layout.model_vector(sig, params.nominal)
-            abd_sig, L_sig = p_sig[..., layout.model_dynamics], p_sig[..., layout.model_lengths]
-            xj = arm.rk4_step(sig[..., layout.joint], u[..., None, :], abd_sig, L_sig, params.dt, 1)
-            return xp.concat([xj, sig[..., layout.p]], axis=-1)
+def _predict(
+    params: LoopParams,
+    trial: TrialParams,
+    inp: dict[str, Array],
+    est_state: estimator_mod.State,
+    err: Array,
+    u: Array,
+    fails: Fails,
+    rec: dict[str, Array],
+) -> tuple[estimator_mod.State, Fails]:
+    """The NEES record of ``err`` and the filter's time update under torque ``u``: the next state and fails."""
+    layout, arm, est = params.layout, params.arm, estimator(params)
+    xp = namespace(err, u)
 
-        corrupted = est.corrupt(est_state, inp["corrupt"][..., None, None])
-        nees, finite, chol = est.nees_and_factor(err, corrupted)
-        rec["nees"] = xp.where(alive & finite, nees, xp.nan)
-        Q, Q_root = xp.asarray(params.Q, dtype=x.dtype), xp.asarray(params.Q_root, dtype=x.dtype)
-        predicted, ok = est.predict(corrupted, process, Q, Q_root, chol=chol)
-        # A failure in the predict after the last record belongs to no logged step.
-        failure, failure_step = _fail(xp, failure, failure_step, ~ok & ~inp["last"], Failure.COVARIANCE_NOT_PD, k)
-        alive = failure == 0
-        # A dead trial keeps its estimate, its covariance reset to the prior (its factor kept): it stays factorable.
-        new.update(failure=failure, failure_step=failure_step)
-        new.update(estimator_mod.select(alive, predicted, est.reset(est_state, trial.P0)))
-    else:
-        new.update(est_before)
-    return new, rec
+    def process(sig: Array) -> Array:
+        # Each sigma point moves with its own dynamics parameters; the parameters are a random walk.
+        p_sig = layout.model_vector(sig, params.nominal)
+        abd_sig, L_sig = p_sig[..., layout.model_dynamics], p_sig[..., layout.model_lengths]
+        xj = arm.rk4_step(sig[..., layout.joint], u[..., None, :], abd_sig, L_sig, params.dt, 1)
+        return xp.concat([xj, sig[..., layout.p]], axis=-1)
+
+    corrupted = est.corrupt(est_state, inp["corrupt"][..., None, None])
+    nees, finite, chol = est.nees_and_factor(err, corrupted)
+    rec["nees"] = xp.where((fails[0] == 0) & finite, nees, xp.nan)
+    Q, Q_root = xp.asarray(params.Q, dtype=err.dtype), xp.asarray(params.Q_root, dtype=err.dtype)
+    predicted, ok = est.predict(corrupted, process, Q, Q_root, chol=chol)
+    # A failure in the predict after the last record belongs to no logged step.
+    failure, failure_step = _fail(xp, *fails, ~ok & ~inp["last"], Failure.COVARIANCE_NOT_PD, inp["k"])
+    # A dead trial keeps its estimate, its covariance reset to the prior (its factor kept): it stays factorable.
+    est_next = estimator_mod.select(failure == 0, predicted, est.reset(est_state, trial.P0))
+    return est_next, (failure, failure_step)
