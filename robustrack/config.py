@@ -579,6 +579,16 @@ class ArmPrior(_Model):
     )
 
 
+def _planar_chain(links: Sequence[Link]) -> Any:
+    """``links`` as a :class:`robustrack.chain.PlanarChain` (imported here: config imports no chain maths)."""
+    from robustrack.chain import PlanarChain
+
+    L = links
+    return PlanarChain(
+        [k.mass_kg for k in L], [k.length_m for k in L], [k.com_m for k in L], [k.inertia_kgm2 for k in L]
+    )
+
+
 class Arm(_Model):
     """A planar arm of n links (robustrack.chain) in place of the paper's 2-link ``plant`` and ``prior``.
 
@@ -609,12 +619,7 @@ class Arm(_Model):
 
     def chain(self) -> Any:
         """The true arm as a :class:`robustrack.chain.PlanarChain`."""
-        from robustrack.chain import PlanarChain
-
-        L = self.links
-        return PlanarChain(
-            [k.mass_kg for k in L], [k.length_m for k in L], [k.com_m for k in L], [k.inertia_kgm2 for k in L]
-        )
+        return _planar_chain(self.links)
 
     @model_validator(mode="after")
     def _sizes(self) -> Arm:
@@ -716,10 +721,9 @@ class ArmSpec:
         """The names an ``uncertainty`` section may vary for this arm -> their units, in order: the base
         parameters (the paper: a, b, d), the links' physical parameters (``m1_kg``, ``r1_m``, ``I1_kgm2``, ...),
         the lengths (``L1_m``, ...) and the noise std of each sensor the arm can carry (``joint_std_rad``, ...)."""
-        k = range(1, self.n + 1)
         out = {n: "kg m^2" for n in self.grouped_names}
-        out |= {f"m{i}_kg": "kg" for i in k} | {f"r{i}_m": "m" for i in k} | {f"I{i}_kgm2": "kg m^2" for i in k}
-        out |= {f"L{i}_m": "m" for i in k}
+        out |= {n: {"m": "kg", "r": "m", "I": "kg m^2"}[n[0]] for n in self.physical_names()}
+        out |= {f"L{i}_m": "m" for i in range(1, self.n + 1)}
         for name, field in type(sensors).model_fields.items():
             if name == "orientation" and self.n != 3:  # the pose task's orientation: a 3-link arm only
                 continue
@@ -730,12 +734,7 @@ class ArmSpec:
 
     def chain(self) -> Any:
         """The nominal arm as a :class:`robustrack.chain.PlanarChain`."""
-        from robustrack.chain import PlanarChain
-
-        L = self.links
-        return PlanarChain(
-            [k.mass_kg for k in L], [k.length_m for k in L], [k.com_m for k in L], [k.inertia_kgm2 for k in L]
-        )
+        return _planar_chain(self.links)
 
     def physical_names(self) -> tuple[str, ...]:
         """The links' masses, centre-of-mass distances and inertias, as an ``uncertainty`` section names them."""

@@ -40,7 +40,7 @@ import cvxpy as cp
 import numpy as np
 from scipy.spatial import ConvexHull, QhullError
 
-from robustrack import chain, control, interrupt
+from robustrack import chain, control, interrupt, model
 from robustrack.chain import PlanarChain
 from robustrack.config import Scenario
 from robustrack.layout import StateLayout
@@ -109,8 +109,8 @@ def estimate_box(scenario: Scenario, box_pct: float | None = None) -> tuple[np.n
         truth = scenario.true_params()
         return truth, box_pct / 100.0 * np.abs(truth)
     # Every model parameter's estimate varies (one the filter does not estimate sits at its prior mean, inside).
-    model = slice(StateLayout.from_scenario(scenario).n_joint_state, None)
-    return scenario.prior_mean()[model], scenario.prior_std()[model]
+    params = slice(StateLayout.from_scenario(scenario).n_joint_state, None)
+    return scenario.prior_mean()[params], scenario.prior_std()[params]
 
 
 def box_description(box_pct: float | None) -> str:
@@ -987,7 +987,7 @@ def design_for_scenario_arm(
         raise ValueError("the scenario has no arm section: use design()")
     center, half = estimate_box(scenario, box_pct)
     ranges = path_joint_ranges(scenario)
-    task: chain.Task = "pose" if spec.n == 3 else "position"
+    task = model.from_scenario(scenario).task  # the model's task (3 links: the pose), as the loop's
     report, poles = design_for_chain(
         spec.chain(),
         task,
