@@ -467,13 +467,6 @@ class PlanarChain:
         return cls((p.m1_kg, p.m2_kg), (p.L1_m, p.L2_m), (p.r1_m, p.r2_m), (p.I1_kgm2, p.I2_kgm2))
 
     @classmethod
-    def paper(cls) -> PlanarChain:
-        """The paper's 2-link arm (Table 2): base parameters [a, b, d] = [0.6225, 0.125, 0.1625]."""
-        from robustrack.config import Scenario
-
-        return cls.from_scenario(Scenario())
-
-    @classmethod
     def three_link(cls) -> PlanarChain:
         """A nominal 3-link arm (docs/gain.md): masses 1.0, 0.8, 0.5 kg, lengths 0.5, 0.4, 0.25 m.
 

@@ -15,15 +15,11 @@ from __future__ import annotations
 from collections.abc import Callable, Sequence
 from pathlib import Path
 
-import matplotlib
-
-matplotlib.use("Agg")  # headless
-
-import matplotlib.pyplot as plt
 import numpy as np
 from matplotlib.figure import Figure
 
 from robustrack import __version__, interrupt, labels, records
+from robustrack.figstyle import BLUE, COLOURS, DPI, GREEN, GREY, RED, STYLE, panel_grid, plt
 from robustrack.legends import below, clear_legends
 from robustrack.log import LogError, RunLog, read_log, read_pole_cloud
 from robustrack.metrics import nees_band, param_unit, true_states
@@ -41,29 +37,6 @@ __all__ = [
     "fig_tracking",
     "plot_files",
 ]
-
-BLUE, RED, GREEN, GREY = "#1f4fd1", "#d62728", "#2ca02c", "#555555"
-COLOURS = (BLUE, RED, GREEN, "#ff7f0e", "#9467bd")  # the paper's three, then two more for a 3-link arm
-STYLE = {
-    "font.size": 8,
-    "axes.titlesize": 8,
-    "axes.labelsize": 8,
-    "legend.fontsize": 7,
-    "xtick.labelsize": 7,
-    "ytick.labelsize": 7,
-    "lines.linewidth": 1.0,
-    "axes.grid": True,
-    "grid.alpha": 0.3,
-    "legend.framealpha": 0.85,
-}
-#: Dots per inch of a raster (PNG) figure: print quality.
-DPI = 300
-
-
-def _grid(rows: int, cols: int, height: float) -> tuple[Figure, np.ndarray]:
-    # One column (3.5 in) per panel column, at most the page's width (7 in).
-    fig, axes = plt.subplots(rows, cols, figsize=(min(7.0, 3.5 * cols), height), squeeze=False, layout="constrained")
-    return fig, axes
 
 
 def _truth(log: RunLog) -> np.ndarray:
@@ -88,7 +61,7 @@ def fig_tracking(log: RunLog, trial: int = 0) -> Figure:
     """Fig. 3: (a) desired, tracked (and estimated) path; (b) joint angles; (c) torques; (d) tracking error."""
     s, t = log.series, log.time
     with plt.rc_context(STYLE):
-        fig, ax = _grid(2, 2, 5.0)
+        fig, ax = panel_grid(2, 2, 5.0)
         a = ax[0, 0]
         a.plot(s["z_ref"][:, 0], s["z_ref"][:, 1], color=GREY, ls="--", label="desired")
         a.plot(s["z"][:, trial, 0], s["z"][:, trial, 1], color=BLUE, label="tracked")
@@ -134,7 +107,7 @@ def fig_position_errors(log: RunLog, trial: int = 0) -> Figure:
     """Figs. 4, 7, 10: (a) position tracking error z_ref - z, (b) position estimation error z^ - z."""
     s, t = log.series, log.time
     with plt.rc_context(STYLE):
-        fig, ax = _grid(2, 1, 4.2)
+        fig, ax = panel_grid(2, 1, 4.2)
         # The position (x, y) [m]; a pose's orientation is in the tracking figure.
         track = s["z_ref"][..., POSITION] - s["z"][:, trial, POSITION]
         est = s["z_hat"][:, trial, POSITION] - s["z"][:, trial, POSITION]
@@ -165,7 +138,7 @@ def fig_joint_estimation(log: RunLog, trial: int = 0) -> Figure:
     sd = np.sqrt(s["P_diag"][:, trial])
     n = lay.n_joints
     with plt.rc_context(STYLE):
-        fig, ax = _grid(2, n, 4.6)
+        fig, ax = panel_grid(2, n, 4.6)
         symbols = [f"$q_{i}$" for i in range(1, n + 1)] + [f"$\\omega_{i}$" for i in range(1, n + 1)]
         units = [records.unit("q")] * n + [records.unit("w")] * n
         for i in range(lay.n_joint_state):
@@ -192,7 +165,7 @@ def fig_parameters(log: RunLog, trial: int = 0) -> Figure:
         return COLOURS[(j - dyn.start if j in dyn else j - lengths.start) % len(COLOURS)]
 
     with plt.rc_context(STYLE):
-        fig, ax = _grid(2, 2, 5.0)
+        fig, ax = panel_grid(2, 2, 5.0)
         a = ax[0, 0]
         for j, name in enumerate(lay.model_params):
             ls = "-" if j in dyn else "-."
@@ -249,7 +222,7 @@ def fig_spread(log: RunLog) -> Figure:
     dyn = [p for p in lay.dynamics_params if lay.estimated(p)]
     lengths = [p for p in lay.length_params if lay.estimated(p)]
     with plt.rc_context(STYLE):
-        fig, ax = _grid(2, 2, 5.0)
+        fig, ax = panel_grid(2, 2, 5.0)
         a = ax[0, 0]
         pos = POSITION
         _spread(a, t, np.linalg.norm(s["z_ref"][:, None, pos] - s["z"][..., pos], axis=-1), BLUE, "$|z_{ref} - z|$")
@@ -287,7 +260,7 @@ def fig_nees(log: RunLog) -> Figure:
     T, n = nees.shape[1], log.layout.n_state
     lo, hi = nees_band(n, T)
     with plt.rc_context(STYLE):
-        fig, ax = _grid(1, 1, 2.6)
+        fig, ax = panel_grid(1, 1, 2.6)
         a = ax[0, 0]
         a.plot(log.time, np.nanmean(nees, axis=1), color=BLUE, label=f"mean NEES over {T} trial(s)")
         a.axhline(n, color=GREY, ls=":", label=f"expected ({n})")
@@ -313,7 +286,7 @@ def fig_pole_cloud(poles: np.ndarray, report: dict, name: str = "gain") -> Figur
     zeta = min(stats["min_damping"], 1.0)
     th = np.arccos(zeta)
     with plt.rc_context(STYLE):
-        fig, ax = _grid(1, 2, 3.0)
+        fig, ax = panel_grid(1, 2, 3.0)
         slow_lim = 2.5 * abs(stats["slowest"]) + 0.05
         for k, a in enumerate(ax[0]):
             r = np.abs(flat).max() * 1.05 if k == 0 else slow_lim

@@ -13,7 +13,7 @@ import numpy as np
 from matplotlib.figure import Figure
 
 from robustrack import labels, legends
-from robustrack.plot import BLUE, GREY, RED, STYLE, plt
+from robustrack.figstyle import BLUE, GREY, RED, STYLE, plt
 
 #: The indices' names in a legend.
 INDEX_TEXT = {

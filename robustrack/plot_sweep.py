@@ -23,7 +23,7 @@ import numpy as np
 from matplotlib.figure import Figure
 
 from robustrack import labels, legends
-from robustrack.plot import COLOURS, GREY, STYLE, _grid, plt
+from robustrack.figstyle import COLOURS, GREY, STYLE, panel_grid, plt
 
 __all__ = ["DEFAULT_METRICS", "fig_failures", "fig_heatmap", "fig_lines", "fig_scatter", "jobs_for_store"]
 
@@ -139,7 +139,7 @@ def fig_lines(ds: Any, metric: str, x: str, hue: str | None = None) -> Figure:
     values = np.asarray(ds[metric].values, dtype=float)
     curves = _curves(ds, values, x, hue)
     with plt.rc_context(STYLE):
-        fig, ax = _grid(1, 1, 2.8 if hue is None else 3.1)
+        fig, ax = panel_grid(1, 1, 2.8 if hue is None else 3.1)
         a = ax[0, 0]
         lows, highs = [], []
         for k, (g, ux, pooled) in enumerate(curves):
@@ -166,7 +166,7 @@ def fig_failures(ds: Any, x: str, hue: str | None = None) -> Figure:
     """Fraction of trials that failed (diverged, lost positive definiteness, hit a singularity) against ``x``."""
     failed = (np.asarray(ds["failure"].values) != 0).astype(float)
     with plt.rc_context(STYLE):
-        fig, ax = _grid(1, 1, 2.6 if hue is None else 2.9)
+        fig, ax = panel_grid(1, 1, 2.6 if hue is None else 2.9)
         a = ax[0, 0]
         curves = _curves(ds, failed, x, hue)
         for k, (g, ux, pooled) in enumerate(curves):
@@ -187,7 +187,7 @@ def fig_heatmap(ds: Any, metric: str, x: str, y: str) -> Figure:
     grid = np.full((uy.size, ux.size), np.nan)
     grid[np.searchsorted(uy, ys), np.searchsorted(ux, xs)] = med
     with plt.rc_context(STYLE):
-        fig, ax = _grid(1, 1, 3.0)
+        fig, ax = panel_grid(1, 1, 3.0)
         a = ax[0, 0]
         mesh = a.pcolormesh(np.arange(ux.size + 1) - 0.5, np.arange(uy.size + 1) - 0.5, grid, shading="flat")
         a.set_xticks(range(ux.size), [f"{v:.3g}" for v in ux], rotation=45)
@@ -204,7 +204,7 @@ def fig_scatter(ds: Any, metric: str) -> Figure:
     axes = json.loads(ds.attrs["axes"])
     med, _, _ = _per_point(ds, metric)
     with plt.rc_context(STYLE):
-        fig, ax = _grid(1, len(axes), 2.6)
+        fig, ax = panel_grid(1, len(axes), 2.6)
         fig.set_figwidth(min(7.0, 3.5 * len(axes)))  # at most the page's width
         for a, name in zip(ax[0], axes, strict=True):
             a.scatter(np.asarray(ds[name].values), med, s=6, color=COLOURS[0])

@@ -45,6 +45,7 @@ import numpy as np
 
 from robustrack import closed_loop, driver, executor, interrupt, primitives, sensors
 from robustrack.config import CHUNK_STEPS, Scenario
+from robustrack.seeds import seed_rngs, trial_rngs
 
 __all__ = [
     "Failure",
@@ -97,24 +98,6 @@ class RunResult:
             else:
                 out.append(f"{Failure(int(code)).label} at step {int(step)} (t = {step * dt:.2f} s)")
         return out
-
-
-def trial_rngs(seed: int, trials: int) -> tuple[list[np.random.Generator], list[np.random.Generator]]:
-    """Per-trial (noise, truth) generators from ``SeedSequence(seed + k)``, k = 0 .. trials - 1."""
-    return seed_rngs(range(seed, seed + trials))
-
-
-def seed_rngs(seeds: Sequence[int]) -> tuple[list[np.random.Generator], list[np.random.Generator]]:
-    """(noise, truth) generators of trials with the given seeds: ``SeedSequence(seed).spawn(2)``.
-
-    The sensors draw from their own grandchildren of the noise child (:func:`sensor_rngs`), not from it.
-    """
-    noise, truth = [], []
-    for seed in seeds:
-        n_ss, t_ss = np.random.SeedSequence(seed).spawn(2)
-        noise.append(np.random.default_rng(n_ss))
-        truth.append(np.random.default_rng(t_ss))
-    return noise, truth
 
 
 def sensor_rngs(seeds: Sequence[int], names: Sequence[str]) -> dict[str, list[np.random.Generator]]:

@@ -11,14 +11,17 @@ the paper's arm, the others the nominal arm's) and the sensors' noise stds (:fun
 
 from __future__ import annotations
 
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 from scipy import stats
 
 from robustrack import chain
 from robustrack import model as model_mod
-from robustrack.config import Scenario
+from robustrack.seeds import trial_rngs
+
+if TYPE_CHECKING:
+    from robustrack.config import Scenario
 
 __all__ = [
     "at_scenario",
@@ -122,8 +125,6 @@ def from_unit(sc: Scenario, U: np.ndarray) -> np.ndarray:
 
 def sample(sc: Scenario) -> np.ndarray:
     """Each trial's box point (T, k) from its own truth stream (``SeedSequence(seed + k)``, spawn 1)."""
-    from robustrack.simulate import trial_rngs
-
     k = len(names(sc))
     _, rngs = trial_rngs(sc.simulation.seed, sc.simulation.trials)
     return from_unit(sc, np.stack([rng.random(k) for rng in rngs]).reshape(-1, k))

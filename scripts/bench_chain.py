@@ -21,6 +21,7 @@ from typing import Any
 import numpy as np
 
 from robustrack import arm, chain
+from robustrack.config import Scenario
 
 
 def cases(
@@ -72,7 +73,8 @@ def best_us(
 
 
 def inputs(trials: int, rng: np.random.Generator) -> tuple[np.ndarray, ...]:
-    abd = np.asarray(chain.PlanarChain.paper().base_parameters()) * rng.uniform(0.9, 1.1, (trials, 3))
+    paper = chain.PlanarChain.from_scenario(Scenario())
+    abd = np.asarray(paper.base_parameters()) * rng.uniform(0.9, 1.1, (trials, 3))
     q, w, u = (rng.uniform(-3.0, 3.0, (trials, 2)) for _ in range(3))
     return q, w, u, abd, np.array([0.5, 0.5]) * rng.uniform(0.9, 1.1, (trials, 2))
 

@@ -39,7 +39,7 @@ def _states(rng: np.random.Generator, shape: tuple[int, ...], n: int) -> tuple[n
 
 
 def test_paper_arm_base_parameters_are_table_4() -> None:
-    c = PlanarChain.paper()
+    c = PlanarChain.from_scenario(Scenario())
     assert c.n == 2
     np.testing.assert_array_equal(c.base_parameters(), Scenario().plant.abd())
     np.testing.assert_allclose(c.base_parameters(), [0.6225, 0.125, 0.1625], rtol=0, atol=1e-15)
