@@ -2,7 +2,7 @@
 # The task is the end effector's pose (x, y, theta), so the Jacobian stays square and the feedback
 # linearisation applies; the path is the paper's shape, narrowed so that the wrist stays inside the
 # reachable annulus (0.1 m, 0.9 m) for any polar angle while theta holds near 45 degrees.
-# Links: robustrack.chain.PlanarChain.three_link() (slender rods, centres of mass at half length);
+# Links: robustrack.model.chain.PlanarChain.three_link() (slender rods, centres of mass at half length);
 # base parameters [a1, b2, a2, b3, a3] = [0.54142, 0.18, 0.13308, 0.025, 0.010417] kg m^2 (docs/arm_model.md).
 # Priors: the paper's +-10 % offsets (alternating up and down), std 10 % of the value.
 arm:

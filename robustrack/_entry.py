@@ -10,11 +10,11 @@ from __future__ import annotations
 
 def main() -> None:
     """Entry point of ``robustrack`` and ``python -m robustrack``."""
-    from robustrack import interrupt
+    from robustrack.core import interrupt
 
     interrupt.install()
     try:
-        from robustrack.cli import main as cli_main
+        from robustrack.cli.app import main as cli_main
 
         cli_main()
     except interrupt.Interrupted as exc:

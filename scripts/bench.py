@@ -41,7 +41,7 @@ ARMS = {"paper": None, "three_link": HERE.parent / "configs" / "three_link.yaml"
 
 
 def _scenario(trials: int, duration: float, log_every: int = 1, arm: str = "paper"):
-    from robustrack.config import Scenario, load_scenario
+    from robustrack.config.scenario import Scenario, load_scenario
 
     base = Scenario() if ARMS[arm] is None else load_scenario(ARMS[arm])
     return base.with_overrides(simulation={"trials": trials, "duration_s": duration, "log_every": log_every})
@@ -49,7 +49,7 @@ def _scenario(trials: int, duration: float, log_every: int = 1, arm: str = "pape
 
 def one(backend: str, trials: int, duration: float, log_every: int, arm: str = "paper") -> dict:
     """Run once in this process; return the timings (called in a subprocess by main)."""
-    from robustrack.runner import execute
+    from robustrack.sim.runner import execute
 
     sc = _scenario(trials, duration, max(log_every, 1), arm)
     with tempfile.TemporaryDirectory() as tmp:
@@ -127,7 +127,7 @@ def reference(trials: int, duration: float, backends: list[str]) -> dict:
     sys.path.insert(0, str(HERE))
     from filterpy_reference import run_filterpy
 
-    from robustrack import simulate
+    from robustrack.sim import simulate
 
     sc = _scenario(trials, duration)
     t0 = time.perf_counter()

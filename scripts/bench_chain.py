@@ -1,4 +1,4 @@
-"""The generic n-link model (robustrack.chain) against arm.py's 2-link closed forms: microseconds per call.
+"""The generic n-link model (robustrack.model.chain) against arm.py's 2-link closed forms: microseconds per call.
 
     python scripts/bench_chain.py                       # numpy and JAX, 1, 100, 10000 trials
     python scripts/bench_chain.py --trials 1,10 --no-jax --min-time 0.05
@@ -20,8 +20,9 @@ from typing import Any
 
 import numpy as np
 
-from robustrack import arm, chain
-from robustrack.config import Scenario
+from robustrack.config.scenario import Scenario
+from robustrack.model import chain
+from robustrack.model import two_link as arm
 
 
 def cases(
@@ -73,7 +74,7 @@ def best_us(
 
 
 def inputs(trials: int, rng: np.random.Generator) -> tuple[np.ndarray, ...]:
-    paper = chain.PlanarChain.from_scenario(Scenario())
+    paper = Scenario().spec().chain()
     abd = np.asarray(paper.base_parameters()) * rng.uniform(0.9, 1.1, (trials, 3))
     q, w, u = (rng.uniform(-3.0, 3.0, (trials, 2)) for _ in range(3))
     return q, w, u, abd, np.array([0.5, 0.5]) * rng.uniform(0.9, 1.1, (trials, 2))
@@ -93,7 +94,7 @@ def main() -> None:
     ]
     if not args.no_jax:
         try:
-            from robustrack.backend_jax import setup
+            from robustrack.sim.backend_jax import setup
 
             jax = setup()  # x64 and the driver's flags
             backends.append(("jax.jit", jax.numpy.asarray, jax.jit, jax.block_until_ready))

@@ -5,13 +5,13 @@
 
 Each piece runs inside a compiled loop of ``--steps`` iterations over
 ``--trials`` trials stored last and split over the host devices (one per
-core), as in ``robustrack.backend_jax``; the best of five runs is printed. It
+core), as in ``robustrack.sim.backend_jax``; the best of five runs is printed. It
 prints what docs/performance.md quotes: float64 sin/cos against
 ``primitives.sincos_poly``, LAPACK against the unrolled Cholesky, a matrix
 product against the unrolled weighted covariance and the unrolled product,
 and the whole closed-loop step (both sensors, records kept) without the host
 side, in the platform's forms and in the library forms
-(``robustrack.primitives.PLATFORM_FORMS``).
+(``robustrack.core.primitives.PLATFORM_FORMS``).
 """
 
 from __future__ import annotations
@@ -31,16 +31,19 @@ def main() -> None:
     args = ap.parse_args()
     B, S = args.trials, args.steps
 
-    from robustrack.backend_jax import setup
+    from robustrack.sim.backend_jax import setup
 
     jax = setup()  # the driver's XLA flags and host devices
     import jax.numpy as jnp
     from jax.sharding import Mesh, NamedSharding
     from jax.sharding import PartitionSpec as Spec
 
-    from robustrack import closed_loop, primitives, simulate, ukf
-    from robustrack.config import Scenario
-    from robustrack.trials_last import TrialsLast, unwrap
+    from robustrack.config.scenario import Scenario
+    from robustrack.core import primitives
+    from robustrack.core.trials_last import TrialsLast, unwrap
+    from robustrack.estimation import ukf
+    from robustrack.loop import closed_loop
+    from robustrack.sim import simulate
 
     devs = jax.devices()
     mesh = Mesh(np.asarray(devs), ("t",))
@@ -153,7 +156,7 @@ def main() -> None:
         return jax.lax.scan(body, c, xs)
 
     rows.append(("closed-loop step (both sensors, records kept)", best_of(chunk, carry) * per_trial, "us per trial"))
-    # The same step with the library forms (what robustrack.primitives.PLATFORM_FORMS gives an XLA GPU), traced
+    # The same step with the library forms (what robustrack.core.primitives.PLATFORM_FORMS gives an XLA GPU), traced
     # anew: the forms are read when the step is traced.
     primitives.configure("xla-cpu:library")
     library_s = best_of(lambda c: chunk(c), carry)

@@ -19,8 +19,10 @@ from collections.abc import Callable
 
 import numpy as np
 
-from robustrack import closed_loop, simulate, srukf, ukf
-from robustrack.config import Scenario
+from robustrack.config.scenario import Scenario
+from robustrack.estimation import srukf, ukf
+from robustrack.loop import closed_loop
+from robustrack.sim import simulate
 
 
 def loop_us_per_step(kind: str, trials: int, steps: int, backend: str) -> float:
@@ -57,7 +59,7 @@ def pieces(trials: int) -> dict[str, tuple[float, float]]:
     R, R_root = 1e-4 * np.eye(2), 1e-2 * np.eye(2)
 
     def f(sig: np.ndarray) -> np.ndarray:
-        from robustrack import arm
+        from robustrack.model import two_link as arm
 
         return np.concatenate([arm.rk4_step(sig[..., :4], u[:, None], sig[..., 4:7], 0.01, 1), sig[..., 4:]], -1)
 

@@ -23,8 +23,8 @@ import numpy as np
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-from robustrack.config import load_scenario  # noqa: E402
-from robustrack.runner import execute  # noqa: E402
+from robustrack.config.scenario import load_scenario  # noqa: E402
+from robustrack.sim.runner import execute  # noqa: E402
 
 CASES = {
     "both sensors": "both_sensors.yaml",

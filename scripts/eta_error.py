@@ -1,4 +1,4 @@
-"""The error of a sweep's time-left estimate: rich's own (before issue 19) and robustrack.eta's (after).
+"""The error of a sweep's time-left estimate: rich's own (before issue 19) and robustrack.sim.eta's (after).
 
     python scripts/eta_error.py [--workers 2] [--duration 30] [--trials 32] [--task-trials N] [--repeat 1]
 
@@ -6,8 +6,8 @@ Runs configs/sweeps/noise.yaml (the paper's three sensor groups x 5 noise levels
 ``--duration`` seconds, by default as robustrack cuts it into tasks (4 tasks of 80 to 160 trials on 2
 workers: the case of issue 19), or ``--task-trials 16 --trials 16`` (one point a task), or with
 ``--one-group`` 15 noise levels of the both-sensor group (tasks of equal cost), on a local Dask cluster,
-feeding every progress update of robustrack.sweep.run_sweep both to a rich progress task (its
-TimeRemainingColumn's estimate, ``task.time_remaining``) and to robustrack.eta.ScheduleEta (the bars'
+feeding every progress update of robustrack.studies.sweep.run_sweep both to a rich progress task (its
+TimeRemainingColumn's estimate, ``task.time_remaining``) and to robustrack.sim.eta.ScheduleEta (the bars'
 estimate now, as the CLI feeds it). At the first update with at least 1/3 and 2/3 of the
 points done it prints both estimates beside the time the sweep then actually took to finish.
 """
@@ -21,9 +21,9 @@ from pathlib import Path
 
 from rich.progress import Progress
 
-from robustrack import sweep
-from robustrack.eta import ScheduleEta
-from robustrack.executor import dask_executor
+from robustrack.sim.eta import ScheduleEta
+from robustrack.sim.executor import dask_executor
+from robustrack.studies import sweep
 
 ROOT = Path(__file__).resolve().parents[1]
 SWEEP = """
@@ -100,7 +100,7 @@ def main() -> None:
     parser.add_argument("--repeat", type=int, default=1)
     parser.add_argument("--one-group", action="store_true", help="15 noise levels of one sensor group")
     args = parser.parse_args()
-    print("points  actual left [s]  rich (before) [s]  robustrack.eta (after) [s]")
+    print("points  actual left [s]  rich (before) [s]  robustrack.sim.eta (after) [s]")
     for _ in range(args.repeat):
         for done, actual, before, after in measure(
             args.workers, args.duration, args.trials, args.task_trials, args.one_group

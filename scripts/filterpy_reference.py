@@ -16,16 +16,18 @@ from __future__ import annotations
 import numpy as np
 from filterpy.kalman import MerweScaledSigmaPoints, UnscentedKalmanFilter
 
-from robustrack import arm, control, reference
-from robustrack.config import Scenario
-from robustrack.simulate import sample_truth, sensor_rngs
+from robustrack.config.scenario import Scenario
+from robustrack.model import control_law as control
+from robustrack.model import reference
+from robustrack.model import two_link as arm
+from robustrack.sim.simulate import sample_truth, sensor_rngs
 
 
 def run_filterpy(sc: Scenario, trial: int = 0) -> dict[str, np.ndarray]:
     """Simulate trial ``trial`` of ``sc`` (mode filter); return its records (S, ...) as arrays."""
     sim, f = sc.simulation, sc.filter
     dt, N = sim.dt_s, sim.n_steps
-    # Each sensor's own stream (robustrack.sensors.noise_seed), drawn every step as the loop does.
+    # Each sensor's own stream (robustrack.model.sensors.noise_seed), drawn every step as the loop does.
     rngs = sensor_rngs([sim.seed + trial], ("joint", "position", "tachometer"))
     noise = {name: r[0].standard_normal((N + 1, 2)) for name, r in rngs.items()}
     truth = sample_truth(sc.with_overrides(simulation={"trials": 1, "seed": sim.seed + trial}))[0]

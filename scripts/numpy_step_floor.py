@@ -7,7 +7,7 @@ numpy pays a fixed cost per call (argument parsing, dispatch, allocating the
 result) that does not shrink with the array, so for few trials the step's
 time is set by how many array operations it makes. This script
 
-1. counts every array operation of :func:`robustrack.closed_loop.step`
+1. counts every array operation of :func:`robustrack.loop.closed_loop.step`
    (ufuncs and operators, numpy functions, indexing) by running a few steps
    on an ndarray subclass that records them;
 2. times the cheapest instance of each kind on this machine (a binary ufunc,
@@ -33,10 +33,18 @@ from typing import Any, ClassVar
 
 import numpy as np
 
-from robustrack import closed_loop, simulate
-from robustrack.config import Scenario
+from robustrack.config.scenario import Scenario
+from robustrack.loop import closed_loop
+from robustrack.sim import simulate
 
-MATHS_MODULES = ("arm", "control", "ukf", "primitives", "closed_loop", "reference")
+MATHS_MODULES = (
+    "model.two_link",
+    "model.control_law",
+    "estimation.ukf",
+    "core.primitives",
+    "loop.closed_loop",
+    "model.reference",
+)
 
 
 class _Counted(np.ndarray):

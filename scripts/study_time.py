@@ -61,8 +61,8 @@ def generations(n: int) -> list[float]:
 
 
 def reference_task() -> float:
-    from robustrack import robust
-    from robustrack.config import load_scenario
+    from robustrack.config.scenario import load_scenario
+    from robustrack.studies import robust
 
     sc = load_scenario(SCENARIO)
     plan = robust.worst_case_plan(sc, 200)

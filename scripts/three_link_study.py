@@ -38,8 +38,8 @@ COLUMNS = {
 
 
 def run_group(name: str, trials: int, duration: float, out: Path, gain: Path | None) -> dict:
-    from robustrack.config import load_scenario
-    from robustrack.runner import execute
+    from robustrack.config.scenario import load_scenario
+    from robustrack.sim.runner import execute
 
     sc = load_scenario(ROOT / "configs" / "three_link.yaml")
     sections: dict = {"sensors": GROUPS[name], "simulation": {"trials": trials, "duration_s": duration}}
@@ -71,8 +71,8 @@ def main() -> None:
     ap.add_argument("--gain", type=Path, default=None, help="also run both sensors with this gain file")
     ap.add_argument("--no-figs", action="store_true")
     args = ap.parse_args()
-    from robustrack.log import read_log
-    from robustrack.plot import plot_files
+    from robustrack.io.log import read_log
+    from robustrack.plot.figures import plot_files
 
     args.out.mkdir(parents=True, exist_ok=True)
     runs = [(g, g, None) for g in GROUPS]

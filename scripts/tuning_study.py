@@ -15,8 +15,8 @@ import argparse
 
 import numpy as np
 
-from robustrack.config import Scenario
-from robustrack.runner import execute
+from robustrack.config.scenario import Scenario
+from robustrack.sim.runner import execute
 
 
 def _walk(var: float) -> dict:
@@ -41,7 +41,7 @@ def main() -> None:
     ap.add_argument("--config", default=None, help="scenario YAML (default: the paper's)")
     ap.add_argument("--only", type=int, default=len(VARIANTS), help="run the first N settings only")
     args = ap.parse_args()
-    from robustrack.config import load_scenario
+    from robustrack.config.scenario import load_scenario
 
     base: Scenario = load_scenario(args.config)
     print(

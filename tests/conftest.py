@@ -18,7 +18,7 @@ from typing import IO
 import numpy as np
 import pytest
 
-from robustrack.config import Scenario
+from robustrack.config.scenario import Scenario
 
 
 class Collect:
@@ -67,13 +67,13 @@ def cli(*args: str, env: dict[str, str] | None = None, cwd: Path | None = None) 
     """Run ``robustrack ARGS`` in this process, as the console script would, and return its code and streams.
 
     For the cases where nothing needs a second process (validation, options, payloads, gain files): the same
-    entry point (``robustrack.cli.main``, so usage errors, exit codes and one-line messages are the real ones),
+    entry point (``robustrack.cli.app.main``, so usage errors, exit codes and one-line messages are the real ones),
     with the environment of a pipe (80 columns) plus ``env``, in ``cwd``. Python warnings are appended to stderr
     as a process would print them. An exception the CLI lets escape propagates (a process would show its
     traceback). Signal handlers and the interrupt module's state are restored afterwards.
     """
-    from robustrack import cli as cli_module
-    from robustrack import interrupt
+    from robustrack.cli import app as cli_module
+    from robustrack.core import interrupt
 
     saved = {sig: signal.getsignal(sig) for sig in (signal.SIGINT, signal.SIGTERM)}
     out, err = io.StringIO(), io.StringIO()

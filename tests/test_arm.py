@@ -7,7 +7,7 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from robustrack import arm
+from robustrack.model import two_link as arm
 
 pytestmark = pytest.mark.unit
 

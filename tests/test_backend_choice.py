@@ -13,9 +13,9 @@ from pathlib import Path
 
 import pytest
 
-from robustrack import backend_costs as bc
-from robustrack.config import Scenario, load_scenario
-from robustrack.runner import choose_backend, decide
+from robustrack.config.scenario import Scenario, load_scenario
+from robustrack.sim import backend_costs as bc
+from robustrack.sim.runner import choose_backend, decide
 
 pytestmark = pytest.mark.component
 
@@ -119,7 +119,7 @@ def test_the_record_round_trip_and_the_cache_file_it_trusts(tmp_path: Path) -> N
 
 
 def test_model_keys_tell_models_apart_and_are_stable() -> None:
-    from robustrack.runner import _model
+    from robustrack.sim.runner import _model
 
     paper, chain = _model(Scenario()), _model(load_scenario(ROOT / "configs" / "three_link.yaml"))
     assert paper[1] == "the paper's arm" and chain[1] == "the 3-link arm" and paper[0] != chain[0]
@@ -129,7 +129,7 @@ def test_model_keys_tell_models_apart_and_are_stable() -> None:
 
 def test_choose_backend_reads_the_record(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
     pytest.importorskip("jax")
-    from robustrack.runner import _model
+    from robustrack.sim.runner import _model
 
     monkeypatch.setenv("ROBUSTRACK_JAX_CACHE", str(tmp_path))
     monkeypatch.setenv("ROBUSTRACK_JAX_HOST_DEVICES", "2")

@@ -19,10 +19,11 @@ import numpy as np
 import pytest
 from conftest import Collect
 
-from robustrack import primitives, simulate, xla_flags
-from robustrack import trials_last as tl
-from robustrack._xp import namespace
-from robustrack.config import Scenario
+from robustrack.config.scenario import Scenario
+from robustrack.core import primitives
+from robustrack.core import trials_last as tl
+from robustrack.core.xp import namespace
+from robustrack.sim import simulate, xla_flags
 
 pytestmark = pytest.mark.component
 
@@ -40,7 +41,7 @@ names = sorted(m.name for m in pkgutil.walk_packages(robustrack.__path__, "robus
 for name in names:
     importlib.import_module(name)
     after_import(name)
-assert len(names) >= 30 and "robustrack.backend_jax" in names and "robustrack.cli" in names, names
+assert len(names) >= 30 and "robustrack.sim.backend_jax" in names and "robustrack.cli.app" in names, names
 import jax
 from jax._src import xla_bridge
 problems = []
@@ -80,7 +81,7 @@ def test_the_import_check_catches_setup_at_import(tmp_path: Path) -> None:
     """The same check fails when backend_jax.setup() runs at import time (the bug it guards against)."""
     pytest.importorskip("jax")
     # As if backend_jax called setup() at module level: it runs as soon as that module is imported.
-    hook = "def after_import(name):\n    if name == 'robustrack.backend_jax':\n        sys.modules[name].setup()\n"
+    hook = "def after_import(name):\n    if name == 'robustrack.sim.backend_jax':\n        sys.modules[name].setup()\n"
     injected = "import sys\n" + hook + IMPORT_ALL_AND_CHECK
     res = _python(injected, env={"ROBUSTRACK_JAX_CACHE": str(tmp_path)})
     assert res.returncode != 0
@@ -127,7 +128,7 @@ def test_flag_probe_fallback(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) ->
 SETUP_WITH_MADE_UP_FLAG = f"""
 import os, sys
 {{before}}
-from robustrack import backend_jax
+from robustrack.sim import backend_jax
 backend_jax.XLA_FLAG_VALUES["{MADE_UP}"] = lambda: "1"
 jax = backend_jax.setup()
 assert len(jax.devices()) == 3, jax.devices()  # XLA started: the made-up flag did not abort it
@@ -158,8 +159,9 @@ def test_a_run_reports_a_skipped_flag(tmp_path: Path) -> None:
     pytest.importorskip("jax")
     code = f"""
     import json
-    from robustrack import backend_jax, runner
-    from robustrack.config import Scenario
+    from robustrack.sim import backend_jax
+    from robustrack.sim import runner
+    from robustrack.config.scenario import Scenario
     backend_jax.XLA_FLAG_VALUES["{MADE_UP}"] = lambda: "1"
     sc = Scenario(mode="perfect").with_overrides(simulation={{"duration_s": 0.05, "trials": 1}})
     print(json.dumps(runner.execute(sc, None, backend="jax")["run"]["xla_flags_skipped"]))

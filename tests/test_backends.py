@@ -9,8 +9,8 @@ import numpy as np
 import pytest
 from conftest import Collect
 
-from robustrack import simulate
-from robustrack.config import Scenario
+from robustrack.config.scenario import Scenario
+from robustrack.sim import simulate
 
 pytestmark = pytest.mark.unit
 

@@ -7,10 +7,11 @@ from collections.abc import Callable
 import numpy as np
 import pytest
 
-from robustrack import arm, chain
-from robustrack.chain import PlanarChain
-from robustrack.config import Scenario
-from robustrack.trials_last import TrialsLast
+from robustrack.config.scenario import Scenario
+from robustrack.core.trials_last import TrialsLast
+from robustrack.model import chain
+from robustrack.model import two_link as arm
+from robustrack.model.chain import PlanarChain
 
 pytestmark = pytest.mark.unit
 
@@ -39,13 +40,13 @@ def _states(rng: np.random.Generator, shape: tuple[int, ...], n: int) -> tuple[n
 
 
 def test_paper_arm_base_parameters_are_table_4() -> None:
-    c = PlanarChain.from_scenario(Scenario())
+    c = Scenario().spec().chain()
     assert c.n == 2
     np.testing.assert_array_equal(c.base_parameters(), Scenario().plant.abd())
     np.testing.assert_allclose(c.base_parameters(), [0.6225, 0.125, 0.1625], rtol=0, atol=1e-15)
     assert chain.base_parameter_names(2) == ("a1", "b2", "a2")  # the paper's a, b, d
     sc = Scenario().with_overrides(plant={"m2_kg": 1.7, "r2_m": 0.3, "L1_m": 0.6})
-    np.testing.assert_allclose(PlanarChain.from_scenario(sc).base_parameters(), sc.plant.abd(), rtol=1e-15)
+    np.testing.assert_allclose(sc.spec().chain().base_parameters(), sc.plant.abd(), rtol=1e-15)
 
 
 def _two_link_cases() -> dict[str, tuple[Callable[..., np.ndarray], Callable[..., np.ndarray]]]:
@@ -289,7 +290,7 @@ def test_trials_last_equals_batch_first(n: int) -> None:
 @pytest.mark.parametrize("n", [2, 4])
 def test_jax_equals_numpy(n: int) -> None:
     pytest.importorskip("jax")
-    from robustrack.backend_jax import setup
+    from robustrack.sim.backend_jax import setup
 
     jax = setup()  # x64, as the JAX backend runs
     rng = np.random.default_rng(100 + n)

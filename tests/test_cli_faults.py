@@ -459,8 +459,8 @@ def test_full_disk_inside_hdf5_itself_is_one_error_not_a_crash(tmp_path: Path) -
     with tmpfs(tmp_path / "small", "1m") as small:
         code = (
             "import sys; from pathlib import Path\n"
-            "from robustrack.config import Scenario; from robustrack.log import LogWriter\n"
-            "from robustrack.outpath import DiskFullError; from robustrack.runner import execute\n"
+            "from robustrack.config.scenario import Scenario; from robustrack.io.log import LogWriter\n"
+            "from robustrack.io.outpath import DiskFullError; from robustrack.sim.runner import execute\n"
             "LogWriter.SPACE_MARGIN = -(1 << 40)\n"
             "try:\n"
             "    execute(Scenario().with_overrides(simulation={'duration_s': 10, 'trials': 8}), Path(sys.argv[1]))\n"
@@ -770,7 +770,7 @@ def test_help_shows_brackets_units_and_defaults() -> None:
 
 
 def test_summary_table_fits_80_columns_without_truncation(monkeypatch: pytest.MonkeyPatch) -> None:
-    from robustrack import cli as cli_module
+    from robustrack.cli import app as cli_module
 
     # As in a process started with COLUMNS=80 (the console's width read from it), whatever this one's was at import.
     monkeypatch.setattr(cli_module.out_console, "_width", None)

@@ -9,8 +9,8 @@ import pytest
 import yaml
 from typer.testing import CliRunner
 
-from robustrack.cli import app
-from robustrack.config import Scenario, ScenarioError, load_scenario
+from robustrack.cli.app import app
+from robustrack.config.scenario import Scenario, ScenarioError, load_scenario
 
 pytestmark = pytest.mark.component
 
@@ -36,7 +36,7 @@ def test_offset_percent_resolves_against_truth() -> None:
 
 def test_an_override_merges_into_its_section_and_means_the_same_in_a_sweep(tmp_path: Path) -> None:
     """with_overrides, a sweep's overrides and its dotted axis paths: one merge, key by key at any depth."""
-    from robustrack import sweep
+    from robustrack.studies import sweep
 
     base = Scenario().with_overrides(sensors={"joint": {"std_rad": 0.02}}, prior={"a": {"std": 0.07}})
     nested = {"sensors": {"joint": {"enabled": False}}, "prior": {"a": {"offset_pct": 5.0}}, "plant": {"m2_kg": 1.2}}

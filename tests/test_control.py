@@ -7,8 +7,10 @@ import pytest
 from conftest import Collect
 from scipy.linalg import expm
 
-from robustrack import arm, control, simulate
-from robustrack.config import Scenario
+from robustrack.config.scenario import Scenario
+from robustrack.model import control_law as control
+from robustrack.model import two_link as arm
+from robustrack.sim import simulate
 
 pytestmark = pytest.mark.unit
 

@@ -10,9 +10,9 @@ import pytest
 import yaml
 from typer.testing import CliRunner
 
-from robustrack import fields
-from robustrack.cli import app
-from robustrack.config import Scenario, ScenarioError, did_you_mean, load_scenario, validate_scenario
+from robustrack.cli.app import app
+from robustrack.config import fields
+from robustrack.config.scenario import Scenario, ScenarioError, did_you_mean, load_scenario, validate_scenario
 
 pytestmark = pytest.mark.component
 
@@ -46,7 +46,7 @@ def _get(data: dict, path: str) -> object:
 
 def test_every_leaf_field_is_one_row_with_its_default() -> None:
     """The rows are the scenario's leaves: a concrete row path is a field, its default the model's default."""
-    from robustrack.sweep import check_path
+    from robustrack.studies.sweep import check_path
 
     rows = fields.rows()
     assert len({r.path for r in rows}) == len(rows)
@@ -339,7 +339,7 @@ def test_budget_help_and_error_say_the_same_least_budget(tmp_path: Path) -> None
 
 
 def test_the_nees_mean_says_what_its_place_against_the_band_means() -> None:
-    from robustrack.metrics import nees_verdict
+    from robustrack.loop.metrics import nees_verdict
 
     band = (8.74, 9.26)
     assert nees_verdict(7.86, band).startswith("below the band: the filter is underconfident (conservative)")
@@ -357,7 +357,7 @@ def test_the_nees_mean_says_what_its_place_against_the_band_means() -> None:
 def test_a_3_link_gain_table_gives_each_row_of_a_block_its_own_line(tmp_path: Path) -> None:
     import numpy as np
 
-    from robustrack import control
+    from robustrack.model import control_law as control
 
     out_file = tmp_path / "g3.yaml"
     code, out, err = cli(
@@ -377,7 +377,7 @@ def test_a_3_link_gain_table_gives_each_row_of_a_block_its_own_line(tmp_path: Pa
 
 
 def test_a_sweep_point_is_printed_under_a_header_naming_the_file_point_and_axis_values() -> None:
-    from robustrack import sweep
+    from robustrack.studies import sweep
 
     f = ROOT / "configs" / "sweeps" / "noise.yaml"
     code, out, _ = cli("sweep", str(f), "--point", "7")

@@ -122,7 +122,7 @@ def _cited() -> list[tuple[str, str, str]]:
             elif m := re.fullmatch(r"(?:tests/)?(test_\w+\.py)::(test_\w+)", token):
                 tests, in_code = m.group(1), False  # a "Code:" list ends where its tests begin
                 out.append(("test", tests, m.group(2)))
-            elif m := re.fullmatch(r"(\w+\.py):(\w+(?:\.\w+)?)", token):
+            elif m := re.fullmatch(r"((?:\w+/)?\w+\.py):(\w+(?:\.\w+)?)", token):
                 module = m.group(1)
                 out.append(("code", module, m.group(2)))
             elif re.fullmatch(r"test_\w+", token) and tests is not None:

@@ -1,4 +1,4 @@
-"""The one chunk loop (robustrack.driver.drive) on a scripted backend: chunks, pipelining, early stop, Ctrl-C."""
+"""The one chunk loop (robustrack.sim.driver.drive) on a scripted backend: chunks, pipelining, early stop, Ctrl-C."""
 
 from __future__ import annotations
 
@@ -7,7 +7,8 @@ from typing import Any
 import numpy as np
 import pytest
 
-from robustrack import driver, interrupt
+from robustrack.core import interrupt
+from robustrack.sim import driver
 
 pytestmark = pytest.mark.component
 

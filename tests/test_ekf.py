@@ -7,9 +7,13 @@ import numpy as np
 import pytest
 from conftest import Collect
 
-from robustrack import arm, control, ekf, reference, simulate
-from robustrack.config import Scenario
-from robustrack.simulate import sample_truth, sensor_rngs
+from robustrack.config.scenario import Scenario
+from robustrack.estimation import ekf
+from robustrack.model import control_law as control
+from robustrack.model import reference
+from robustrack.model import two_link as arm
+from robustrack.sim import simulate
+from robustrack.sim.simulate import sample_truth, sensor_rngs
 
 pytestmark = pytest.mark.unit
 
@@ -134,7 +138,7 @@ def test_the_loops_ekf_equals_a_textbook_ekf_step_by_step(sensors: dict) -> None
 
 
 def test_the_ekf_refuses_the_ukfs_propagated_sigma_points_in_one_message() -> None:
-    from robustrack.config import ScenarioError, validate_scenario
+    from robustrack.config.scenario import ScenarioError, validate_scenario
 
     with pytest.raises(ScenarioError, match=r"filter\.update_sigma_points: 'propagated' reuses the UKF's"):
         validate_scenario({"filter": {"kind": "ekf", "update_sigma_points": "propagated"}})
@@ -142,7 +146,7 @@ def test_the_ekf_refuses_the_ukfs_propagated_sigma_points_in_one_message() -> No
 
 def test_the_ekf_takes_any_kappa_it_does_not_use() -> None:
     """kappa is the UKF's: a value the UKF refuses (n + kappa <= 0) is the EKF's, with the same numbers."""
-    from robustrack.runner import execute
+    from robustrack.sim.runner import execute
 
     base = Scenario().with_overrides(filter={"kind": "ekf"}, simulation={"duration_s": 0.3, "trials": 2})
     odd = base.with_overrides(filter={"kappa": -10.0})

@@ -5,11 +5,12 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from robustrack import arm, estimator, ukf
-from robustrack.config import Scenario
-from robustrack.layout import StateLayout
-from robustrack.model import TwoLink
-from robustrack.sensors import end_effector
+from robustrack.config.scenario import Scenario
+from robustrack.estimation import estimator, ukf
+from robustrack.model import two_link as arm
+from robustrack.model.arm import TwoLink
+from robustrack.model.layout import StateLayout
+from robustrack.model.sensors import end_effector
 
 pytestmark = pytest.mark.unit
 

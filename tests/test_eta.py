@@ -1,10 +1,10 @@
-"""robustrack.eta against schedules whose time left is known exactly (a fake clock)."""
+"""robustrack.sim.eta against schedules whose time left is known exactly (a fake clock)."""
 
 from __future__ import annotations
 
 import pytest
 
-from robustrack.eta import Eta, ScheduleEta, format_seconds
+from robustrack.sim.eta import Eta, ScheduleEta, format_seconds
 
 pytestmark = pytest.mark.unit
 

@@ -21,12 +21,17 @@ from matplotlib.path import Path as MplPath
 from PIL import Image
 from typer.testing import CliRunner
 
-from robustrack import labels, plot, plot_robust, plot_sweep, store, sweep
-from robustrack.cli import app
-from robustrack.config import Scenario, load_scenario
-from robustrack.log import read_log, read_pole_cloud
-from robustrack.metrics import METRICS
-from robustrack.runner import execute
+from robustrack.cli.app import app
+from robustrack.config.scenario import Scenario, load_scenario
+from robustrack.io import store
+from robustrack.io.log import read_log, read_pole_cloud
+from robustrack.loop.metrics import METRICS
+from robustrack.plot import figures as plot
+from robustrack.plot import labels
+from robustrack.plot import robust as plot_robust
+from robustrack.plot import sweep as plot_sweep
+from robustrack.sim.runner import execute
+from robustrack.studies import sweep
 
 pytestmark = pytest.mark.e2e  # every figure kind of every plot path, from real logs, a gain and a study
 

@@ -10,11 +10,12 @@ import yaml
 from scipy import signal
 from typer.testing import CliRunner
 
-from robustrack import control, gain
-from robustrack.chain import PlanarChain
-from robustrack.cli import app
-from robustrack.config import Scenario, load_scenario
-from robustrack.runner import execute
+from robustrack.cli.app import app
+from robustrack.config.scenario import Scenario, load_scenario
+from robustrack.control import gain
+from robustrack.model import control_law as control
+from robustrack.model.chain import PlanarChain
+from robustrack.sim.runner import execute
 
 pytestmark = pytest.mark.unit
 
@@ -157,7 +158,7 @@ def test_gain_file_round_trip_into_run(tmp_path: Path) -> None:
     report = execute(sc, tmp_path / "run.h5")
     assert report["per_trial"][0]["status"] == "ok"
     # The log's resolved scenario carries the K actually used.
-    from robustrack.log import read_log
+    from robustrack.io.log import read_log
 
     logged = yaml.safe_load(read_log(tmp_path / "run.h5").scenario_yaml)
     np.testing.assert_array_equal(np.asarray(logged["controller"]["K"]), K_file)
@@ -225,7 +226,7 @@ def test_active_set_equals_the_hull_for_two_outputs(samples: gain.UncertaintySam
 
 def _chain_like_scenario(sc: Scenario, n: int, seed: int) -> gain.UncertaintySamples:
     return gain.sample_chain_uncertainty(
-        PlanarChain.from_scenario(sc),
+        sc.spec().chain(),
         "position",
         [gain.elbow_range(sc)],
         n,
@@ -245,7 +246,7 @@ def test_chain_samples_equal_todays_for_two_links(samples: gain.UncertaintySampl
     np.testing.assert_allclose(generic.I_tilde, samples.I_tilde, rtol=0, atol=1e-12)
     # The arm's own base parameters (from masses, lengths, inertias) are the scenario's truth.
     own = gain.sample_chain_uncertainty(
-        PlanarChain.from_scenario(sc),
+        sc.spec().chain(),
         "position",
         [gain.elbow_range(sc)],
         3000,
@@ -261,7 +262,7 @@ def test_chain_samples_equal_todays_for_two_links(samples: gain.UncertaintySampl
 
 def _independent_I_tilde(arm: PlanarChain, s: gain.UncertaintySamples) -> np.ndarray:
     """J M^-1 M^ J^^-1 by explicit inverses, from the sampled joints and estimates."""
-    from robustrack import chain
+    from robustrack.model import chain
 
     beta, L = arm.base_parameters(), np.asarray(arm.lengths)
     J = chain.jacobian(s.q, L, "pose")
@@ -300,7 +301,7 @@ def test_three_link_nominal_poles_are_the_per_axis_cubic(three_link: tuple[dict,
     report, _ = three_link
     K = np.asarray(report["K"])
     arm = PlanarChain.three_link()
-    from robustrack import chain
+    from robustrack.model import chain
 
     beta, L = arm.base_parameters(), np.asarray(arm.lengths)
     q = np.array([0.0, 1.5, 0.3])

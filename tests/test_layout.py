@@ -8,17 +8,19 @@ import numpy as np
 import pytest
 from conftest import Collect
 
-from robustrack import closed_loop, simulate
-from robustrack.config import STATE_NAMES, Scenario
-from robustrack.layout import StateLayout
-from robustrack.log import read_log
-from robustrack.runner import execute
+from robustrack.config import build
+from robustrack.config.scenario import STATE_NAMES, Scenario
+from robustrack.io.log import read_log
+from robustrack.loop import closed_loop
+from robustrack.model.layout import StateLayout
+from robustrack.sim import simulate
+from robustrack.sim.runner import execute
 
 pytestmark = pytest.mark.unit
 
 
 def test_default_layout_is_the_papers_nine_states() -> None:
-    lay = StateLayout.from_scenario(Scenario())
+    lay = build.layout(Scenario())
     assert lay == StateLayout()
     assert lay.names == STATE_NAMES == ("q1", "q2", "w1", "w2", "a", "b", "d", "L1", "L2")
     assert (lay.n_state, lay.n_sigma, lay.n_model, lay.n_joint_state) == (9, 19, 5, 4)
@@ -59,7 +61,7 @@ def test_known_lengths_equal_nine_states_with_the_lengths_pinned() -> None:
         filter={"param_noise_var": {"L1": 0.0, "L2": 0.0}, "kappa": 0.0},
     )
     seven = base.with_overrides(filter={"estimated_params": ["a", "b", "d"], "kappa": 2.0})
-    assert StateLayout.from_scenario(seven).n_state == 7
+    assert build.layout(seven).n_state == 7
     a, b = Collect(), Collect()
     simulate.run(base, [a])
     simulate.run(seven, [b])

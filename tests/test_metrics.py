@@ -7,7 +7,7 @@ import math
 import numpy as np
 import pytest
 
-from robustrack.metrics import MetricsAccumulator, nees_band, summarise
+from robustrack.loop.metrics import MetricsAccumulator, nees_band, summarise
 
 pytestmark = pytest.mark.unit
 

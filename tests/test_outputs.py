@@ -11,9 +11,11 @@ from pathlib import Path
 import pytest
 from typer.testing import CliRunner
 
-from robustrack import outnames, reproduce, runner
-from robustrack.cli import app
-from robustrack.config import Scenario, load_scenario
+from robustrack.cli.app import app
+from robustrack.config.scenario import Scenario, load_scenario
+from robustrack.io import outnames
+from robustrack.sim import runner
+from robustrack.studies import reproduce
 
 pytestmark = pytest.mark.component
 
@@ -176,7 +178,7 @@ def test_reproduce_refuses_to_replace_an_earlier_reproduction(tmp_path: Path) ->
 def test_reproduce_writes_into_its_own_folder_by_default() -> None:
     import inspect
 
-    from robustrack.cli import reproduce as reproduce_command
+    from robustrack.cli.app import reproduce as reproduce_command
 
     default = inspect.signature(reproduce_command).parameters["out"].default
     assert default == outnames.REPRODUCTION == Path("results/reproduction")
@@ -205,7 +207,7 @@ def test_a_table_wider_than_the_console_is_printed_whole() -> None:
 
     from rich.table import Table
 
-    from robustrack import cli as cli_module
+    from robustrack.cli import app as cli_module
 
     table = Table()
     table.add_column("metric", no_wrap=True)

@@ -9,11 +9,11 @@ import numpy as np
 import pytest
 from typer.testing import CliRunner
 
-from robustrack import plot
-from robustrack.cli import app
-from robustrack.config import Scenario
-from robustrack.log import read_log
-from robustrack.runner import execute
+from robustrack.cli.app import app
+from robustrack.config.scenario import Scenario
+from robustrack.io.log import read_log
+from robustrack.plot import figures as plot
+from robustrack.sim.runner import execute
 
 pytestmark = pytest.mark.e2e  # the plot command on real logs and a gain: every figure file
 
@@ -73,7 +73,7 @@ def test_plotted_lines_equal_the_logged_data(logs: dict[str, Path]) -> None:
 
 
 def test_pole_cloud_plots_the_stored_poles(logs: dict[str, Path]) -> None:
-    from robustrack.log import read_pole_cloud
+    from robustrack.io.log import read_pole_cloud
 
     poles, report = read_pole_cloud(logs["gain"].with_name("gain.poles.h5"))
     fig = plot.fig_pole_cloud(poles, report)

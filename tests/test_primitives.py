@@ -5,7 +5,8 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from robustrack import primitives, ukf
+from robustrack.core import primitives
+from robustrack.estimation import ukf
 
 pytestmark = pytest.mark.unit
 

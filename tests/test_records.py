@@ -1,4 +1,5 @@
-"""The record registry (robustrack.records) against what a step returns, what the log writes and what metrics name."""
+"""The record registry (robustrack.loop.records) against what a step returns, what the log writes and what metrics
+name."""
 
 from __future__ import annotations
 
@@ -8,12 +9,15 @@ import h5py
 import numpy as np
 import pytest
 
-from robustrack import closed_loop, records, sensors, simulate
-from robustrack.config import Scenario, load_scenario
-from robustrack.layout import StateLayout
-from robustrack.log import read_log
-from robustrack.metrics import METRICS
-from robustrack.runner import execute
+from robustrack.config import build
+from robustrack.config.scenario import Scenario, load_scenario
+from robustrack.io.log import read_log
+from robustrack.loop import closed_loop, records
+from robustrack.loop.metrics import METRICS
+from robustrack.model import sensors
+from robustrack.model.layout import StateLayout
+from robustrack.sim import simulate
+from robustrack.sim.runner import execute
 
 pytestmark = pytest.mark.component
 
@@ -81,9 +85,9 @@ def test_registry_shapes_name_layout_sizes_and_shared_records_are_the_drivers() 
 
 def test_sensor_records_and_units_are_registered() -> None:
     sc = SCENARIOS["three_link_every_sensor"]
-    layout = StateLayout.from_scenario(sc)
-    for build in sensors.BUILDERS.values():
-        s = build(sc, layout)
+    layout = build.layout(sc)
+    for make in sensors.BUILDERS.values():
+        s = make(0.01, 1, layout)
         r = records.REGISTRY[s.record]
         assert r.when == "sensor" and r.unit == s.unit and r.trailing_shape(layout) == (s.dim,)
 

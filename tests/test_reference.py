@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from robustrack.reference import PathParams, radius, reference, task_reference
+from robustrack.model.reference import PathParams, radius, reference, task_reference
 
 pytestmark = pytest.mark.unit
 

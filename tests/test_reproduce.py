@@ -7,7 +7,7 @@ from pathlib import Path
 import pytest
 from typer.testing import CliRunner
 
-from robustrack.cli import app
+from robustrack.cli.app import app
 
 pytestmark = pytest.mark.component
 

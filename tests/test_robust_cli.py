@@ -171,8 +171,8 @@ def test_both_studies_take_the_3_link_arm_in_its_own_names(tmp_path: Path) -> No
     bit for bit, and each stored point's truth is the base parameters of a PlanarChain built with its links."""
     import xarray as xr
 
-    from robustrack.chain import PlanarChain
-    from robustrack.config import load_scenario
+    from robustrack.config.scenario import load_scenario
+    from robustrack.model.chain import PlanarChain
 
     study, out = ROOT / "configs" / "robustness" / "three_link.yaml", tmp_path / "wc"
     common = ["--duration", "0.5", "--seeds", "1", "--metric", "tracking_error_max_m", "--json"]

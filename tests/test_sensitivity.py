@@ -1,11 +1,11 @@
-"""The sensitivity pipeline against published and closed-form indices (robustrack.sensitivity)."""
+"""The sensitivity pipeline against published and closed-form indices (robustrack.studies.sensitivity)."""
 
 from __future__ import annotations
 
 import numpy as np
 import pytest
 
-from robustrack import sensitivity as sa
+from robustrack.studies import sensitivity as sa
 
 pytestmark = pytest.mark.component
 
@@ -92,7 +92,7 @@ def test_bad_inputs_are_refused() -> None:
 
 
 def test_de_search_finds_a_known_interior_maximiser() -> None:
-    from robustrack import robust
+    from robustrack.studies import robust
 
     bounds = np.array([[0.0, 1.0], [0.0, 2.0], [-1.0, 1.0], [0.5, 1.5]])
     width = bounds[:, 1] - bounds[:, 0]
@@ -113,7 +113,7 @@ def test_de_search_finds_a_known_interior_maximiser() -> None:
 
 def test_de_search_finds_a_corner_maximiser_and_beats_random() -> None:
     """A monotone metric, like a tracking error that grows with every parameter's distance from the prior."""
-    from robustrack import robust
+    from robustrack.studies import robust
 
     bounds = np.array([[0.9, 1.1], [0.45, 0.55], [0.1, 0.2], [0.0, 1.0], [2.0, 3.0]])
     c = np.array([1.0, -2.0, 0.5, 0.1, -0.3])

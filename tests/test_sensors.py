@@ -6,8 +6,10 @@ import numpy as np
 import pytest
 from conftest import Collect
 
-from robustrack import sensors, simulate
-from robustrack.config import Scenario
+from robustrack.config import build
+from robustrack.config.scenario import Scenario
+from robustrack.model import sensors
+from robustrack.sim import simulate
 
 pytestmark = pytest.mark.unit
 
@@ -21,15 +23,15 @@ def _run(sc: Scenario) -> Collect:
 
 
 def test_scenario_builds_its_enabled_sensors_in_update_order() -> None:
-    names = [s.name for s in sensors.from_scenario(Scenario())]
+    names = [s.name for s in build.sensors(Scenario())]
     assert names == ["position", "joint"]  # the paper's order: position, then joints
     sc = Scenario().with_overrides(sensors={**TACHO, "position": {"enabled": False}})
-    built = sensors.from_scenario(sc)
+    built = build.sensors(sc)
     assert [(s.name, s.record, s.linear, s.select, s.std) for s in built] == [
         ("joint", "y_joint", True, (0, 2), (0.01, 0.01)),
         ("tachometer", "y_rate", True, (2, 4), (0.005, 0.005)),
     ]
-    assert sensors.from_scenario(Scenario(mode="perfect")) == ()
+    assert build.sensors(Scenario(mode="perfect")) == ()
 
 
 def test_a_sensors_stream_depends_only_on_the_seed_and_its_name() -> None:

@@ -9,10 +9,11 @@ import numpy as np
 import pytest
 from conftest import Collect
 
-from robustrack import closed_loop, simulate
-from robustrack.config import Scenario
-from robustrack.log import LogError, read_log
-from robustrack.runner import execute
+from robustrack.config.scenario import Scenario
+from robustrack.io.log import LogError, read_log
+from robustrack.loop import closed_loop
+from robustrack.sim import simulate
+from robustrack.sim.runner import execute
 
 pytestmark = pytest.mark.component
 
@@ -148,7 +149,7 @@ def test_sampled_truth_differs_per_trial_and_is_reproducible(short_filter: Scena
 def test_every_trial_failing_exits_non_zero(tmp_path: Path) -> None:
     from typer.testing import CliRunner
 
-    from robustrack.cli import app
+    from robustrack.cli.app import app
 
     path = tmp_path / "tight.yaml"
     path.write_text("filter: {divergence_sigma: 0.01}\nsimulation: {duration_s: 1, trials: 2}\n")
@@ -161,7 +162,7 @@ def test_a_failing_worker_task_is_raised_in_the_parent_with_its_traceback() -> N
     # A task given nonsense (no loop parameters) fails in the worker; the parent raises it with the remote traceback.
     from concurrent.futures.process import _RemoteTraceback
 
-    from robustrack import executor
+    from robustrack.sim import executor
 
     with executor.process_pool(1) as pool:
         fut = pool.submit(

@@ -26,8 +26,9 @@ from conftest import CLI_DEFAULT_SIGINT
 from test_sweep import assert_same_results
 from typer.testing import CliRunner
 
-from robustrack import executor, sweep
-from robustrack.cli import app
+from robustrack.cli.app import app
+from robustrack.sim import executor
+from robustrack.studies import sweep
 
 pytestmark = pytest.mark.component  # the unreachable engines, in-process; the real Slurm's tests are e2e
 
@@ -133,7 +134,7 @@ def test_a_refused_scheduler_is_one_line_and_exit_2_with_nothing_written(command
 def test_a_listener_that_is_no_scheduler_and_a_malformed_address_are_one_line(
     tmp_path: Path, monkeypatch: pytest.MonkeyPatch
 ) -> None:
-    from robustrack import executor
+    from robustrack.sim import executor
 
     monkeypatch.setattr(executor, "CONNECT_TIMEOUT_S", 2.0)
     path = _sweep_file(tmp_path)
@@ -166,7 +167,7 @@ def test_jobqueue_defaults_fill_only_what_dask_config_leaves_unset() -> None:
     pytest.importorskip("dask_jobqueue")
     import dask
 
-    from robustrack.executor import jobqueue_cluster, jobqueue_options
+    from robustrack.sim.executor import jobqueue_cluster, jobqueue_options
 
     opts = jobqueue_options("slurm")
     assert opts["cores"] == 1 and opts["processes"] == 1 and opts["memory"] == "2GiB"
@@ -199,7 +200,8 @@ def test_importing_dask_jobqueue_keeps_the_sigint_handler_and_works_from_the_mai
     # A fresh interpreter (the import happens once per process): the handler in place before stays.
     code = (
         "import signal, threading\n"
-        "from robustrack import executor, interrupt\n"
+        "from robustrack.core import interrupt\n"
+        "from robustrack.sim import executor\n"
         "try:\n"
         "    box = {}\n"
         "    def other():\n"

@@ -10,9 +10,12 @@ import numpy as np
 import pytest
 from conftest import Collect
 
-from robustrack import arm, closed_loop, simulate, srukf, ukf
-from robustrack import trials_last as tl
-from robustrack.config import Scenario
+from robustrack.config.scenario import Scenario
+from robustrack.core import trials_last as tl
+from robustrack.estimation import srukf, ukf
+from robustrack.loop import closed_loop
+from robustrack.model import two_link as arm
+from robustrack.sim import simulate
 
 pytestmark = pytest.mark.unit
 
@@ -58,7 +61,7 @@ def test_factor_rows_is_the_cholesky_factor_of_the_gram_matrix() -> None:
 
 def test_factor_rows_on_jax_equals_numpy() -> None:
     pytest.importorskip("jax")
-    from robustrack.backend_jax import setup
+    from robustrack.sim.backend_jax import setup
 
     # x64 and the XLA flags as the JAX backend sets them: starting JAX here without them would leave every
     # later JAX test of this process on one device and without the persistent compilation cache's programs.
@@ -241,7 +244,7 @@ def test_srukf_reports_a_forced_failure_for_that_trial_only(backend: str) -> Non
 def test_compiled_step_calls_no_lapack(kind: str) -> None:
     """The JAX step is elementwise: a LAPACK QR inside the loop sharded over two host devices never returned."""
     pytest.importorskip("jax")
-    from robustrack.backend_jax import setup
+    from robustrack.sim.backend_jax import setup
 
     jax = setup()
     import jax.numpy as jnp

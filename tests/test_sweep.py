@@ -18,10 +18,11 @@ import pytest
 import yaml
 from conftest import CLI_DEFAULT_SIGINT, cli
 
-from robustrack import interrupt, sweep
-from robustrack.config import Scenario, ScenarioError, load_scenario
-from robustrack.runner import execute
-from robustrack.store import StoreError
+from robustrack.config.scenario import Scenario, ScenarioError, load_scenario
+from robustrack.core import interrupt
+from robustrack.io.store import StoreError
+from robustrack.sim.runner import execute
+from robustrack.studies import sweep
 
 pytestmark = pytest.mark.component
 
@@ -316,7 +317,7 @@ def test_dataset_layout_units_and_provenance(small: sweep.ResolvedSweep, tmp_pat
     assert ds["sensors.position.std_m"].attrs["path"] == "sensors.position.std_m"
     assert json.loads(ds["sensor_group"].attrs["paths"])["sensors.joint.enabled"] == [True, False, True]
     assert list(ds["point_status"].values) == [1] * 6 and list(ds["point_message"].values) == [""] * 6
-    # CF flags: the codes the loop records (robustrack.closed_loop.Failure), and -1 for a trial not run.
+    # CF flags: the codes the loop records (robustrack.loop.closed_loop.Failure), and -1 for a trial not run.
     assert list(ds["failure"].attrs["flag_values"]) == [-1, 0, 1, 2, 3]
     assert ds["failure"].attrs["flag_meanings"] == "not_run ok covariance_not_pd diverged jacobian_singular"
     assert ds.attrs["sweep_yaml"] == small.text and ds.attrs["fingerprint"] == small.fingerprint
@@ -357,7 +358,7 @@ def test_progress_names_each_task_once_with_its_busy_time_for_the_time_left(
     small: sweep.ResolvedSweep, tmp_path: Path
 ) -> None:
     """The bar's ScheduleEta is fed (task index, busy time) per finished task: every task once, times > 0."""
-    from robustrack.eta import ScheduleEta
+    from robustrack.sim.eta import ScheduleEta
 
     counts: list[int] = []
     with ThreadPoolExecutor(2) as ex:
@@ -440,7 +441,7 @@ def dask_cluster() -> Iterator[Any]:
     distributed = pytest.importorskip("distributed")
     import dask
 
-    from robustrack.executor import WORKER_CONFIG
+    from robustrack.sim.executor import WORKER_CONFIG
 
     with (
         dask.config.set(WORKER_CONFIG),
@@ -456,7 +457,7 @@ def test_a_local_cluster_without_dashboard_listens_on_loopback_and_leaves_8787_f
     """Dask serves HTTP whatever dashboard_address says (None is its 8787): two runs must not contend for it."""
     import psutil
 
-    from robustrack.executor import dask_executor
+    from robustrack.sim.executor import dask_executor
 
     with dask_executor(workers=1) as run:
         assert run.executor.submit(sum, [1, 2]).result() == 3
@@ -469,7 +470,7 @@ def test_a_local_cluster_without_dashboard_listens_on_loopback_and_leaves_8787_f
 def test_two_dask_workers_give_the_same_dataset_as_one_process(
     small: sweep.ResolvedSweep, tmp_path: Path, dask_cluster: Any
 ) -> None:
-    from robustrack.executor import dask_executor
+    from robustrack.sim.executor import dask_executor
 
     with dask_executor(scheduler=dask_cluster.scheduler_address) as run:
         assert "scheduler at tcp://127.0.0.1" in run.where
@@ -491,7 +492,7 @@ def test_a_point_that_kills_its_workers_is_recorded_as_failed(small: sweep.Resol
     import dask
     import distributed
 
-    from robustrack.executor import WORKER_CONFIG, dask_executor
+    from robustrack.sim.executor import WORKER_CONFIG, dask_executor
 
     with (
         dask.config.set({**WORKER_CONFIG, "distributed.scheduler.allowed-failures": 1}),
@@ -515,7 +516,7 @@ def test_the_slurm_job_script_is_generated_from_dask_config() -> None:
     pytest.importorskip("dask_jobqueue")
     import dask
 
-    from robustrack.executor import jobqueue_cluster
+    from robustrack.sim.executor import jobqueue_cluster
 
     cfg = {
         "jobqueue.slurm.cores": 1,

@@ -11,10 +11,15 @@ import pytest
 from conftest import Collect
 from scipy.linalg import expm
 
-from robustrack import chain, control, gain, simulate, ukf
-from robustrack.config import Scenario, ScenarioError, load_scenario, validate_scenario
-from robustrack.layout import StateLayout
-from robustrack.model import Chain, TwoLink, from_scenario
+from robustrack.config import build
+from robustrack.config.scenario import Scenario, ScenarioError, load_scenario, validate_scenario
+from robustrack.control import gain
+from robustrack.estimation import ukf
+from robustrack.model import chain
+from robustrack.model import control_law as control
+from robustrack.model.arm import Chain, TwoLink
+from robustrack.model.layout import StateLayout
+from robustrack.sim import simulate
 
 pytestmark = pytest.mark.component
 
@@ -55,8 +60,8 @@ def _paper_as_arm(**extra: dict) -> dict:
 
 def test_three_link_scenario_is_the_documented_arm() -> None:
     sc = load_scenario(THREE)
-    lay = StateLayout.from_scenario(sc)
-    assert from_scenario(sc) == Chain(3, "pose")
+    lay = build.layout(sc)
+    assert build.arm_model(sc) == Chain(3, "pose")
     assert lay.names == ("q1", "q2", "q3", "w1", "w2", "w3", "a1", "b2", "a2", "b3", "a3", "L1", "L2", "L3")
     np.testing.assert_allclose(sc.true_params()[:5], chain.PlanarChain.three_link().base_parameters(), rtol=1e-5)
     np.testing.assert_array_equal(np.asarray(sc.controller.K), control.paper_gain(3))
@@ -65,8 +70,8 @@ def test_three_link_scenario_is_the_documented_arm() -> None:
 
 
 def test_paper_scenario_keeps_the_closed_forms() -> None:
-    assert from_scenario(Scenario()) == TwoLink()
-    assert StateLayout.from_scenario(Scenario()) == StateLayout()
+    assert build.arm_model(Scenario()) == TwoLink()
+    assert build.layout(Scenario()) == StateLayout()
 
 
 @pytest.mark.parametrize(
@@ -144,7 +149,7 @@ def test_two_link_chain_in_the_loop_equals_the_closed_forms() -> None:
     sims = {"simulation": {"duration_s": 2.0, "trials": 2}}
     paper = Scenario().with_overrides(**sims)
     generic = validate_scenario({**_paper_as_arm(), **sims})
-    assert from_scenario(generic) == Chain(2, "position")
+    assert build.arm_model(generic) == Chain(2, "position")
     a, b = Collect(), Collect()
     simulate.run(paper, [a])
     simulate.run(generic, [b])
@@ -156,8 +161,8 @@ def test_three_link_filter_run_metrics_match_the_log(tmp_path: Path) -> None:
     """The CLI run on the 3-link arm: the pose's orientation error metric equals the log's series."""
     from typer.testing import CliRunner
 
-    from robustrack.cli import app
-    from robustrack.log import read_log
+    from robustrack.cli.app import app
+    from robustrack.io.log import read_log
 
     out = tmp_path / "t3.h5"
     res = CliRunner().invoke(app, ["run", str(THREE), "--duration", "12", "--trials", "2", "--out", str(out), "--json"])
@@ -204,8 +209,8 @@ def test_synth_gain_for_the_three_link_arm(tmp_path: Path) -> None:
     """A 3x9 K certified over truth +- 10 %; over the prior box (up to 20 % off) the LMI is refused, exit 1."""
     from typer.testing import CliRunner
 
-    from robustrack.cli import app
-    from robustrack.config import load_gain_file
+    from robustrack.cli.app import app
+    from robustrack.config.scenario import load_gain_file
 
     out = tmp_path / "g3.yaml"
     args = ["synth-gain", str(THREE), "--samples", "1000", "--out", str(out)]
@@ -251,7 +256,7 @@ def test_kappa_is_checked_against_the_layouts_state_count() -> None:
 
 def test_overriding_the_gain_file_takes_its_k(tmp_path: Path) -> None:
     """with_overrides(controller={"gain_file": F}) on a resolved scenario (which holds a K) takes F's K."""
-    from robustrack.log import write_gain_file
+    from robustrack.io.log import write_gain_file
 
     K = 2.0 * control.paper_gain(3)
     write_gain_file(tmp_path / "g.yaml", {"K": K.tolist()})
@@ -264,8 +269,8 @@ def test_a_sweep_over_the_three_link_arm_stores_its_parameters(tmp_path: Path) -
     """The store's parameter axis and per-parameter metrics are the arm's (8), equal to a run of the point."""
     from concurrent.futures import ThreadPoolExecutor
 
-    from robustrack import sweep
-    from robustrack.runner import execute
+    from robustrack.sim.runner import execute
+    from robustrack.studies import sweep
 
     text = (
         f"base: {THREE}\noverrides: {{simulation.duration_s: 11}}\ntrials: 2\nseed: 4\n"
@@ -309,7 +314,7 @@ def test_square_root_ukf_equals_the_ukf_on_the_three_link_arm() -> None:
 
 def test_paper_studies_do_not_offer_the_pose_metric() -> None:
     """The orientation metric exists for a 3-link arm only (worst-case --metric it on the paper: KeyError)."""
-    from robustrack import robust
+    from robustrack.studies import robust
 
     paper = robust.metric_names(Scenario())
     assert "orientation_error_max_after_10s_rad" not in paper
@@ -323,15 +328,15 @@ def test_paper_studies_do_not_offer_the_pose_metric() -> None:
 def test_log_of_a_two_link_arm_section_keeps_its_parameter_names(tmp_path: Path) -> None:
     """A 2-link arm estimating only L1, L2 has state names like the paper's; the log's model_params attribute
     keeps a1, b2, a2 (read back as the paper's a, b, d before, mislabelling true_params and the figures)."""
-    from robustrack.log import read_log
-    from robustrack.runner import execute
+    from robustrack.io.log import read_log
+    from robustrack.sim.runner import execute
 
     data = _paper_as_arm()
     data["arm"]["estimated_params"] = ["L1", "L2"]
     sc = validate_scenario(data).with_overrides(simulation={"duration_s": 0.2})
     execute(sc, tmp_path / "a.h5")
     log = read_log(tmp_path / "a.h5")
-    assert log.layout == StateLayout.from_scenario(sc)
+    assert log.layout == build.layout(sc)
     assert log.layout.model_params == ("a1", "b2", "a2", "L1", "L2")
     assert set(log.metrics["per_trial"][0]["param_error_final"]) == set(log.layout.model_params)
 
@@ -351,7 +356,7 @@ def test_empty_estimated_params_estimate_none() -> None:
     """``arm.estimated_params: []`` holds every parameter at its prior, as ``filter.estimated_params: []`` does."""
     sc = _three(arm={"estimated_params": []})
     assert sc.estimated_params() == ()
-    assert StateLayout.from_scenario(sc).n_state == 6
+    assert build.layout(sc).n_state == 6
     assert Scenario().with_overrides(filter={"estimated_params": []}).estimated_params() == ()
 
 

@@ -7,10 +7,12 @@ from collections.abc import Iterator
 import numpy as np
 import pytest
 
-from robustrack import closed_loop, primitives, simulate
-from robustrack import trials_last as tl
-from robustrack._xp import namespace
-from robustrack.config import Scenario
+from robustrack.config.scenario import Scenario
+from robustrack.core import primitives
+from robustrack.core import trials_last as tl
+from robustrack.core.xp import namespace
+from robustrack.loop import closed_loop
+from robustrack.sim import simulate
 
 pytestmark = pytest.mark.unit
 

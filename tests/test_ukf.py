@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 from scipy import stats
 
-from robustrack import ukf
+from robustrack.estimation import ukf
 
 pytestmark = pytest.mark.unit
 

@@ -9,8 +9,12 @@ import pytest
 import yaml
 from scipy import stats
 
-from robustrack import arm, chain, robust, runner, simulate, uncertainty
-from robustrack.config import Scenario, ScenarioError, load_scenario, validate_scenario
+from robustrack.config import uncertainty
+from robustrack.config.scenario import Scenario, ScenarioError, load_scenario, validate_scenario
+from robustrack.model import chain
+from robustrack.model import two_link as arm
+from robustrack.sim import runner, simulate
+from robustrack.studies import robust
 
 pytestmark = pytest.mark.unit
 ROOT = Path(__file__).resolve().parents[1]

@@ -1,0 +1,1 @@
+"""Scenario files: the pydantic schema, its validation and its resolved numbers (robustrack.config.scenario)."""

@@ -1,0 +1,1 @@
+"""The controller the loop runs and the robust gain's synthesis (LMI)."""

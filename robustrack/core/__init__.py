@@ -1,0 +1,1 @@
+"""Array namespace, batch primitives, seeds and signals: what every layer uses, importing no other."""

@@ -1,0 +1,1 @@
+"""The estimators (UKF, square-root UKF, EKF) and their registry (robustrack.estimation.estimator)."""

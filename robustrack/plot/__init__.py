@@ -1,0 +1,1 @@
+"""Figures from logs, stores and gain files (never re-simulates)."""

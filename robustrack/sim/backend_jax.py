@@ -1,0 +1,388 @@
+"""JAX driver for the same closed-loop step: ``jit``, a compiled loop over time, trials sharded over devices.
+
+The maths is :func:`robustrack.loop.closed_loop.step`, unchanged. This driver:
+
+* hands it the trials stored last (``robustrack.core.trials_last.TrialsLast``),
+  so every XLA loop runs contiguously across trials; ``vmap`` does not give
+  that layout (its batching rules move the trial axis to the front), and
+  the primitives take the forms of the platform (on the CPU the elementwise
+  ones: ``robustrack.core.primitives.PLATFORM_FORMS``);
+* runs it in a ``lax.while_loop`` over a chunk of steps inside one ``jit``
+  (the step count is traced: one compiled program for every chunk and every
+  run length); :func:`robustrack.sim.driver.drive` launches the next chunk
+  before handing the current one's records to the sinks, so the devices
+  keep computing while the host accumulates metrics and writes the log;
+* splits the trials over every device: on a CPU, over one XLA host device per
+  core (``--xla_force_host_platform_device_count``, set before JAX starts);
+  on a GPU, over the GPUs, with no code change;
+* uses float64 and the persistent compilation cache (a repeated run does not
+  recompile; ``ROBUSTRACK_JAX_CACHE`` overrides its folder).
+
+Noise is drawn on the host by the same per-trial generators as the numpy
+driver, so both backends see identical measurements.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import importlib.util
+import logging
+import os
+import sys
+import time
+from collections.abc import Callable, Sequence
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from robustrack.config.scenario import Scenario
+from robustrack.core import primitives
+from robustrack.core.trials_last import TrialsLast, unwrap
+from robustrack.estimation import ukf
+from robustrack.loop import closed_loop
+from robustrack.model import reference
+from robustrack.sim import backend_costs, driver
+
+__all__ = ["device_description", "run_jax", "setup"]
+
+BLOCK_PER_DEVICE = 512
+log = logging.getLogger(__name__)
+
+
+#: The XLA flags :func:`setup` adds to ``XLA_FLAGS`` (name: value, computed when it runs), each only where the
+#: installed jaxlib knows it (:mod:`robustrack.sim.xla_flags`; an unknown flag makes XLA abort the process) and
+#: only when ``XLA_FLAGS`` does not set it already.
+XLA_FLAG_VALUES: dict[str, Callable[[], str]] = {
+    # One host device per core (or ROBUSTRACK_JAX_HOST_DEVICES): splitting the trials over them uses every
+    # core (XLA's own threading does not help this loop).
+    "xla_force_host_platform_device_count": lambda: str(host_devices()),
+    # YNNPACK's reduce fusions run the step's small sums (covariances, matrix products) about 3x slower than
+    # XLA's own loops (docs/performance.md).
+    "xla_cpu_experimental_ynn_fusion_type": lambda: "-reduce",
+}
+
+#: What the first :func:`setup` of this process did with :data:`XLA_FLAG_VALUES`: flags set, flags skipped
+#: (each with the reason); a run reports the skipped ones (``run.xla_flags_skipped`` of ``run --json``).
+FLAG_REPORT: dict[str, list[str]] = {"set": [], "skipped": []}
+_configured = False
+
+
+def host_devices() -> int:
+    """XLA CPU devices to create: ``ROBUSTRACK_JAX_HOST_DEVICES`` if set (a sweep's workers share the cores), else
+    one per core."""
+    value = os.environ.get("ROBUSTRACK_JAX_HOST_DEVICES", "")
+    if value.strip().isdigit() and int(value) >= 1:
+        return int(value)
+    return os.cpu_count() or 1
+
+
+def cache_dir() -> Path:
+    """The persistent compilation cache's folder (``ROBUSTRACK_JAX_CACHE`` overrides it)."""
+    return Path(os.environ.get("ROBUSTRACK_JAX_CACHE", str(Path.home() / ".cache" / "robustrack" / "jax")))
+
+
+def _cache_files() -> set[str]:
+    """The chunk programs in the persistent compilation cache (JAX names each file after the jitted function)."""
+    try:
+        return {n for n in os.listdir(cache_dir()) if n.startswith("jit_run_chunk")}
+    except OSError:
+        return set()
+
+
+def _backend_started() -> bool:
+    """Whether JAX has created its backends (XLA has then read XLA_FLAGS: changing it does nothing)."""
+    if "jax" not in sys.modules:
+        return False
+    from jax._src import xla_bridge  # importing jax (cvxpy does) does not start XLA; jax.devices() does
+
+    return bool(xla_bridge.backends_are_initialized())
+
+
+def _set_flags() -> None:
+    """Add :data:`XLA_FLAG_VALUES` to ``XLA_FLAGS``, each where jaxlib knows it; record what was done."""
+    from robustrack.sim import xla_flags
+
+    flags = os.environ.get("XLA_FLAGS", "")
+    wanted = {name: value() for name, value in XLA_FLAG_VALUES.items() if name not in flags}
+    if not wanted:
+        return
+    if _backend_started():
+        FLAG_REPORT["skipped"] += [f"{n} (JAX's backend had already started)" for n in wanted]
+        return
+    for name, ok in xla_flags.known(wanted, cache_dir() / "robustrack_xla_flags.json").items():
+        if ok:
+            flags += f" --{name}={wanted[name]}"
+            FLAG_REPORT["set"].append(f"{name}={wanted[name]}")
+        else:
+            FLAG_REPORT["skipped"].append(f"{name} (unknown to the installed jaxlib)")
+    for line in FLAG_REPORT["skipped"]:
+        log.debug("XLA flag not set: %s", line)
+    os.environ["XLA_FLAGS"] = flags.strip()
+
+
+def setup() -> Any:
+    """Import and configure JAX (XLA flags, x64, compilation cache); return the module.
+
+    The only place robustrack changes process-wide JAX state: importing any
+    robustrack module leaves it alone (tests/test_backend_policy.py). The
+    first call sets the XLA flags (before XLA starts), later calls only
+    return the module.
+    """
+    global _configured
+    if _configured:
+        return sys.modules["jax"]
+    if importlib.util.find_spec("jax") is None:
+        raise RuntimeError("the JAX backend needs JAX: pip install 'robustrack[jax]'")
+    _set_flags()
+    import jax
+
+    jax.config.update("jax_enable_x64", True)
+    jax.config.update("jax_compilation_cache_dir", str(cache_dir()))
+    jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.0)
+    _register_parameters(jax)
+    _configured = True
+    return jax
+
+
+#: LoopParams fields that shape the program (branches, loop counts); every other field is a number or
+#: an array passed in at run time, so scenarios that differ only in numbers share one compilation.
+STATIC_FIELDS = {
+    closed_loop.LoopParams: ("substeps", "filter", "kind", "layout", "arm", "sensors", "reuse_sigma", "full_cov"),
+    closed_loop.TrialParams: (),
+    reference.PathParams: (),
+    ukf.UKFWeights: ("n", "wc0_negative"),
+}
+_registered = False
+
+
+def _register_parameters(jax: Any) -> None:
+    """Make the parameter dataclasses JAX pytrees (once per process): numbers traced, the rest static."""
+    global _registered
+    if _registered:
+        return
+    for cls, static in STATIC_FIELDS.items():
+        names = [f.name for f in dataclasses.fields(cls)]
+        jax.tree_util.register_dataclass(
+            cls, data_fields=[n for n in names if n not in static], meta_fields=list(static)
+        )
+    _registered = True
+
+
+#: Compiled chunk programs of this process: a later run of the same structure (a sweep's next point on a
+#: worker, a worst-case search's next generation) reuses them instead of compiling or loading from the cache.
+_COMPILED: dict[Any, Any] = {}
+
+
+def _avals(jax: Any, args: Any) -> tuple[Any, ...]:
+    return tuple((np.shape(a), str(getattr(a, "dtype", type(a).__name__))) for a in jax.tree.leaves(args))
+
+
+def _warm_up(jax: Any) -> None:
+    """Start every device's runtime with a trivial computation.
+
+    The first execution in a process otherwise carries about 0.9 s of XLA
+    runtime start-up (measured: docs/performance.md), which is a one-off cost
+    like compilation, not a cost of the simulated steps.
+    """
+    import jax.numpy as jnp
+
+    for dev in jax.devices():
+        jax.jit(lambda x: jnp.sin(x) @ x.T)(jax.device_put(np.ones((4, 4)), dev)).block_until_ready()
+
+
+def device_description() -> str:
+    """E.g. 'cpu x 2' or 'gpu x 1 (NVIDIA ...)'."""
+    jax = setup()
+    devs = jax.devices()
+    kind = devs[0].platform
+    name = getattr(devs[0], "device_kind", "")
+    return f"{kind} x {len(devs)}" + (f" ({name})" if kind != "cpu" and name else "")
+
+
+def run_jax(
+    scenario: Scenario,
+    trial: closed_loop.TrialParams,
+    noise_chunks: Callable[[int], dict[str, np.ndarray]],
+    sinks: Sequence[driver.Sink],
+    progress: Callable[[int], None] | None,
+    chunk_steps: int,
+    corrupt_at: dict[int, np.ndarray],
+) -> tuple[np.ndarray, np.ndarray, dict[str, Any]]:
+    """Run every chunk on JAX; return (failure, failure_step, extras with compile time and device)."""
+    t_start = time.perf_counter()
+    first_setup = not _configured  # this process's start-up of JAX is in startup_s (later runs: the warm-up only)
+    jax = setup()  # the first call imports JAX: a one-off start-up cost
+    import jax.numpy as jnp
+    from jax.sharding import Mesh, NamedSharding
+    from jax.sharding import PartitionSpec as Spec
+
+    _warm_up(jax)
+    startup_s = time.perf_counter() - t_start
+    sim = scenario.simulation
+    T, N = trial.trials, sim.n_steps
+    n_records = N + 1
+    params = closed_loop.LoopParams.from_scenario(scenario)
+    devs = jax.devices()
+    D = len(devs)
+    # Trials run in blocks of at most BLOCK_PER_DEVICE per device: per trial-step the fastest block
+    # size measured on this 2-core VM (docs/performance.md); blocks also keep one compiled shape
+    # for any trial count.
+    per_device = BLOCK_PER_DEVICE if devs[0].platform == "cpu" else 1 << 20  # a GPU takes them all at once
+    # Trials per device rounded up to a power of two: a new trial count seldom means a new shape,
+    # so the persistent cache serves it instead of a fresh compilation (several seconds).
+    B = backend_costs.block_size(T, D, per_device)
+    n_blocks = -(-T // B)
+    Tp = n_blocks * B
+    mesh = Mesh(np.asarray(devs), ("t",))
+
+    def shard(a: np.ndarray) -> Any:
+        """Put ``a`` (..., trials) on the devices, split along its last (trial) axis."""
+        return jax.device_put(a, NamedSharding(mesh, Spec(*([None] * (a.ndim - 1)), "t")))
+
+    def replicate(a: np.ndarray) -> Any:
+        """Put ``a`` (no trial axis) on every device."""
+        return jax.device_put(np.asarray(a), NamedSharding(mesh, Spec()))
+
+    # Padding trials copy trial 0 (their noise is zero); they are dropped from every result.
+    trial_p = trial.map(lambda a: np.concatenate([a, np.broadcast_to(a[:1], (Tp - T, *a.shape[1:]))]))
+    blocks = [trial_p.select(slice(i * B, (i + 1) * B)) for i in range(n_blocks)]
+    # Everything per trial is stored trials-last (robustrack.core.trials_last): carries (..., B); shared numbers are
+    # replicated on every device.
+    carries = [
+        {k: shard(np.moveaxis(v, 0, -1)) for k, v in closed_loop.init_carry(params, blk).items()} for blk in blocks
+    ]
+    trial_blocks = [blk.map(lambda a: shard(np.moveaxis(a, 0, -1)), replicate) for blk in blocks]
+    per_trial_inputs = ("corrupt", *(closed_loop.noise_key(s.name) for s in params.sensors))
+
+    # Few trials: longer chunks, since each chunk costs the host a fixed few ms (records, sinks).
+    # S does not depend on the run's length (the loop runs only the real steps): no recompilation.
+    S = max(chunk_steps, min(10 * chunk_steps, (chunk_steps * 1024) // Tp))
+
+    def step_once(p: closed_loop.LoopParams, trial_b: Any, c: Any, x: Any) -> tuple[Any, Any]:
+        inp = {k: TrialsLast(v) if k in per_trial_inputs else v for k, v in x.items()}
+        new, rec = closed_loop.step(p, trial_b.map(TrialsLast), {k: TrialsLast(v) for k, v in c.items()}, inp)
+        new = {k: unwrap(v, B, jnp) for k, v in new.items()}
+        rec = {k: v if k in closed_loop.SHARED_RECORDS else unwrap(v, B, jnp) for k, v in rec.items()}
+        return new, rec
+
+    @jax.jit
+    def run_chunk(p: closed_loop.LoopParams, c: Any, trial_b: Any, xs: Any, n: Any) -> tuple[Any, Any]:
+        """Run the first ``n`` of the chunk's S steps; records fill buffers of length S.
+
+        ``n`` is traced, so one compiled program serves every chunk (the
+        shorter last one included) and any run length: a new duration needs
+        no new compilation, and no step is computed only to be thrown away.
+        """
+        x0 = jax.tree.map(lambda a: a[0], xs)
+        shapes = jax.eval_shape(step_once, p, trial_b, c, x0)[1]
+
+        def buffer(name: str, v: Any) -> Any:
+            buf = jnp.zeros((S, *v.shape), v.dtype)
+            if name in closed_loop.SHARED_RECORDS:
+                return buf
+            return jax.lax.with_sharding_constraint(buf, NamedSharding(mesh, Spec(*([None] * v.ndim), "t")))
+
+        def loop(state: tuple[Any, Any, Any]) -> tuple[Any, Any, Any]:
+            i, cc, bufs = state
+            x = jax.tree.map(lambda a: jax.lax.dynamic_index_in_dim(a, i, keepdims=False), xs)
+            new, rec = step_once(p, trial_b, cc, x)
+            return i + 1, new, {k: jax.lax.dynamic_update_index_in_dim(bufs[k], rec[k], i, 0) for k in bufs}
+
+        state = (jnp.asarray(0), c, {k: buffer(k, v) for k, v in shapes.items()})
+        _, c, bufs = jax.lax.while_loop(lambda st: st[0] < n, loop, state)
+        return c, bufs
+
+    compiled = None
+    compile_s = 0.0
+    # Where the program came from: compiled (a new file in the persistent cache), the cache, or this process.
+    program: dict[str, Any] = {"source": "process", "cache_file": None}
+    # The primitives' forms are chosen when the step is traced (robustrack.core.primitives.PLATFORM_FORMS).
+    forms = repr(primitives.forms()[primitives.platform(jnp)])
+
+    def launch(c0: int, S_real: int) -> tuple[int, list[Any]]:
+        """Start every block's loop over the chunk of ``S_real`` records from c0; JAX returns before they finish."""
+        nonlocal compiled, compile_s
+        k = np.arange(c0, c0 + S)
+        noise = {}
+        for name, v in noise_chunks(S_real).items():  # per sensor (S_real, T, dim)
+            noise[closed_loop.noise_key(name)] = np.zeros((S, v.shape[-1], Tp))
+            noise[closed_loop.noise_key(name)][:S_real, :, :T] = np.moveaxis(v, 1, -1)
+        corrupt = np.zeros((S, Tp), dtype=bool)
+        for j in range(S_real):
+            if c0 + j in corrupt_at:
+                corrupt[j, :T] = corrupt_at[c0 + j]
+        shared_xs = {
+            "k": jnp.asarray(k),
+            **{name: jnp.asarray(v) for name, v in closed_loop.schedule(k, N).items()},
+        }
+        # All transfers first: a transfer queued behind a running block would wait for it.
+        block_xs = [
+            {
+                **shared_xs,
+                **{name: shard(v[..., i * B : (i + 1) * B]) for name, v in noise.items()},
+                "corrupt": shard(corrupt[:, i * B : (i + 1) * B]),
+            }
+            for i in range(n_blocks)
+        ]
+        n_steps = jnp.asarray(S_real)
+        parts = []
+        for i, xs in enumerate(block_xs):
+            if compiled is None:
+                args = (params, carries[i], trial_blocks[i], xs, n_steps)
+                # Everything the program depends on: chunk length, block size, devices, argument structure.
+                key = (S, B, tuple(str(d) for d in devs), jax.tree.structure(args), _avals(jax, args), forms)
+                t0 = time.perf_counter()
+                compiled = _COMPILED.get(key)
+                if compiled is None:
+                    before = _cache_files()
+                    compiled = _COMPILED.setdefault(key, run_chunk.lower(*args).compile())
+                    new = sorted(_cache_files() - before)
+                    program.update(source="compiled" if new else "cache", cache_file=new[0] if new else None)
+                compile_s = time.perf_counter() - t0
+            carries[i], recs = compiled(params, carries[i], trial_blocks[i], xs, n_steps)
+            parts.append(recs)
+        return S_real, parts
+
+    def all_failed() -> bool:
+        # Waits for the chunk (as its records would): the next one cannot start before it anyway.
+        failed = np.concatenate([np.asarray(c["failure"]) for c in carries])[:T] != 0  # padded trials excluded
+        return bool(np.all(failed))
+
+    def records(done: tuple[int, list[Any]]) -> dict[str, np.ndarray]:
+        """The chunk's records from every block, trials first again, padding dropped."""
+        S_real, parts = done
+        chunk = {}
+        for name in parts[0]:
+            if name in closed_loop.SHARED_RECORDS:
+                chunk[name] = np.asarray(parts[0][name])[:S_real]
+            else:
+                arr = np.concatenate([np.asarray(p[name]) for p in parts], axis=-1)[:S_real, ..., :T]
+                chunk[name] = np.moveaxis(arr, -1, 1)
+        return chunk
+
+    def finish() -> tuple[np.ndarray, np.ndarray]:
+        carry = {k: np.concatenate([np.asarray(c[k]) for c in carries], axis=-1) for k in ("failure", "failure_step")}
+        return np.asarray(carry["failure"])[:T], np.asarray(carry["failure_step"])[:T]
+
+    # The devices run the next chunk while the host hands this one to the sinks (robustrack.sim.driver).
+    chunks = driver.Chunks(launch, lambda pending: pending, all_failed, records, finish)
+    records_run = driver.drive(chunks, n_records, S, sim.dt_s, sinks, progress)
+    failure, failure_step = finish()
+    # compile_s: JAX's one-off costs, kept out of the per-step figure: runtime start-up and compilation.
+    return (
+        failure,
+        failure_step,
+        {
+            "compile_s": startup_s + compile_s,
+            "startup_s": startup_s,
+            "first_setup": first_setup,
+            "program_s": compile_s,
+            "program_source": program["source"],
+            "program_cache_file": program["cache_file"],
+            "device": device_description(),
+            "records_run": records_run,
+            "xla_flags_skipped": list(FLAG_REPORT["skipped"]),
+            "primitives": primitives.forms()[primitives.platform(jnp)],
+        },
+    )

@@ -1,0 +1,99 @@
+"""The chunk loop of a run, written once for every backend: pipelined chunks of records handed to sinks.
+
+A backend (the numpy one of :mod:`robustrack.sim.simulate`, the JAX one of
+:mod:`robustrack.sim.backend_jax`) owns its trials' carries and supplies only how
+to advance them by one chunk (:class:`Backend`); :func:`drive` runs the
+chunks: it launches chunk n + 1 before it hands chunk n to the sinks, so the
+workers or devices compute while this process accumulates metrics and writes
+the log, calls ``progress`` after every chunk, stops after the chunk in which
+the last trial failed, and is interruptible at every chunk
+(:func:`robustrack.core.interrupt.checkpoint`).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass
+from typing import Any, Protocol
+
+import numpy as np
+
+from robustrack.core import interrupt
+
+__all__ = ["Backend", "Chunks", "Sink", "drive"]
+
+
+class Sink(Protocol):
+    """Receives the records ``start .. start + len(chunk['t'])`` of a run."""
+
+    def __call__(self, start: int, chunk: dict[str, np.ndarray]) -> None: ...
+
+
+class Backend(Protocol):
+    """What a backend supplies to :func:`drive`: its trials' carries advanced one chunk at a time."""
+
+    def launch(self, c0: int, steps: int) -> Any:
+        """Start the records ``c0 .. c0 + steps - 1``; may return before they are computed (a handle)."""
+        ...
+
+    def wait(self, pending: Any) -> Any:
+        """Block until the chunk of ``pending`` is computed and the carries are those after it."""
+        ...
+
+    def all_failed(self) -> bool:
+        """Whether every trial has failed by the end of the chunk last waited for."""
+        ...
+
+    def records(self, done: Any) -> dict[str, np.ndarray]:
+        """The waited-for chunk's records on the host: (S, T, ...) each, (S, ...) the shared ones."""
+        ...
+
+    def finish(self) -> tuple[np.ndarray, np.ndarray]:
+        """Each trial's failure code and failure step (T,) after the last chunk run."""
+        ...
+
+
+@dataclass(frozen=True)
+class Chunks:
+    """A :class:`Backend` made of functions (a backend whose state lives in closures)."""
+
+    launch: Callable[[int, int], Any]
+    wait: Callable[[Any], Any]
+    all_failed: Callable[[], bool]
+    records: Callable[[Any], dict[str, np.ndarray]]
+    finish: Callable[[], tuple[np.ndarray, np.ndarray]]
+
+
+def drive(
+    backend: Backend,
+    n_records: int,
+    chunk_steps: int,
+    dt: float,
+    sinks: Sequence[Sink],
+    progress: Callable[[int], None] | None,
+) -> int:
+    """Run records 0 .. n_records - 1 in chunks of ``chunk_steps``; return the records run.
+
+    Each chunk's records, with its times ``t`` (S,) [s] = k ``dt`` added, go to
+    every sink in order, then ``progress(records_done)``. The run stops after
+    the chunk in which the last trial failed (the rest would only be NaN), so
+    fewer than ``n_records`` may be run.
+    """
+    pending = backend.launch(0, min(chunk_steps, n_records))
+    for c0 in range(0, n_records, chunk_steps):
+        interrupt.checkpoint()
+        S = min(chunk_steps, n_records - c0)
+        done = backend.wait(pending)
+        stop = backend.all_failed()
+        nxt = c0 + chunk_steps
+        if nxt < n_records and not stop:  # the next chunk computes while this one goes to the sinks
+            pending = backend.launch(nxt, min(chunk_steps, n_records - nxt))
+        chunk = backend.records(done)
+        chunk["t"] = np.arange(c0, c0 + S) * dt
+        for sink in sinks:
+            sink(c0, chunk)
+        if progress is not None:
+            progress(c0 + S)
+        if stop:
+            return c0 + S
+    return n_records

@@ -1,0 +1,1 @@
+"""Sweeps, worst case, sensitivity and the paper's reproduction."""
