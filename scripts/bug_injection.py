@@ -258,7 +258,7 @@ BUGS = [
         "every NEES mean up to the band's top called underconfident",
     ),
     Bug(
-        "robustrack/cli/app.py",
+        "robustrack/cli/synth_gain.py",
         "if len(cells) == 2:",
         "if len(cells) <= 3:",
         "a 3-link gain's 3x3 blocks on one line again",
@@ -314,7 +314,7 @@ BUGS = [
         "reproduce replaces an earlier reproduction without --force",
     ),
     Bug(
-        "robustrack/cli/app.py",
+        "robustrack/cli/run.py",
         'show(f"log: {log_path}" + (f" ({fmt_bytes(size)})" if size is not None else ""))',
         'show(f"log: {log_path}")',
         "the final log line without the size written",
@@ -345,8 +345,8 @@ BUGS = [
         "importing dask-jobqueue leaves its SIGINT handler in place of robustrack's",
     ),
     Bug(
-        "robustrack/cli/app.py",
-        "        _prepare_cluster(cluster)",
+        "robustrack/cli/sweep.py",
+        "        prepare_cluster(cluster)",
         "        pass",
         "dask-jobqueue first imported in the work thread (issue 19's traceback)",
     ),
@@ -413,13 +413,13 @@ BUGS = [
         "the end-effector path's legend inside the path's panel",
     ),
     Bug(
-        "robustrack/cli/app.py",
-        "            except (EngineError, interrupt.Interrupted):",
-        "            except EngineError:",
+        "robustrack/cli/sweep.py",
+        "        except (EngineError, interrupt.Interrupted):",
+        "        except EngineError:",
         "Ctrl-C while the sweep waits for its engine leaves an empty store",
     ),
     Bug(
-        "robustrack/cli/app.py",
+        "robustrack/cli/common.py",
         "        saved, console._width = console._width, max(console.width, TABLE_WIDTH, natural)",
         "        saved, console._width = console._width, max(console.width, TABLE_WIDTH)",
         "a table wider than the console printed at the console's width (its last cells cropped)",

@@ -770,12 +770,12 @@ def test_help_shows_brackets_units_and_defaults() -> None:
 
 
 def test_summary_table_fits_80_columns_without_truncation(monkeypatch: pytest.MonkeyPatch) -> None:
-    from robustrack.cli import app as cli_module
+    from robustrack.cli import common
 
     # As in a process started with COLUMNS=80 (the console's width read from it), whatever this one's was at import.
-    monkeypatch.setattr(cli_module.out_console, "_width", None)
+    monkeypatch.setattr(common.out_console, "_width", None)
     monkeypatch.setenv("COLUMNS", "80")
-    assert cli_module.out_console.width == 80
+    assert common.out_console.width == 80
     res = cli("run", "--duration", "10.5", "--trials", "3", "--no-log", "--backend", "numpy")
     assert res.returncode == 0, res.stderr
     lines = res.stdout.splitlines()

@@ -178,7 +178,7 @@ def test_reproduce_refuses_to_replace_an_earlier_reproduction(tmp_path: Path) ->
 def test_reproduce_writes_into_its_own_folder_by_default() -> None:
     import inspect
 
-    from robustrack.cli.app import reproduce as reproduce_command
+    from robustrack.cli.reproduce import reproduce as reproduce_command
 
     default = inspect.signature(reproduce_command).parameters["out"].default
     assert default == outnames.REPRODUCTION == Path("results/reproduction")
@@ -207,14 +207,14 @@ def test_a_table_wider_than_the_console_is_printed_whole() -> None:
 
     from rich.table import Table
 
-    from robustrack.cli import app as cli_module
+    from robustrack.cli import common
 
     table = Table()
     table.add_column("metric", no_wrap=True)
     table.add_column("value", no_wrap=True, justify="right")
     table.add_row("m" * 80, "8.88e-16")
     buf = io.StringIO()
-    console = cli_module._Console(file=buf, width=80, highlight=False)
-    cli_module.show(table, console=console)
+    console = common.SafeConsole(file=buf, width=80, highlight=False)
+    common.show(table, console=console)
     assert "8.88e-16" in buf.getvalue() and "value" in buf.getvalue(), buf.getvalue()
     assert console.width == 80  # the console's own width is left as it was

@@ -106,68 +106,91 @@ def build_dataset(resolved: Any, command: str, backend: str) -> Any:
     """The empty store's Dataset: every variable at its final shape, NaN / -1 / 'pending'."""
     import xarray as xr
 
-    spec = resolved.spec
-    P, T = len(resolved.points), spec.trials
-    nan = np.full((P, T), np.nan)
-    data: dict[str, Any] = {}
-    filter_mode = resolved.base.mode == "filter"
+    spec, P = resolved.spec, len(resolved.points)
     # The base scenario's arm names the parameters (the paper's a, b, d, L1, L2; an arm section's a1, b2, ...).
     names = resolved.base.model_param_names()
+    data = {**_metric_variables(resolved.base, P, spec.trials), **_trial_variables(resolved, names)}
+    data |= _point_variables(resolved)
+    coords: dict[str, Any] = {"point": np.arange(P), "trial": np.arange(spec.trials), "param": list(names)}
+    for axis in spec.axes:
+        attrs = {"long_name": axis.label}
+        attrs.update({"path": axis.path} if axis.path else {"paths": json.dumps(axis.paths)})
+        coords[axis.label] = (("point",), _coordinate([p.coords[axis.label] for p in resolved.points]), attrs)
+    return xr.Dataset(data, coords=coords, attrs=_store_attrs(resolved, command, backend))
+
+
+def _metric_variables(base: Any, P: int, T: int) -> dict[str, Any]:
+    """Every per-trial metric of the base scenario's mode and arm, (point, trial), NaN until computed."""
+    nan = np.full((P, T), np.nan)
+    filter_only = ("position_estimate_error_max_m", "position_estimate_error_final_m", "within_3sigma_fraction")
+    filter_mode, data = base.mode == "filter", {}
     for name, (units, long_name) in METRICS.items():
-        if name in POSE_ONLY and resolved.base.n_joints != 3:
+        if name in POSE_ONLY and base.n_joints != 3:
             continue
-        if filter_mode or name not in (
-            "position_estimate_error_max_m",
-            "position_estimate_error_final_m",
-            "within_3sigma_fraction",
-            "nees_mean",
-        ):
+        if filter_mode or name not in (*filter_only, "nees_mean"):
             data[name] = (("point", "trial"), nan.copy(), {"units": units, "long_name": long_name})
     if filter_mode:
         for name, long_name in PARAM_METRICS.items():
-            for p in names:
+            for p in base.model_param_names():
                 data[f"{name}_{p}"] = (
                     ("point", "trial"),
                     nan.copy(),
                     {"units": param_unit(p), "long_name": f"{long_name} {p}"},
                 )
+    return data
+
+
+def _trial_variables(resolved: Any, names: tuple[str, ...]) -> dict[str, Any]:
+    """Each trial's failure code and time and its true parameters."""
+    P, T = len(resolved.points), resolved.spec.trials
     flags = " ".join(FAILURE_FLAGS.values())
-    data["failure"] = (
-        ("point", "trial"),
-        np.full((P, T), -1, np.int8),
-        {"long_name": "why the trial stopped counting", "flag_values": list(FAILURE_FLAGS), "flag_meanings": flags},
+    return {
+        "failure": (
+            ("point", "trial"),
+            np.full((P, T), -1, np.int8),
+            {"long_name": "why the trial stopped counting", "flag_values": list(FAILURE_FLAGS), "flag_meanings": flags},
+        ),
+        "failure_time_s": (
+            ("point", "trial"),
+            np.full((P, T), np.nan),
+            {"units": "s", "long_name": "time of the failure"},
+        ),
+        "true_params": (
+            ("point", "trial", "param"),
+            np.full((P, T, len(names)), np.nan),
+            {"long_name": f"the trial's true {', '.join(names)} (base parameters [kg m^2], lengths [m])"},
+        ),
+    }
+
+
+def _point_variables(resolved: Any) -> dict[str, Any]:
+    """Each point's base seed, status, message and worker time."""
+    P = len(resolved.points)
+    seed_doc = (
+        "the point's base seed: trial j uses seed + j (SeedSequence(sweep seed).spawn, or with seeds: common the "
+        "sweep seed)"
     )
-    data["failure_time_s"] = (("point", "trial"), nan.copy(), {"units": "s", "long_name": "time of the failure"})
-    data["true_params"] = (
-        ("point", "trial", "param"),
-        np.full((P, T, len(names)), np.nan),
-        {"long_name": f"the trial's true {', '.join(names)} (base parameters [kg m^2], lengths [m])"},
-    )
-    data["seed"] = (
-        ("point",),
-        np.asarray([p.seed for p in resolved.points], dtype=np.int64),
-        {
-            "long_name": "the point's base seed: trial j uses seed + j (SeedSequence(sweep seed).spawn, or with "
-            "seeds: common the sweep seed)"
-        },
-    )
-    data["point_status"] = (
-        ("point",),
-        np.zeros(P, np.int8),
-        {"flag_values": list(POINT_FLAGS), "flag_meanings": " ".join(POINT_FLAGS.values())},
-    )
-    data["point_message"] = (("point",), np.full(P, "", dtype=object), {"long_name": "why a point failed"})
-    data["point_wall_time_s"] = (
-        ("point",),
-        np.full(P, np.nan),
-        {"units": "s", "long_name": "worker time of the point's trials"},
-    )
-    coords: dict[str, Any] = {"point": np.arange(P), "trial": np.arange(T), "param": list(names)}
-    for axis in spec.axes:
-        attrs = {"long_name": axis.label}
-        attrs.update({"path": axis.path} if axis.path else {"paths": json.dumps(axis.paths)})
-        coords[axis.label] = (("point",), _coordinate([p.coords[axis.label] for p in resolved.points]), attrs)
-    attrs = {
+    return {
+        "seed": (("point",), np.asarray([p.seed for p in resolved.points], dtype=np.int64), {"long_name": seed_doc}),
+        "point_status": (
+            ("point",),
+            np.zeros(P, np.int8),
+            {"flag_values": list(POINT_FLAGS), "flag_meanings": " ".join(POINT_FLAGS.values())},
+        ),
+        "point_message": (("point",), np.full(P, "", dtype=object), {"long_name": "why a point failed"}),
+        "point_wall_time_s": (
+            ("point",),
+            np.full(P, np.nan),
+            {"units": "s", "long_name": "worker time of the point's trials"},
+        ),
+    }
+
+
+def _store_attrs(resolved: Any, command: str, backend: str) -> dict[str, Any]:
+    """The store's attributes: what made it (sweep file, fingerprint, base scenario, versions, command)."""
+    now = datetime.datetime.now(datetime.UTC).isoformat(timespec="seconds")
+    spec = resolved.spec
+    return {
         "robustrack_store": STORE_FORMAT,
         "title": f"robustrack sweep {Path(resolved.source).name}",
         "sweep_source": resolved.source,
@@ -177,15 +200,14 @@ def build_dataset(resolved: Any, command: str, backend: str) -> Any:
         "base_scenario_yaml": resolved.base.to_yaml(),
         "design": spec.design,
         "axes": json.dumps(resolved.axis_names),
-        "trials_per_point": T,
+        "trials_per_point": spec.trials,
         "backend": backend,
         "robustrack_version": __version__,
         "versions": json.dumps(_versions()),
-        "created_utc": datetime.datetime.now(datetime.UTC).isoformat(timespec="seconds"),
+        "created_utc": now,
         "command": command,
-        "history": f"{datetime.datetime.now(datetime.UTC).isoformat(timespec='seconds')}: {command}",
+        "history": f"{now}: {command}",
     }
-    return xr.Dataset(data, coords=coords, attrs=attrs)
 
 
 class Store:

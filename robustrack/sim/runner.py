@@ -20,6 +20,7 @@ from robustrack.config.scenario import Scenario, ScenarioError, available_memory
 from robustrack.io.log import LogWriter
 from robustrack.io.outpath import OutputError, free_bytes
 from robustrack.loop.metrics import MetricsAccumulator, summarise, to_arrays
+from robustrack.model.layout import StateLayout
 from robustrack.sim import backend_costs, simulate
 
 __all__ = [
@@ -252,25 +253,7 @@ def execute(
     writer = None
     if out is not None:
         _check_disk(scenario, Path(out))
-        writer = LogWriter(
-            out,
-            n_records=n_records,
-            trials=sim.trials,
-            dt=sim.dt_s,
-            log_every=sim.log_every,
-            float32=sim.log_float32,
-            attrs={
-                "scenario_yaml": scenario.to_yaml(),
-                "state_names": json.dumps(layout.names),
-                "model_params": json.dumps(layout.model_params),
-                "scenario_source": scenario_source,
-                "robustrack_version": __version__,
-                "seed": sim.seed,
-                "trials": sim.trials,
-                "mode": scenario.mode,
-                "backend": backend,
-            },
-        )
+        writer = _log_writer(scenario, Path(out), layout, scenario_source, backend)
 
     sinks: list[simulate.Sink] = [acc]
     with contextlib.ExitStack() as stack:
@@ -294,6 +277,30 @@ def execute(
             )
         report.pop("status")
         return report
+
+
+def _log_writer(scenario: Scenario, out: Path, layout: StateLayout, source: str, backend: str) -> LogWriter:
+    """The run's HDF5 log writer (docs/hdf5.md), with the attributes that make the log stand alone."""
+    sim = scenario.simulation
+    return LogWriter(
+        out,
+        n_records=sim.n_steps + 1,
+        trials=sim.trials,
+        dt=sim.dt_s,
+        log_every=sim.log_every,
+        float32=sim.log_float32,
+        attrs={
+            "scenario_yaml": scenario.to_yaml(),
+            "state_names": json.dumps(layout.names),
+            "model_params": json.dumps(layout.model_params),
+            "scenario_source": source,
+            "robustrack_version": __version__,
+            "seed": sim.seed,
+            "trials": sim.trials,
+            "mode": scenario.mode,
+            "backend": backend,
+        },
+    )
 
 
 def _report(
