@@ -284,8 +284,8 @@ BUGS = [
     ),
     Bug(
         "robustrack/studies/robust.py",
-        "book.store.write(index[g], X[g], values[g], failure[g],",
-        "book.store.write(g, X[g], values[g], failure[g],",
+        "book.record(index[g], X[g], values[g], failure[g],",
+        "book.record(g, X[g], values[g], failure[g],",
         "a study writes a batch's points at the batch's own indices, not the study's",
     ),
     # Outputs that never collide or surprise, and the backend choice (issue 19 items 4 and 5).
@@ -333,8 +333,8 @@ BUGS = [
     ),
     Bug(
         "robustrack/sim/backend_jax.py",
-        'program.update(source="compiled" if new else "cache", cache_file=new[0] if new else None)',
-        'program.update(source="cache" if new else "compiled", cache_file=new[0] if new else None)',
+        'self.program.update(source="compiled" if new else "cache", cache_file=new[0] if new else None)',
+        'self.program.update(source="cache" if new else "compiled", cache_file=new[0] if new else None)',
         "a compiled JAX program reported (and recorded) as loaded from the cache",
     ),
     # Cluster engines (issue 19 items 1 and 2; helper "slurm").
@@ -426,15 +426,15 @@ BUGS = [
     ),
     Bug(
         "robustrack/sim/executor.py",
-        '                    dashboard_address=f"127.0.0.1:{8787 if dashboard else 0}",',
-        '                    dashboard_address="127.0.0.1:8787" if dashboard else None,',
+        '            dashboard_address=f"127.0.0.1:{8787 if dashboard else 0}",',
+        '            dashboard_address="127.0.0.1:8787" if dashboard else None,',
         "the local cluster's HTTP server on Dask's 8787 without --dashboard (None is Dask's default)",
     ),
     # Tests in minutes (issue 20): what the speed-ups changed.
     Bug(
         "robustrack/control/gain.py",
-        "                X = (A + Bi @ K) @ S + a * S",
-        "                X = (A + Bi @ K) @ S + 0 * a * S",
+        "        X = (A + Bi @ K) @ S + a * S",
+        "        X = (A + Bi @ K) @ S + 0 * a * S",
         "the polytopic certificate's compiled LMI ignores the decay it is re-solved at",
     ),
     Bug(

@@ -35,3 +35,20 @@ def test_the_contracts_hold(capsys: pytest.CaptureFixture[str], monkeypatch: pyt
     out = capsys.readouterr().out
     assert code == 0, out
     assert "2 kept, 0 broken" in out
+
+
+#: The longest a function of the package may be, in lines from its ``def`` (decorators excluded) to its end.
+MAX_FUNCTION_LINES = 60
+
+
+def test_no_function_of_the_package_is_longer_than_60_lines() -> None:
+    import ast
+
+    long = []
+    for path in sorted((ROOT / "robustrack").rglob("*.py")):
+        for node in ast.walk(ast.parse(path.read_text())):
+            if isinstance(node, ast.FunctionDef | ast.AsyncFunctionDef):
+                lines = node.end_lineno - node.lineno + 1  # type: ignore[operator]
+                if lines > MAX_FUNCTION_LINES:
+                    long.append(f"{path.relative_to(ROOT)}:{node.lineno} {node.name} ({lines} lines)")
+    assert not long, long

@@ -32,7 +32,7 @@ from __future__ import annotations
 import math
 import time
 import warnings
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from typing import Any, Literal
 
@@ -671,17 +671,10 @@ def certify_polytopic(K: np.ndarray, I_tilde: np.ndarray, decay: float = 0.0, bi
     start = _initial_active(I_tilde)
 
     def lmi(active: np.ndarray) -> tuple[cp.Problem, cp.Variable, cp.Variable, cp.Parameter]:
-        """The LMI at ``active``, alpha a parameter: compiled once, re-solved at every alpha of the bisection."""
+        """The LMI at ``active``: compiled once, re-solved at every alpha of the bisection."""
         key = tuple(int(i) for i in active)
         if key not in lmis:
-            S = cp.Variable((3 * n, 3 * n), symmetric=True, name="S")
-            t = cp.Variable(name="t")
-            a = cp.Parameter(name="alpha")
-            cons = [S >> 0, cp.trace(S) == 1]
-            for Bi in B[active]:
-                X = (A + Bi @ K) @ S + a * S
-                cons.append(0.5 * ((X + X.T) + (X + X.T).T) << -t * np.eye(3 * n))
-            lmis[key] = (cp.Problem(cp.Maximize(t), cons), S, t, a)
+            lmis[key] = _polytopic_lmi(A, B[active], K)
         return lmis[key]
 
     def margin(alpha: float) -> tuple[float, int]:
@@ -712,16 +705,38 @@ def certify_polytopic(K: np.ndarray, I_tilde: np.ndarray, decay: float = 0.0, bi
         return {"formulation": form, "feasible": False, "margin": None, "note": str(exc)}
     result: dict[str, Any] = {"formulation": form, "feasible": m0 > STRICT, "margin": m0, "active_samples": size}
     if result["feasible"] and bisect:
-        lo, hi = decay, 5.0
-        for _ in range(10):
-            mid = 0.5 * (lo + hi)
-            try:
-                ok = margin(mid)[0] > STRICT
-            except LMIError:
-                ok = False
-            lo, hi = (mid, hi) if ok else (lo, mid)
-        result["max_certified_decay"] = lo
+        result["max_certified_decay"] = _largest_certified_decay(lambda alpha: margin(alpha)[0], decay)
     return result
+
+
+def _polytopic_lmi(
+    A: np.ndarray, B: np.ndarray, K: np.ndarray
+) -> tuple[cp.Problem, cp.Variable, cp.Variable, cp.Parameter]:
+    """Maximise t with ``(A + alpha I + B_i K) S + S (...)^T <= -t I`` for every ``B_i`` of ``B`` (m, 3n, n),
+    ``S >> 0``, ``trace S = 1``; alpha a parameter. The problem and its S, t and alpha."""
+    size = A.shape[0]
+    S = cp.Variable((size, size), symmetric=True, name="S")
+    t = cp.Variable(name="t")
+    a = cp.Parameter(name="alpha")
+    cons = [S >> 0, cp.trace(S) == 1]
+    for Bi in B:
+        X = (A + Bi @ K) @ S + a * S
+        cons.append(0.5 * ((X + X.T) + (X + X.T).T) << -t * np.eye(size))
+    return cp.Problem(cp.Maximize(t), cons), S, t, a
+
+
+def _largest_certified_decay(margin: Callable[[float], float], decay: float, high: float = 5.0) -> float:
+    """The largest decay rate alpha in [decay, high] whose ``margin(alpha)`` certifies (> STRICT): 10 bisections
+    from a certified ``decay``; a solver failure counts as not certified."""
+    lo, hi = decay, high
+    for _ in range(10):
+        mid = 0.5 * (lo + hi)
+        try:
+            ok = margin(mid) > STRICT
+        except LMIError:
+            ok = False
+        lo, hi = (mid, hi) if ok else (lo, mid)
+    return lo
 
 
 def pole_cloud(K: np.ndarray, I_tilde: np.ndarray) -> np.ndarray:
@@ -893,29 +908,10 @@ def design_for_chain(
     It = T @ samples.I_tilde @ np.linalg.inv(T)
     cover = fit_cover(It, cover_method, check=False)
     vertices = hull_vertices(It) if uses_hull(n_out) else None
-    if given_K is None:
-        res = synthesise(cover, options, vertices, It)
-        K = res.K
-        method: dict[str, Any] = {"kind": "synthesised", **options.as_dict(), "solve_time_s": res.solve_time_s}
-        if res.extras:
-            method["active_set"] = res.extras
-    else:
-        K = np.asarray(given_K, dtype=float)
-        method = {"kind": "given"}
+    K, method = _chain_K(cover, options, vertices, It, given_K)
     synth_s = time.perf_counter() - t0
-    # Either set's certificate holds for the other when K has identical blocks; they differ only numerically.
-    candidates = {"original": samples.I_tilde, "transformed": It} if isotropic else {"original": samples.I_tilde}
-    margins = {k: certify_polytopic(K, v, bisect=False)["margin"] for k, v in candidates.items()}
-    best = max(margins, key=lambda k: -np.inf if margins[k] is None else margins[k])
-    certificate = {**certify_polytopic(K, candidates[best]), "samples": best}
-    norm_bounded = (
-        certify(K, cover, bisect=False)
-        if cover.excludes_singular
-        else {"feasible": False, "note": "the cover contains a singular B: no K can be certified by it"}
-    )
+    certificate, norm_bounded = _chain_certificates(K, samples.I_tilde, It if isotropic else None, cover)
     poles = pole_cloud(K, samples.I_tilde)
-    eig = np.linalg.eigvals(samples.I_tilde)
-    sv = np.linalg.svd(samples.I_tilde, compute_uv=False)
     report: dict[str, Any] = {
         "K": K.tolist(),
         "method": method,
@@ -925,29 +921,73 @@ def design_for_chain(
         "norm_bounded_certificate": norm_bounded,
         "poles": pole_stats(poles, K),
         "block_isotropic": is_block_isotropic(K),
-        "samples": {
-            "n": n,
-            "seed": seed,
-            "random_q1": full_design,
-            "I_tilde_eig_real_range": [float(eig.real.min()), float(eig.real.max())],
-            "I_tilde_eig_max_imag": float(np.abs(eig.imag).max()),
-            "I_tilde_singular_value_range": [float(sv.min()), float(sv.max())],
-        },
-        "arm": {
-            "masses_kg": list(arm.masses),
-            "lengths_m": list(arm.lengths),
-            "com_m": list(arm.com),
-            "inertias_kgm2": list(arm.inertias),
-            "base_parameters": arm.base_parameters().tolist(),
-            "task": task,
-            "pct": pct,
-            "joint_ranges_rad": [list(r) for r in samples.joint_ranges],
-        },
+        "samples": {"n": n, "seed": seed, "random_q1": full_design, **_sample_ranges(samples.I_tilde)},
+        "arm": _arm_section(arm, task, pct, samples.joint_ranges),
         "time_s": {"sampling_and_synthesis": synth_s, "total": time.perf_counter() - t0},
     }
     if not report["block_isotropic"]:
         report["poles_random_q1"] = pole_stats(pole_cloud(K, random_q1_samples(samples, seed + 1)), K)
     return report, poles
+
+
+def _chain_K(
+    cover: NormBoundedCover,
+    options: SynthesisOptions,
+    vertices: np.ndarray | None,
+    I_tilde: np.ndarray,
+    given_K: np.ndarray | None,
+) -> tuple[np.ndarray, dict[str, Any]]:
+    """The synthesised K (or ``given_K``) and how it was made, for the report's ``method``."""
+    if given_K is not None:
+        return np.asarray(given_K, dtype=float), {"kind": "given"}
+    res = synthesise(cover, options, vertices, I_tilde)
+    method: dict[str, Any] = {"kind": "synthesised", **options.as_dict(), "solve_time_s": res.solve_time_s}
+    if res.extras:
+        method["active_set"] = res.extras
+    return res.K, method
+
+
+def _chain_certificates(
+    K: np.ndarray, I_tilde: np.ndarray, transformed: np.ndarray | None, cover: NormBoundedCover
+) -> tuple[dict[str, Any], dict[str, Any]]:
+    """A chain design's polytopic certificate (on the original samples ``I_tilde`` or the ``transformed`` ones,
+    whichever solve gives the larger margin) and the norm-bounded LMI (15) over the cover."""
+    # Either set's certificate holds for the other when K has identical blocks; they differ only numerically.
+    candidates = {"original": I_tilde} if transformed is None else {"original": I_tilde, "transformed": transformed}
+    margins = {k: certify_polytopic(K, v, bisect=False)["margin"] for k, v in candidates.items()}
+    best = max(margins, key=lambda k: -np.inf if margins[k] is None else margins[k])
+    certificate = {**certify_polytopic(K, candidates[best]), "samples": best}
+    norm_bounded = (
+        certify(K, cover, bisect=False)
+        if cover.excludes_singular
+        else {"feasible": False, "note": "the cover contains a singular B: no K can be certified by it"}
+    )
+    return certificate, norm_bounded
+
+
+def _sample_ranges(I_tilde: np.ndarray) -> dict[str, Any]:
+    """The samples' eigenvalue and singular-value ranges, for the report."""
+    eig = np.linalg.eigvals(I_tilde)
+    sv = np.linalg.svd(I_tilde, compute_uv=False)
+    return {
+        "I_tilde_eig_real_range": [float(eig.real.min()), float(eig.real.max())],
+        "I_tilde_eig_max_imag": float(np.abs(eig.imag).max()),
+        "I_tilde_singular_value_range": [float(sv.min()), float(sv.max())],
+    }
+
+
+def _arm_section(arm: PlanarChain, task: str, pct: float, joint_ranges: Sequence[Sequence[float]]) -> dict[str, Any]:
+    """The designed arm, for the report."""
+    return {
+        "masses_kg": list(arm.masses),
+        "lengths_m": list(arm.lengths),
+        "com_m": list(arm.com),
+        "inertias_kgm2": list(arm.inertias),
+        "base_parameters": arm.base_parameters().tolist(),
+        "task": task,
+        "pct": pct,
+        "joint_ranges_rad": [list(r) for r in joint_ranges],
+    }
 
 
 def path_joint_ranges(scenario: Scenario, margin: float = 0.1) -> tuple[tuple[float, float], ...]:

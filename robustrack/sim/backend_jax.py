@@ -213,143 +213,206 @@ def run_jax(
     t_start = time.perf_counter()
     first_setup = not _configured  # this process's start-up of JAX is in startup_s (later runs: the warm-up only)
     jax = setup()  # the first call imports JAX: a one-off start-up cost
-    import jax.numpy as jnp
-    from jax.sharding import Mesh, NamedSharding
-    from jax.sharding import PartitionSpec as Spec
-
     _warm_up(jax)
     startup_s = time.perf_counter() - t_start
-    sim = scenario.simulation
-    T, N = trial.trials, sim.n_steps
-    n_records = N + 1
-    params = closed_loop.LoopParams.from_scenario(scenario)
-    devs = jax.devices()
-    D = len(devs)
-    # Trials run in blocks of at most BLOCK_PER_DEVICE per device: per trial-step the fastest block
-    # size measured on this 2-core VM (docs/performance.md); blocks also keep one compiled shape
-    # for any trial count.
-    per_device = BLOCK_PER_DEVICE if devs[0].platform == "cpu" else 1 << 20  # a GPU takes them all at once
-    # Trials per device rounded up to a power of two: a new trial count seldom means a new shape,
-    # so the persistent cache serves it instead of a fresh compilation (several seconds).
-    B = backend_costs.block_size(T, D, per_device)
-    n_blocks = -(-T // B)
-    Tp = n_blocks * B
-    mesh = Mesh(np.asarray(devs), ("t",))
+    run = _JaxRun(jax, scenario, trial, noise_chunks, chunk_steps, corrupt_at)
+    # The devices run the next chunk while the host hands this one to the sinks (robustrack.sim.driver).
+    chunks = driver.Chunks(run.launch, lambda pending: pending, run.all_failed, run.records, run.finish)
+    records_run = driver.drive(chunks, run.N + 1, run.S, scenario.simulation.dt_s, sinks, progress)
+    failure, failure_step = run.finish()
+    # compile_s: JAX's one-off costs, kept out of the per-step figure: runtime start-up and compilation.
+    return (
+        failure,
+        failure_step,
+        {
+            "compile_s": startup_s + run.compile_s,
+            "startup_s": startup_s,
+            "first_setup": first_setup,
+            "program_s": run.compile_s,
+            "program_source": run.program["source"],
+            "program_cache_file": run.program["cache_file"],
+            "device": device_description(),
+            "records_run": records_run,
+            "xla_flags_skipped": list(FLAG_REPORT["skipped"]),
+            "primitives": primitives.forms()[primitives.platform(run.jnp)],
+        },
+    )
 
-    def shard(a: np.ndarray) -> Any:
+
+class _JaxRun:
+    """One run's trials on the devices: blocks of ``B`` trials (padded to ``Tp``), their carries, and the
+    driver's launch / all_failed / records / finish (:class:`robustrack.sim.driver.Chunks`)."""
+
+    def __init__(
+        self,
+        jax: Any,
+        scenario: Scenario,
+        trial: closed_loop.TrialParams,
+        noise_chunks: Callable[[int], dict[str, np.ndarray]],
+        chunk_steps: int,
+        corrupt_at: dict[int, np.ndarray],
+    ) -> None:
+        import jax.numpy as jnp
+        from jax.sharding import Mesh
+
+        self.jax, self.jnp, self.noise_chunks, self.corrupt_at = jax, jnp, noise_chunks, corrupt_at
+        self.T, self.N = trial.trials, scenario.simulation.n_steps
+        self.params = closed_loop.LoopParams.from_scenario(scenario)
+        self.devs = jax.devices()
+        # Trials run in blocks of at most BLOCK_PER_DEVICE per device: per trial-step the fastest block
+        # size measured on this 2-core VM (docs/performance.md); blocks also keep one compiled shape
+        # for any trial count.
+        per_device = BLOCK_PER_DEVICE if self.devs[0].platform == "cpu" else 1 << 20  # a GPU takes them all at once
+        # Trials per device rounded up to a power of two: a new trial count seldom means a new shape,
+        # so the persistent cache serves it instead of a fresh compilation (several seconds).
+        self.B = backend_costs.block_size(self.T, len(self.devs), per_device)
+        self.n_blocks = -(-self.T // self.B)
+        self.Tp = self.n_blocks * self.B
+        self.mesh = Mesh(np.asarray(self.devs), ("t",))
+        self._blocks(trial)
+        self.per_trial_inputs = ("corrupt", *(closed_loop.noise_key(s.name) for s in self.params.sensors))
+        # Few trials: longer chunks, since each chunk costs the host a fixed few ms (records, sinks).
+        # S does not depend on the run's length (the loop runs only the real steps): no recompilation.
+        self.S = max(chunk_steps, min(10 * chunk_steps, (chunk_steps * 1024) // self.Tp))
+        self.compiled: Any = None
+        self.compile_s = 0.0
+        # Where the program came from: compiled (a new file in the persistent cache), the cache, or this process.
+        self.program: dict[str, Any] = {"source": "process", "cache_file": None}
+        # The primitives' forms are chosen when the step is traced (robustrack.core.primitives.PLATFORM_FORMS).
+        self.forms = repr(primitives.forms()[primitives.platform(jnp)])
+
+    def _blocks(self, trial: closed_loop.TrialParams) -> None:
+        """The trials in blocks on the devices, and each block's carry."""
+        B, T, Tp = self.B, self.T, self.Tp
+        # Padding trials copy trial 0 (their noise is zero); they are dropped from every result.
+        trial_p = trial.map(lambda a: np.concatenate([a, np.broadcast_to(a[:1], (Tp - T, *a.shape[1:]))]))
+        blocks = [trial_p.select(slice(i * B, (i + 1) * B)) for i in range(self.n_blocks)]
+        # Everything per trial is stored trials-last (robustrack.core.trials_last): carries (..., B); shared numbers
+        # are replicated on every device.
+        self.carries = [
+            {k: self.shard(np.moveaxis(v, 0, -1)) for k, v in closed_loop.init_carry(self.params, blk).items()}
+            for blk in blocks
+        ]
+        self.trial_blocks = [blk.map(lambda a: self.shard(np.moveaxis(a, 0, -1)), self.replicate) for blk in blocks]
+
+    def shard(self, a: np.ndarray) -> Any:
         """Put ``a`` (..., trials) on the devices, split along its last (trial) axis."""
-        return jax.device_put(a, NamedSharding(mesh, Spec(*([None] * (a.ndim - 1)), "t")))
+        from jax.sharding import NamedSharding
+        from jax.sharding import PartitionSpec as Spec
 
-    def replicate(a: np.ndarray) -> Any:
+        return self.jax.device_put(a, NamedSharding(self.mesh, Spec(*([None] * (a.ndim - 1)), "t")))
+
+    def replicate(self, a: np.ndarray) -> Any:
         """Put ``a`` (no trial axis) on every device."""
-        return jax.device_put(np.asarray(a), NamedSharding(mesh, Spec()))
+        from jax.sharding import NamedSharding
+        from jax.sharding import PartitionSpec as Spec
 
-    # Padding trials copy trial 0 (their noise is zero); they are dropped from every result.
-    trial_p = trial.map(lambda a: np.concatenate([a, np.broadcast_to(a[:1], (Tp - T, *a.shape[1:]))]))
-    blocks = [trial_p.select(slice(i * B, (i + 1) * B)) for i in range(n_blocks)]
-    # Everything per trial is stored trials-last (robustrack.core.trials_last): carries (..., B); shared numbers are
-    # replicated on every device.
-    carries = [
-        {k: shard(np.moveaxis(v, 0, -1)) for k, v in closed_loop.init_carry(params, blk).items()} for blk in blocks
-    ]
-    trial_blocks = [blk.map(lambda a: shard(np.moveaxis(a, 0, -1)), replicate) for blk in blocks]
-    per_trial_inputs = ("corrupt", *(closed_loop.noise_key(s.name) for s in params.sensors))
+        return self.jax.device_put(np.asarray(a), NamedSharding(self.mesh, Spec()))
 
-    # Few trials: longer chunks, since each chunk costs the host a fixed few ms (records, sinks).
-    # S does not depend on the run's length (the loop runs only the real steps): no recompilation.
-    S = max(chunk_steps, min(10 * chunk_steps, (chunk_steps * 1024) // Tp))
-
-    def step_once(p: closed_loop.LoopParams, trial_b: Any, c: Any, x: Any) -> tuple[Any, Any]:
-        inp = {k: TrialsLast(v) if k in per_trial_inputs else v for k, v in x.items()}
+    def step_once(self, p: closed_loop.LoopParams, trial_b: Any, c: Any, x: Any) -> tuple[Any, Any]:
+        """One step of a block, its carry and inputs trials-last; the records trials-last but the shared ones."""
+        B, jnp = self.B, self.jnp
+        inp = {k: TrialsLast(v) if k in self.per_trial_inputs else v for k, v in x.items()}
         new, rec = closed_loop.step(p, trial_b.map(TrialsLast), {k: TrialsLast(v) for k, v in c.items()}, inp)
         new = {k: unwrap(v, B, jnp) for k, v in new.items()}
         rec = {k: v if k in closed_loop.SHARED_RECORDS else unwrap(v, B, jnp) for k, v in rec.items()}
         return new, rec
 
-    @jax.jit
-    def run_chunk(p: closed_loop.LoopParams, c: Any, trial_b: Any, xs: Any, n: Any) -> tuple[Any, Any]:
-        """Run the first ``n`` of the chunk's S steps; records fill buffers of length S.
+    def run_chunk(self, p: closed_loop.LoopParams, c: Any, trial_b: Any, xs: Any, n: Any) -> tuple[Any, Any]:
+        """Run the first ``n`` of the chunk's S steps; records fill buffers of length S (jitted by :meth:`launch`).
 
         ``n`` is traced, so one compiled program serves every chunk (the
         shorter last one included) and any run length: a new duration needs
         no new compilation, and no step is computed only to be thrown away.
         """
+        from jax.sharding import NamedSharding
+        from jax.sharding import PartitionSpec as Spec
+
+        jax, jnp, S = self.jax, self.jnp, self.S
         x0 = jax.tree.map(lambda a: a[0], xs)
-        shapes = jax.eval_shape(step_once, p, trial_b, c, x0)[1]
+        shapes = jax.eval_shape(self.step_once, p, trial_b, c, x0)[1]
 
         def buffer(name: str, v: Any) -> Any:
             buf = jnp.zeros((S, *v.shape), v.dtype)
             if name in closed_loop.SHARED_RECORDS:
                 return buf
-            return jax.lax.with_sharding_constraint(buf, NamedSharding(mesh, Spec(*([None] * v.ndim), "t")))
+            return jax.lax.with_sharding_constraint(buf, NamedSharding(self.mesh, Spec(*([None] * v.ndim), "t")))
 
         def loop(state: tuple[Any, Any, Any]) -> tuple[Any, Any, Any]:
             i, cc, bufs = state
             x = jax.tree.map(lambda a: jax.lax.dynamic_index_in_dim(a, i, keepdims=False), xs)
-            new, rec = step_once(p, trial_b, cc, x)
+            new, rec = self.step_once(p, trial_b, cc, x)
             return i + 1, new, {k: jax.lax.dynamic_update_index_in_dim(bufs[k], rec[k], i, 0) for k in bufs}
 
         state = (jnp.asarray(0), c, {k: buffer(k, v) for k, v in shapes.items()})
         _, c, bufs = jax.lax.while_loop(lambda st: st[0] < n, loop, state)
         return c, bufs
 
-    compiled = None
-    compile_s = 0.0
-    # Where the program came from: compiled (a new file in the persistent cache), the cache, or this process.
-    program: dict[str, Any] = {"source": "process", "cache_file": None}
-    # The primitives' forms are chosen when the step is traced (robustrack.core.primitives.PLATFORM_FORMS).
-    forms = repr(primitives.forms()[primitives.platform(jnp)])
-
-    def launch(c0: int, S_real: int) -> tuple[int, list[Any]]:
-        """Start every block's loop over the chunk of ``S_real`` records from c0; JAX returns before they finish."""
-        nonlocal compiled, compile_s
+    def _inputs(self, c0: int, S_real: int) -> list[dict[str, Any]]:
+        """Each block's inputs of the chunk from record c0: the schedule, its sensors' noise and corruptions."""
+        S, T, Tp, B, jnp = self.S, self.T, self.Tp, self.B, self.jnp
         k = np.arange(c0, c0 + S)
         noise = {}
-        for name, v in noise_chunks(S_real).items():  # per sensor (S_real, T, dim)
+        for name, v in self.noise_chunks(S_real).items():  # per sensor (S_real, T, dim)
             noise[closed_loop.noise_key(name)] = np.zeros((S, v.shape[-1], Tp))
             noise[closed_loop.noise_key(name)][:S_real, :, :T] = np.moveaxis(v, 1, -1)
         corrupt = np.zeros((S, Tp), dtype=bool)
         for j in range(S_real):
-            if c0 + j in corrupt_at:
-                corrupt[j, :T] = corrupt_at[c0 + j]
+            if c0 + j in self.corrupt_at:
+                corrupt[j, :T] = self.corrupt_at[c0 + j]
         shared_xs = {
             "k": jnp.asarray(k),
-            **{name: jnp.asarray(v) for name, v in closed_loop.schedule(k, N).items()},
+            **{name: jnp.asarray(v) for name, v in closed_loop.schedule(k, self.N).items()},
         }
         # All transfers first: a transfer queued behind a running block would wait for it.
-        block_xs = [
+        return [
             {
                 **shared_xs,
-                **{name: shard(v[..., i * B : (i + 1) * B]) for name, v in noise.items()},
-                "corrupt": shard(corrupt[:, i * B : (i + 1) * B]),
+                **{name: self.shard(v[..., i * B : (i + 1) * B]) for name, v in noise.items()},
+                "corrupt": self.shard(corrupt[:, i * B : (i + 1) * B]),
             }
-            for i in range(n_blocks)
+            for i in range(self.n_blocks)
         ]
-        n_steps = jnp.asarray(S_real)
+
+    def _compile(self, args: tuple[Any, ...]) -> Any:
+        """The chunk's program for ``args``: from this process's table, else compiled (or the cache's)."""
+        jax = self.jax
+        # Everything the program depends on: chunk length, block size, devices, argument structure.
+        key = (
+            self.S,
+            self.B,
+            tuple(str(d) for d in self.devs),
+            jax.tree.structure(args),
+            _avals(jax, args),
+            self.forms,
+        )
+        t0 = time.perf_counter()
+        compiled = _COMPILED.get(key)
+        if compiled is None:
+            before = _cache_files()
+            compiled = _COMPILED.setdefault(key, jax.jit(self.run_chunk).lower(*args).compile())
+            new = sorted(_cache_files() - before)
+            self.program.update(source="compiled" if new else "cache", cache_file=new[0] if new else None)
+        self.compile_s = time.perf_counter() - t0
+        return compiled
+
+    def launch(self, c0: int, S_real: int) -> tuple[int, list[Any]]:
+        """Start every block's loop over the chunk of ``S_real`` records from c0; JAX returns before they finish."""
+        n_steps = self.jnp.asarray(S_real)
         parts = []
-        for i, xs in enumerate(block_xs):
-            if compiled is None:
-                args = (params, carries[i], trial_blocks[i], xs, n_steps)
-                # Everything the program depends on: chunk length, block size, devices, argument structure.
-                key = (S, B, tuple(str(d) for d in devs), jax.tree.structure(args), _avals(jax, args), forms)
-                t0 = time.perf_counter()
-                compiled = _COMPILED.get(key)
-                if compiled is None:
-                    before = _cache_files()
-                    compiled = _COMPILED.setdefault(key, run_chunk.lower(*args).compile())
-                    new = sorted(_cache_files() - before)
-                    program.update(source="compiled" if new else "cache", cache_file=new[0] if new else None)
-                compile_s = time.perf_counter() - t0
-            carries[i], recs = compiled(params, carries[i], trial_blocks[i], xs, n_steps)
+        for i, xs in enumerate(self._inputs(c0, S_real)):
+            if self.compiled is None:
+                self.compiled = self._compile((self.params, self.carries[i], self.trial_blocks[i], xs, n_steps))
+            self.carries[i], recs = self.compiled(self.params, self.carries[i], self.trial_blocks[i], xs, n_steps)
             parts.append(recs)
         return S_real, parts
 
-    def all_failed() -> bool:
+    def all_failed(self) -> bool:
         # Waits for the chunk (as its records would): the next one cannot start before it anyway.
-        failed = np.concatenate([np.asarray(c["failure"]) for c in carries])[:T] != 0  # padded trials excluded
+        failed = np.concatenate([np.asarray(c["failure"]) for c in self.carries])[: self.T] != 0  # padding excluded
         return bool(np.all(failed))
 
-    def records(done: tuple[int, list[Any]]) -> dict[str, np.ndarray]:
+    def records(self, done: tuple[int, list[Any]]) -> dict[str, np.ndarray]:
         """The chunk's records from every block, trials first again, padding dropped."""
         S_real, parts = done
         chunk = {}
@@ -357,32 +420,12 @@ def run_jax(
             if name in closed_loop.SHARED_RECORDS:
                 chunk[name] = np.asarray(parts[0][name])[:S_real]
             else:
-                arr = np.concatenate([np.asarray(p[name]) for p in parts], axis=-1)[:S_real, ..., :T]
+                arr = np.concatenate([np.asarray(p[name]) for p in parts], axis=-1)[:S_real, ..., : self.T]
                 chunk[name] = np.moveaxis(arr, -1, 1)
         return chunk
 
-    def finish() -> tuple[np.ndarray, np.ndarray]:
-        carry = {k: np.concatenate([np.asarray(c[k]) for c in carries], axis=-1) for k in ("failure", "failure_step")}
-        return np.asarray(carry["failure"])[:T], np.asarray(carry["failure_step"])[:T]
-
-    # The devices run the next chunk while the host hands this one to the sinks (robustrack.sim.driver).
-    chunks = driver.Chunks(launch, lambda pending: pending, all_failed, records, finish)
-    records_run = driver.drive(chunks, n_records, S, sim.dt_s, sinks, progress)
-    failure, failure_step = finish()
-    # compile_s: JAX's one-off costs, kept out of the per-step figure: runtime start-up and compilation.
-    return (
-        failure,
-        failure_step,
-        {
-            "compile_s": startup_s + compile_s,
-            "startup_s": startup_s,
-            "first_setup": first_setup,
-            "program_s": compile_s,
-            "program_source": program["source"],
-            "program_cache_file": program["cache_file"],
-            "device": device_description(),
-            "records_run": records_run,
-            "xla_flags_skipped": list(FLAG_REPORT["skipped"]),
-            "primitives": primitives.forms()[primitives.platform(jnp)],
-        },
-    )
+    def finish(self) -> tuple[np.ndarray, np.ndarray]:
+        carry = {
+            k: np.concatenate([np.asarray(c[k]) for c in self.carries], axis=-1) for k in ("failure", "failure_step")
+        }
+        return np.asarray(carry["failure"])[: self.T], np.asarray(carry["failure_step"])[: self.T]

@@ -440,7 +440,7 @@ def dask_executor(
     import uuid
 
     import dask
-    from dask.distributed import Client, Event, LocalCluster
+    from dask.distributed import Event
 
     address = scheduler or dask.config.get("scheduler-address", None)
     with dask.config.set(WORKER_CONFIG), contextlib.ExitStack() as stack:
@@ -452,27 +452,7 @@ def dask_executor(
             client = _jobqueue_client(stack, cluster, workers or 1, dashboard, worker_timeout_s, say)
             where = f"{cluster} jobs ({workers or 1}) through dask-jobqueue"
         else:
-            n = workers or os.cpu_count() or 1
-            # Dask's scheduler serves HTTP whatever dashboard_address says (None means its default, 8787): without
-            # --dashboard on a free port, so that two runs on one machine do not contend for 8787. With it, another
-            # cluster may hold 8787: the scheduler takes a free one, and Dask's warning is no news to the user.
-            with warnings.catch_warnings():
-                warnings.filterwarnings("ignore", message="Port .* is already in use", category=UserWarning)
-                owned = LocalCluster(
-                    n_workers=n,
-                    threads_per_worker=1,
-                    processes=True,
-                    host="127.0.0.1",
-                    dashboard_address=f"127.0.0.1:{8787 if dashboard else 0}",
-                    env=env or {},
-                    silence_logs=logging.CRITICAL,  # task errors are reported by robustrack (point_message)
-                )
-            stack.callback(_close, owned)
-            client = Client(owned)
-            stack.callback(_close, client)
-            where = f"a local Dask cluster of {n} worker process{'es' * (n > 1)}" + (
-                f", dashboard {client.dashboard_link}" if dashboard else ""
-            )
+            client, where = _local_client(stack, workers or os.cpu_count() or 1, dashboard, env or {})
         name = f"robustrack-stop-{uuid.uuid4().hex}"
         stop = Event(name, client=client)
         try:
@@ -481,6 +461,36 @@ def dask_executor(
             with contextlib.suppress(Exception):
                 stop.set()
             raise
+
+
+def _local_client(stack: contextlib.ExitStack[Any], n: int, dashboard: bool, env: dict[str, str]) -> tuple[Any, str]:
+    """A client of a new LocalCluster of ``n`` single-threaded worker processes on 127.0.0.1, and where it runs.
+
+    The cluster and the client are closed by ``stack``.
+    """
+    from dask.distributed import Client, LocalCluster
+
+    # Dask's scheduler serves HTTP whatever dashboard_address says (None means its default, 8787): without
+    # --dashboard on a free port, so that two runs on one machine do not contend for 8787. With it, another
+    # cluster may hold 8787: the scheduler takes a free one, and Dask's warning is no news to the user.
+    with warnings.catch_warnings():
+        warnings.filterwarnings("ignore", message="Port .* is already in use", category=UserWarning)
+        owned = LocalCluster(
+            n_workers=n,
+            threads_per_worker=1,
+            processes=True,
+            host="127.0.0.1",
+            dashboard_address=f"127.0.0.1:{8787 if dashboard else 0}",
+            env=env,
+            silence_logs=logging.CRITICAL,  # task errors are reported by robustrack (point_message)
+        )
+    stack.callback(_close, owned)
+    client = Client(owned)
+    stack.callback(_close, client)
+    where = f"a local Dask cluster of {n} worker process{'es' * (n > 1)}" + (
+        f", dashboard {client.dashboard_link}" if dashboard else ""
+    )
+    return client, where
 
 
 def _jobqueue_client(

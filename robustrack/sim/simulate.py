@@ -217,7 +217,6 @@ def run_batch(
         if batch_key(m) != key:
             raise ValueError("run_batch: the scenarios differ in more than per-trial numbers (batch_key)")
     first = members[0]
-    sim = first.simulation
     if truths is None:
         truths = [sample_truth(m) for m in members]
     seeds = [m.simulation.seed + k for m in members for k in range(m.simulation.trials)]
@@ -227,31 +226,62 @@ def run_batch(
     trial = closed_loop.TrialParams.concat(
         [closed_loop.TrialParams.from_scenario(m, t) for m, t in zip(members, truths, strict=True)]
     )
-    T, N = trial.trials, sim.n_steps
+    T = trial.trials
     corrupt_at: dict[int, np.ndarray] = {}
     for index, at in (force_covariance_failure or {}).items():
         corrupt_at.setdefault(at, np.zeros(T, dtype=bool))[index] = True
-    n_records = N + 1
-    t_start = time.perf_counter()
-    if backend == "jax":
-        from robustrack.sim.backend_jax import run_jax
 
-        failure, failure_step, extras = run_jax(
-            first, trial, lambda S: _draw_noise(noise_rngs, dims, S), sinks, progress, chunk_steps, corrupt_at
-        )
-        return RunResult(
-            n_records,
-            T,
-            trial.truth,
-            failure,
-            failure_step,
-            time.perf_counter() - t_start,
-            {"backend": "jax", **extras},
-            records_run=extras.pop("records_run", n_records),
-        )
+    def noise(S: int) -> dict[str, np.ndarray]:
+        return _draw_noise(noise_rngs, dims, S)
+
+    if backend == "jax":
+        return _run_jax(first, trial, noise, sinks, progress, chunk_steps, corrupt_at)
     if backend != "numpy":
         raise ValueError(f"unknown backend {backend!r}: use numpy or jax")
+    return _run_numpy(first, params, trial, noise, sinks, progress, chunk_steps, corrupt_at, block_trials, workers)
 
+
+def _run_jax(
+    sc: Scenario,
+    trial: closed_loop.TrialParams,
+    noise: Callable[[int], dict[str, np.ndarray]],
+    sinks: Sequence[Sink],
+    progress: Callable[[int], None] | None,
+    chunk_steps: int,
+    corrupt_at: dict[int, np.ndarray],
+) -> RunResult:
+    """The batch on JAX (robustrack.sim.backend_jax)."""
+    from robustrack.sim.backend_jax import run_jax
+
+    n_records, t_start = sc.simulation.n_steps + 1, time.perf_counter()
+    failure, failure_step, extras = run_jax(sc, trial, noise, sinks, progress, chunk_steps, corrupt_at)
+    return RunResult(
+        n_records,
+        trial.trials,
+        trial.truth,
+        failure,
+        failure_step,
+        time.perf_counter() - t_start,
+        {"backend": "jax", **extras},
+        records_run=extras.pop("records_run", n_records),
+    )
+
+
+def _run_numpy(
+    sc: Scenario,
+    params: closed_loop.LoopParams,
+    trial: closed_loop.TrialParams,
+    noise: Callable[[int], dict[str, np.ndarray]],
+    sinks: Sequence[Sink],
+    progress: Callable[[int], None] | None,
+    chunk_steps: int,
+    corrupt_at: dict[int, np.ndarray],
+    block_trials: int,
+    workers: int | None,
+) -> RunResult:
+    """The batch on numpy: contiguous slices of the trials on ``workers`` processes (None: :func:`auto_workers`)."""
+    sim, T = sc.simulation, trial.trials
+    N, n_records, t_start = sim.n_steps, sim.n_steps + 1, time.perf_counter()
     workers = auto_workers(T, n_records) if workers is None else max(1, min(workers, T))
     # Contiguous slices of trials, one per worker (one in all when in-process).
     bounds = np.linspace(0, T, workers + 1).round().astype(int)
@@ -261,7 +291,7 @@ def run_batch(
     ]
     with contextlib.ExitStack() as stack:
         pool = stack.enter_context(executor.process_pool(workers)) if workers > 1 else None
-        chunks = _Chunks(groups, slices, pool, lambda S: _draw_noise(noise_rngs, dims, S))
+        chunks = _Chunks(groups, slices, pool, noise)
         records_run = driver.drive(chunks, n_records, chunk_steps, sim.dt_s, sinks, progress)
     failure, failure_step = chunks.finish()
     return RunResult(

@@ -107,6 +107,22 @@ def claims(
     """
     cover = _coverage(scenario or Scenario(), duration)
     short = f"{duration:g} s; the paper's claim is over {PAPER_DURATION_S:g} s"
+    rows = _gain_rows(paper_gain)
+    if "perfect" in runs:
+        rows += _perfect_rows(runs["perfect"], cover, duration)
+    both_err = None
+    if "both_sensors" in runs:
+        both_rows, both_err = _both_sensor_rows(runs["both_sensors"], std0, cover, short)
+        rows += both_rows
+    if "position_only" in runs:
+        rows += _position_only_rows(runs["position_only"], std0, both_err, cover)
+    if "joint_only" in runs:
+        rows += _joint_only_rows(runs["joint_only"], std0, cover, short)
+    return rows
+
+
+def _gain_rows(paper_gain: dict[str, Any]) -> list[Row]:
+    """Fig. 2's poles of the paper's K and LMI (15)'s certificate of it."""
     rows: list[Row] = []
     p = paper_gain["poles"]
     nominal = sorted({round(re, 4) for re, _ in p["nominal"]})
@@ -156,58 +172,57 @@ def claims(
             _verdict(bool(cert["feasible"]), "margin > 1e-6"),
         )
     )
-    if "perfect" in runs:
-        rows += _perfect_rows(runs["perfect"], cover, duration)
-    both_err = None
-    if "both_sensors" in runs:
-        r = runs["both_sensors"]
-        err, shrink = _param_table(r, std0)
-        both_err = err
-        rows.append(
-            (
-                "both sensors: early position error",
-                "at most 0.025 m",
-                f"median {_med(r, 'tracking_error_max_m'):.4f} m, worst {_worst(r, 'tracking_error_max_m'):.4f} m",
-                _verdict(
-                    _med(r, "tracking_error_max_m") <= 0.03,
-                    "median <= 0.030 m: the paper's 0.025 m read off its figure, +20 %",
-                    cover["early"],
-                    "at least 10 s",
-                ),
-            )
-        )
-        rows.append(
-            (
-                "both sensors: final position error",
-                "< 1e-3 m",
-                f"median {_med(r, 'tracking_error_final_m'):.2e} m, worst {_worst(r, 'tracking_error_final_m'):.2e} m",
-                _verdict(
-                    _med(r, "tracking_error_final_m") < 1e-3,
-                    "median over the last 10 % < 1e-3 m",
-                    cover["converged"],
-                    short,
-                ),
-            )
-        )
-        rows.append(
-            (
-                "both sensors: all 5 parameters converge",
-                "std near 0",
-                _ratios(PARAM_NAMES, err) + "; std shrunk " + ", ".join(f"{s:.0f}x" for s in shrink),
-                _verdict(
-                    bool(np.all(err < 0.1) and np.all(shrink >= 10)),
-                    "every abs(err)/prior std < 0.1 and std shrunk >= 10x",
-                    cover["converged"],
-                    short,
-                ),
-            )
-        )
-        rows.append(_inside_3sigma("both sensors: errors inside 3 sigma", r))
-    if "position_only" in runs:
-        rows += _position_only_rows(runs["position_only"], std0, both_err, cover)
-    if "joint_only" in runs:
-        rows += _joint_only_rows(runs["joint_only"], std0, cover, short)
     return rows
+
+
+def _both_sensor_rows(
+    r: dict[str, Any], std0: np.ndarray, cover: dict[str, bool], short: str
+) -> tuple[list[Row], np.ndarray]:
+    """The both-sensor case's rows, and its parameters' final errors over their prior std (the position-only
+    rows compare with them)."""
+    err, shrink = _param_table(r, std0)
+    rows: list[Row] = []
+    rows.append(
+        (
+            "both sensors: early position error",
+            "at most 0.025 m",
+            f"median {_med(r, 'tracking_error_max_m'):.4f} m, worst {_worst(r, 'tracking_error_max_m'):.4f} m",
+            _verdict(
+                _med(r, "tracking_error_max_m") <= 0.03,
+                "median <= 0.030 m: the paper's 0.025 m read off its figure, +20 %",
+                cover["early"],
+                "at least 10 s",
+            ),
+        )
+    )
+    rows.append(
+        (
+            "both sensors: final position error",
+            "< 1e-3 m",
+            f"median {_med(r, 'tracking_error_final_m'):.2e} m, worst {_worst(r, 'tracking_error_final_m'):.2e} m",
+            _verdict(
+                _med(r, "tracking_error_final_m") < 1e-3,
+                "median over the last 10 % < 1e-3 m",
+                cover["converged"],
+                short,
+            ),
+        )
+    )
+    rows.append(
+        (
+            "both sensors: all 5 parameters converge",
+            "std near 0",
+            _ratios(PARAM_NAMES, err) + "; std shrunk " + ", ".join(f"{s:.0f}x" for s in shrink),
+            _verdict(
+                bool(np.all(err < 0.1) and np.all(shrink >= 10)),
+                "every abs(err)/prior std < 0.1 and std shrunk >= 10x",
+                cover["converged"],
+                short,
+            ),
+        )
+    )
+    rows.append(_inside_3sigma("both sensors: errors inside 3 sigma", r))
+    return rows, err
 
 
 def _perfect_rows(r: dict[str, Any], cover: dict[str, bool], duration: float) -> list[Row]:

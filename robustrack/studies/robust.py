@@ -174,6 +174,29 @@ class Book:
         if self.on_progress is not None:
             self.on_progress(self)
 
+    def record(
+        self,
+        index: np.ndarray,
+        X: np.ndarray,
+        values: np.ndarray,
+        failure: np.ndarray,
+        true_params: np.ndarray | None,
+        eta_ids: list[int],
+        n_groups: int,
+        k: int,
+        res: Any,
+    ) -> None:
+        """A finished task's points (the study's ``index``) into the store and the counts; its time to the ETA
+        (when the plan's task ``k`` of ``n_groups`` is the one the ETA laid out); then report."""
+        if self.store is not None:
+            self.store.write(index, X, values, failure, true_params)
+        self.points_done += len(index)
+        self.points_simulated += len(index)
+        self.seen(values)
+        if self.eta is not None and len(eta_ids) == n_groups:
+            self.eta.finished(eta_ids[k], res.wall_time_s - res.compile_s)
+        self.report()
+
 
 def evaluate(
     sc: Scenario,
@@ -222,35 +245,42 @@ def evaluate(
                 values[i, :, j] = _value(m, r.metrics[m])
             failure[i] = r.failure
         ev.tasks.append((res.worker, res.wall_time_s, res.compile_s, sum(b - a for _, a, b in res.blocks)))
-        if book is None:
-            return
-        g = groups[k]
-        if book.store is not None:
-            book.store.write(index[g], X[g], values[g], failure[g], uncertainty.true_params_at(sc, X[g]))
-        book.points_done += len(g)
-        book.points_simulated += len(g)
-        book.seen(values[g])
-        if book.eta is not None and len(eta_ids) == len(groups):
-            book.eta.finished(eta_ids[k], res.wall_time_s - res.compile_s)
-        book.report()
+        if book is not None:
+            g = groups[k]
+            true_params = uncertainty.true_params_at(sc, X[g]) if book.store is not None else None
+            book.record(index[g], X[g], values[g], failure[g], true_params, eta_ids, len(groups), k, res)
+
+    _run_tasks(tasks, backend, executor, stop_event, collect)
+    ev.wall_time_s = time.perf_counter() - t0
+    return ev
+
+
+def _run_tasks(
+    tasks: list[Any],
+    backend: str,
+    executor: Executor | None,
+    stop_event: str | None,
+    collect: Callable[[int, Any], None],
+) -> None:
+    """Run the tasks (``sweep.run_task``) in this process, or on ``executor`` all at once; ``collect(k, result)``
+    each as it finishes."""
+    from robustrack.studies import sweep
 
     if executor is None:
         for k, task in enumerate(tasks):
             interrupt.checkpoint()
             collect(k, sweep.run_task(task, backend))
-    else:
-        pending = {executor.submit(sweep.run_task, t, backend, None, None, stop_event): k for k, t in enumerate(tasks)}
-        try:
-            while pending:
-                finished, _ = wait(list(pending), timeout=0.1, return_when=FIRST_COMPLETED)
-                interrupt.checkpoint()
-                for fut in finished:
-                    collect(pending.pop(fut), fut.result())
-        finally:
-            for fut in pending:
-                fut.cancel()
-    ev.wall_time_s = time.perf_counter() - t0
-    return ev
+        return
+    pending = {executor.submit(sweep.run_task, t, backend, None, None, stop_event): k for k, t in enumerate(tasks)}
+    try:
+        while pending:
+            finished, _ = wait(list(pending), timeout=0.1, return_when=FIRST_COMPLETED)
+            interrupt.checkpoint()
+            for fut in finished:
+                collect(pending.pop(fut), fut.result())
+    finally:
+        for fut in pending:
+            fut.cancel()
 
 
 @dataclass

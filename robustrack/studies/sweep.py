@@ -715,29 +715,41 @@ def run_sweep(
         )
         if progress is not None:
             progress(prog)
-        remaining = {i: resolved.spec.trials for i in todo}
-        errors: dict[int, str] = {}
-        pending: dict[Future[Any], tuple[int, Task]] = {}
-        log = None if log_dir is None else str(log_dir)
         if tasks and executor is None:
             raise ValueError("run_sweep: points are left to compute but no executor was given")
-        try:
-            for i, task in enumerate(tasks):
-                interrupt.checkpoint()
-                fut = executor.submit(run_task, task, backend, log, fault, stop_event)  # type: ignore[union-attr]
-                pending[fut] = (i, task)
-            while pending:
-                done, _ = wait(list(pending), timeout=0.1, return_when=FIRST_COMPLETED)
-                interrupt.checkpoint()
-                for fut in done:
-                    i, task = pending.pop(fut)
-                    prog.finished.append((i, _collect(st, fut, task, remaining, errors, prog)))
-                    if progress is not None:
-                        progress(prog)
-        finally:
-            for fut in pending:
-                fut.cancel()
+        remaining = {i: resolved.spec.trials for i in todo}
+        args = (backend, None if log_dir is None else str(log_dir), fault, stop_event)
+        _run_tasks(st, tasks, executor, args, remaining, prog, progress)
     return prog
+
+
+def _run_tasks(
+    st: Any,
+    tasks: list[Task],
+    executor: Executor | None,
+    args: tuple[Any, ...],
+    remaining: dict[int, int],
+    prog: SweepProgress,
+    progress: Callable[[SweepProgress], None] | None,
+) -> None:
+    """Submit every task (``run_task(task, *args)``), write each result to the store as it finishes."""
+    errors: dict[int, str] = {}
+    pending: dict[Future[Any], tuple[int, Task]] = {}
+    try:
+        for i, task in enumerate(tasks):
+            interrupt.checkpoint()
+            pending[executor.submit(run_task, task, *args)] = (i, task)  # type: ignore[union-attr]
+        while pending:
+            done, _ = wait(list(pending), timeout=0.1, return_when=FIRST_COMPLETED)
+            interrupt.checkpoint()
+            for fut in done:
+                i, task = pending.pop(fut)
+                prog.finished.append((i, _collect(st, fut, task, remaining, errors, prog)))
+                if progress is not None:
+                    progress(prog)
+    finally:
+        for fut in pending:
+            fut.cancel()
 
 
 def _collect(
