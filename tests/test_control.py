@@ -72,3 +72,26 @@ def test_singular_jacobian_flagged_with_zero_torque() -> None:
     np.testing.assert_array_equal(singular, [True, True, False])
     np.testing.assert_array_equal(u[:2], 0.0)
     assert np.all(np.isfinite(u))
+
+
+@pytest.mark.component
+def test_the_loop_builds_its_controller_by_kind_from_the_registry_that_controller_kind_offers() -> None:
+    import typing
+
+    import yaml
+
+    from robustrack.config.scenario import Controller
+    from robustrack.control import controller as ctrl
+    from robustrack.loop import closed_loop
+    from robustrack.model.arm import TwoLink
+
+    choices = typing.get_args(Controller.model_fields["kind"].annotation)
+    assert set(choices) == set(ctrl.KINDS)  # every kind the file may name is registered, and only those
+    params = closed_loop.LoopParams.from_scenario(Scenario())
+    built = closed_loop.controller(params)
+    assert built == ctrl.FeedbackLinearising(params.K, params.sin_min, params.dt, TwoLink())
+    with pytest.raises(ValueError, match="unknown controller kind 'pid': one of feedback_linearising"):
+        ctrl.from_kind("pid", params.K, params.sin_min, params.dt, TwoLink())
+    # At its default the field is not written, so every file and fingerprint written before it stays as it was.
+    data = yaml.safe_load(Scenario().to_yaml())
+    assert "kind" not in data["controller"] and Scenario.model_validate(data) == Scenario()

@@ -50,8 +50,8 @@ def _step_both(kind_a: str, kind_b: str) -> list[tuple[np.ndarray, np.ndarray, n
         out.append((sa["x_hat"], a.covariance(sa), sb["x_hat"], b.covariance(sb)))
         for est, s in ((a, sa), (b, sb)):
             np.testing.assert_allclose(est.variances(s), np.diagonal(est.covariance(s), axis1=-2, axis2=-1), rtol=1e-12)
-        sa, _ = a.predict(sa, f, Q, Q_root)
-        sb, _ = b.predict(sb, f, Q, Q_root)
+        sa, _ = a.predict(sa, f, estimator.ProcessNoise(Q, Q_root))
+        sb, _ = b.predict(sb, f, estimator.ProcessNoise(Q, Q_root))
     return out
 
 

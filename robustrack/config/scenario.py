@@ -369,6 +369,10 @@ class Reference(_Model):
         )
 
 
+#: ``controller.kind``'s default, not written by :meth:`Scenario.to_yaml` (so files and fingerprints stay as before).
+DEFAULT_CONTROLLER = "feedback_linearising"
+
+
 class Controller(_Model):
     """Feedback-linearising controller ``u = M^ J^^-1 (z_ref'' - J^' w^ - K x_e) + f^``."""
 
@@ -385,6 +389,10 @@ class Controller(_Model):
     )
     sin_elbow_min: Annotated[float, Field(gt=0.0, lt=1.0), BeforeValidator(_not_bool)] = Field(
         0.05, description="|sin q2| below which the Jacobian counts as singular and the trial fails [-]"
+    )
+    kind: Literal["feedback_linearising"] = Field(
+        DEFAULT_CONTROLLER,
+        description="the control law (robustrack.control.controller.KINDS): feedback_linearising, the paper's",
     )
 
     @model_validator(mode="before")
@@ -1189,9 +1197,18 @@ class Scenario(_Model):
         """
         return validate_scenario(merge_overrides(self.model_dump(), sections), source="<overrides>")
 
+    def stable_dump(self) -> dict[str, Any]:
+        """``model_dump(mode="json")`` without the fields added since files and fingerprints were first written,
+        where they hold their defaults (``controller.kind``): what :meth:`to_yaml` writes and a sweep's
+        fingerprint hashes, so that both stay what they were."""
+        data = self.model_dump(mode="json")
+        if data["controller"]["kind"] == DEFAULT_CONTROLLER:
+            data["controller"].pop("kind")
+        return data
+
     def to_yaml(self) -> str:
         """The fully resolved scenario as YAML (loads back to an equal scenario)."""
-        data = self.model_dump(mode="json")
+        data = self.stable_dump()
         for section in ("uncertainty", "arm"):
             if data[section] is None:  # absent, as in the files written before the section existed
                 data.pop(section)

@@ -6,8 +6,9 @@ the reference and the estimate, the torque, a singularity flag, the
 estimated task-space output and its next state. The loop
 (:func:`robustrack.loop.closed_loop.step`) never looks inside the state.
 
-Adding a controller: a class with ``state_keys``, :meth:`initial_state` and :meth:`step`;
-the loop builds it in :func:`robustrack.loop.closed_loop.controller`.
+Adding a controller: a class with ``state_keys``, :meth:`initial_state` and :meth:`step`, its
+line in :data:`KINDS`, and its name among ``controller.kind``'s choices (robustrack.config.scenario);
+the loop builds it by kind (:func:`from_kind`, called by :func:`robustrack.loop.closed_loop.controller`).
 """
 
 from __future__ import annotations
@@ -20,7 +21,7 @@ import numpy as np
 from robustrack.model import control_law as control
 from robustrack.model.arm import ArmModel, TwoLink
 
-__all__ = ["FeedbackLinearising"]
+__all__ = ["KINDS", "FeedbackLinearising", "from_kind"]
 
 _PAPER_ARM = TwoLink()
 
@@ -54,14 +55,28 @@ class FeedbackLinearising:
         ddz_ref: Array,
         q_hat: Array,
         w_hat: Array,
-        abd_hat: Array,
+        beta_hat: Array,
         lengths_hat: Array,
     ) -> tuple[Array, Array, Array, dict[str, Array]]:
-        """``(u (..., n), singular (...,), z_hat (..., n_task), next state)`` from the estimate and reference."""
+        """``(u (..., n), singular (...,), z_hat (..., n_task), next state)`` from the reference ``z_ref``,
+        ``dz_ref``, ``ddz_ref`` (..., n_task) and the estimate: joint angles and rates (..., n), the model's
+        dynamics parameters ``beta_hat`` (..., n_beta; the paper's a, b, d) and lengths (..., n) [m]."""
         e_int = state["e_int"]
         z_hat = self.arm.forward_kinematics(q_hat, lengths_hat)
         x_e = control.error_state(z_ref, dz_ref, z_hat, q_hat, w_hat, lengths_hat, e_int, self.arm)
         u, singular = control.control_law(
-            self.K, x_e, ddz_ref, q_hat, w_hat, abd_hat, lengths_hat, self.sin_min, self.arm
+            self.K, x_e, ddz_ref, q_hat, w_hat, beta_hat, lengths_hat, self.sin_min, self.arm
         )
         return u, singular, z_hat, {"e_int": control.integrate_error(e_int, z_ref, z_hat, self.dt)}
+
+
+#: ``controller.kind`` -> the controller class, built as ``cls(K, sin_min, dt, arm)``.
+KINDS: dict[str, type[FeedbackLinearising]] = {"feedback_linearising": FeedbackLinearising}
+
+
+def from_kind(kind: str, K: Array, sin_min: float, dt: float, arm: ArmModel) -> FeedbackLinearising:
+    """The controller of ``kind`` (:data:`KINDS`) with gain ``K`` (n_task, 3 n_task), the singularity guard
+    ``sin_min`` [-], the step ``dt`` [s] and the arm model it inverts."""
+    if kind not in KINDS:
+        raise ValueError(f"unknown controller kind {kind!r}: one of {', '.join(KINDS)}")
+    return KINDS[kind](K, sin_min, dt, arm)

@@ -22,11 +22,21 @@ from typing import Any, Protocol
 from robustrack.core.xp import namespace
 from robustrack.estimation import ekf, srukf, ukf
 
-__all__ = ["EKF", "KINDS", "UKF", "Estimator", "SquareRootUKF", "State", "from_kind", "select"]
+__all__ = ["EKF", "KINDS", "UKF", "Estimator", "ProcessNoise", "SquareRootUKF", "State", "from_kind", "select"]
 
 Array = Any
 #: An estimator's state: its own arrays by name, ``x_hat`` (..., n) among them.
 State = dict[str, Array]
+
+
+@dataclass(frozen=True)
+class ProcessNoise:
+    """The process noise of a time update: its covariance ``Q`` (n, n) and a square root ``root`` (n, n),
+    ``Q = root root^T``, in the namespace of the step's arrays. Each filter takes the form it needs (the
+    square-root UKF the root, the others Q); the loop computes the root once, not per step."""
+
+    Q: Array
+    root: Array
 
 
 class Estimator(Protocol):
@@ -39,10 +49,10 @@ class Estimator(Protocol):
         ...
 
     def predict(
-        self, s: State, f: Callable[[Array], Array], Q: Array, Q_root: Array, chol: Any = None
+        self, s: State, f: Callable[[Array], Array], noise: ProcessNoise, reuse: Any = None
     ) -> tuple[State, Array]:
-        """Time update through ``f`` (maps (..., k, n) points) with process noise ``Q = Q_root Q_root^T``:
-        ``(state, ok)``; ``chol`` is what :meth:`nees_and_factor` returned for ``s``."""
+        """Time update through ``f`` (maps (..., k, n) points) with the process ``noise``: ``(state, ok)``;
+        ``reuse`` is what :meth:`nees_and_factor` returned for ``s`` (None: nothing to reuse)."""
         ...
 
     def update_selected(self, s: State, y: Array, std: Array, sel: slice) -> tuple[State, Any]:
@@ -115,9 +125,9 @@ class UKF:
         return {"x_hat": x0, "P": P0, "sig": ukf.sigma_points(x0, L, self.weights.gamma)}
 
     def predict(
-        self, s: State, f: Callable[[Array], Array], Q: Array, Q_root: Array, chol: Any = None
+        self, s: State, f: Callable[[Array], Array], noise: ProcessNoise, reuse: Any = None
     ) -> tuple[State, Array]:
-        x, P, sig, ok = ukf.predict(s["x_hat"], s["P"], f, Q, self.weights, chol=chol)
+        x, P, sig, ok = ukf.predict(s["x_hat"], s["P"], f, noise.Q, self.weights, chol=reuse)
         return {"x_hat": x, "P": P, "sig": sig}, ok
 
     def update_selected(self, s: State, y: Array, std: Array, sel: slice) -> tuple[State, Any]:
@@ -170,9 +180,9 @@ class SquareRootUKF:
         return {"x_hat": x0, "S": L, "sig": ukf.sigma_points(x0, L, self.weights.gamma)}
 
     def predict(
-        self, s: State, f: Callable[[Array], Array], Q: Array, Q_root: Array, chol: Any = None
+        self, s: State, f: Callable[[Array], Array], noise: ProcessNoise, reuse: Any = None
     ) -> tuple[State, Array]:
-        x, S, sig, ok = srukf.predict(s["x_hat"], s["S"], f, Q_root, self.weights)
+        x, S, sig, ok = srukf.predict(s["x_hat"], s["S"], f, noise.root, self.weights)
         return {"x_hat": x, "S": S, "sig": sig}, ok
 
     def update_selected(self, s: State, y: Array, std: Array, sel: slice) -> tuple[State, Any]:
@@ -224,10 +234,10 @@ class EKF(UKF):
         return {"x_hat": x0, "P": P0}
 
     def predict(
-        self, s: State, f: Callable[[Array], Array], Q: Array, Q_root: Array, chol: Any = None
+        self, s: State, f: Callable[[Array], Array], noise: ProcessNoise, reuse: Any = None
     ) -> tuple[State, Array]:
-        ok = (ukf.cholesky(s["P"]) if chol is None else chol)[1]
-        x, P = ekf.predict(s["x_hat"], s["P"], f, Q)
+        ok = (ukf.cholesky(s["P"]) if reuse is None else reuse)[1]
+        x, P = ekf.predict(s["x_hat"], s["P"], f, noise.Q)
         return {"x_hat": x, "P": P}, ok
 
     def update_unscented(

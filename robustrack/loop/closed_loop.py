@@ -42,7 +42,7 @@ import numpy as np
 
 from robustrack.config import build
 from robustrack.config.scenario import Scenario
-from robustrack.control.controller import FeedbackLinearising
+from robustrack.control import controller as controller_mod
 from robustrack.core.xp import namespace
 from robustrack.estimation import estimator as estimator_mod
 from robustrack.estimation import srukf, ukf
@@ -99,7 +99,8 @@ class LoopParams:
     sin_min: float
     path: reference.PathParams
     filter: bool  # mode 'filter' (else 'perfect')
-    kind: str  # estimator: 'ukf' (covariance P in the carry) or 'srukf' (its factor S)
+    kind: str  # estimator (robustrack.estimation.estimator.KINDS): 'ukf', 'srukf' or 'ekf'
+    controller_kind: str  # robustrack.control.controller.KINDS
     layout: StateLayout
     arm: model_mod.ArmModel  # the plant's and the filter's model (robustrack.model.arm)
     sensors: tuple[Sensor, ...]  # the enabled sensors, in update order
@@ -125,6 +126,7 @@ class LoopParams:
             path=sc.reference.path(),
             filter=sc.mode == "filter",
             kind=f.kind,
+            controller_kind=sc.controller.kind,
             layout=layout,
             arm=build.arm_model(sc),
             sensors=build.sensors(sc, layout),
@@ -268,9 +270,11 @@ def fires(k: Any, every: Array) -> Array:
     return (k % every) == 0
 
 
-def controller(params: LoopParams, K: Array | None = None) -> FeedbackLinearising:
+def controller(params: LoopParams, K: Array | None = None) -> controller_mod.FeedbackLinearising:
     """The loop's controller (:mod:`robustrack.control.controller`), with gain ``K`` (default ``params.K``)."""
-    return FeedbackLinearising(params.K if K is None else K, params.sin_min, params.dt, params.arm)
+    return controller_mod.from_kind(
+        params.controller_kind, params.K if K is None else K, params.sin_min, params.dt, params.arm
+    )
 
 
 def estimator(params: LoopParams) -> estimator_mod.Estimator:
@@ -452,10 +456,12 @@ def _predict(
         return xp.concat([xj, sig[..., layout.p]], axis=-1)
 
     corrupted = est.corrupt(est_state, inp["corrupt"][..., None, None])
-    nees, finite, chol = est.nees_and_factor(err, corrupted)
+    nees, finite, reuse = est.nees_and_factor(err, corrupted)
     rec["nees"] = xp.where((fails[0] == 0) & finite, nees, xp.nan)
-    Q, Q_root = xp.asarray(params.Q, dtype=err.dtype), xp.asarray(params.Q_root, dtype=err.dtype)
-    predicted, ok = est.predict(corrupted, process, Q, Q_root, chol=chol)
+    noise = estimator_mod.ProcessNoise(
+        xp.asarray(params.Q, dtype=err.dtype), xp.asarray(params.Q_root, dtype=err.dtype)
+    )
+    predicted, ok = est.predict(corrupted, process, noise, reuse=reuse)
     # A failure in the predict after the last record belongs to no logged step.
     failure, failure_step = _fail(xp, *fails, ~ok & ~inp["last"], Failure.COVARIANCE_NOT_PD, inp["k"])
     # A dead trial keeps its estimate, its covariance reset to the prior (its factor kept): it stays factorable.

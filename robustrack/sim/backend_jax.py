@@ -148,7 +148,17 @@ def setup() -> Any:
 #: LoopParams fields that shape the program (branches, loop counts); every other field is a number or
 #: an array passed in at run time, so scenarios that differ only in numbers share one compilation.
 STATIC_FIELDS = {
-    closed_loop.LoopParams: ("substeps", "filter", "kind", "layout", "arm", "sensors", "reuse_sigma", "full_cov"),
+    closed_loop.LoopParams: (
+        "substeps",
+        "filter",
+        "kind",
+        "controller_kind",
+        "layout",
+        "arm",
+        "sensors",
+        "reuse_sigma",
+        "full_cov",
+    ),
     closed_loop.TrialParams: (),
     reference.PathParams: (),
     ukf.UKFWeights: ("n", "wc0_negative"),

@@ -321,7 +321,7 @@ def resolve(spec: SweepSpec, source: str, text: str, base_dir: Path) -> Resolved
             "format": SWEEP_FORMAT,
             # A per-point sweep's fingerprint as before 'seeds' existed: its stores resume.
             "spec": spec.model_dump(mode="json", exclude={"seeds"} if spec.seeds == "per_point" else None),
-            "base": base.model_dump(mode="json"),
+            "base": base.stable_dump(),  # the fields added since at their defaults left out: stores resume
         },
         sort_keys=True,
     )
