@@ -545,6 +545,37 @@ BUGS = [
         "if sc.n_joints != 2:",
         "a 2-link arm section's worst case certified through the paper's plant section (its default lengths)",
     ),
+    # The package by layer, the builders, the registries (issue 21 items 2 and 4).
+    Bug(
+        "robustrack/config/build.py",
+        "out.append(make(float(std), sensor_every(sc, section.rate_hz), lay))",
+        "out.append(make(float(std), 1, lay))",
+        "every sensor built to measure at every step, whatever its rate",
+    ),
+    Bug(
+        "robustrack/model/arm.py",
+        'return TwoLink() if form == "paper" else Chain(n, "position" if n == 2 else "pose")',
+        'return Chain(n, "position" if n == 2 else "pose")',
+        "the paper's arm run on the generic chain, not its closed forms",
+    ),
+    Bug(
+        "robustrack/config/scenario.py",
+        'if data["controller"]["kind"] == DEFAULT_CONTROLLER:',
+        'if data["controller"]["kind"] != DEFAULT_CONTROLLER:',
+        "controller.kind written at its default: every sweep store of before stops resuming",
+    ),
+    Bug(
+        "robustrack/control/controller.py",
+        "return KINDS[kind](K, sin_min, dt, arm)",
+        "return KINDS[kind](K, sin_min, dt)",
+        "the registry builds every controller on the paper's 2-link arm",
+    ),
+    Bug(
+        "robustrack/estimation/estimator.py",
+        'x, S, sig, ok = srukf.predict(s["x_hat"], s["S"], f, noise.root, self.weights)',
+        'x, S, sig, ok = srukf.predict(s["x_hat"], s["S"], f, noise.Q, self.weights)',
+        "the square-root UKF's time update given Q for its root",
+    ),
 ]
 
 

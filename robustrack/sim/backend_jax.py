@@ -36,7 +36,6 @@ from typing import Any
 
 import numpy as np
 
-from robustrack.config.scenario import Scenario
 from robustrack.core import primitives
 from robustrack.core.trials_last import TrialsLast, unwrap
 from robustrack.estimation import ukf
@@ -211,7 +210,8 @@ def device_description() -> str:
 
 
 def run_jax(
-    scenario: Scenario,
+    params: closed_loop.LoopParams,
+    n_steps: int,
     trial: closed_loop.TrialParams,
     noise_chunks: Callable[[int], dict[str, np.ndarray]],
     sinks: Sequence[driver.Sink],
@@ -219,16 +219,17 @@ def run_jax(
     chunk_steps: int,
     corrupt_at: dict[int, np.ndarray],
 ) -> tuple[np.ndarray, np.ndarray, dict[str, Any]]:
-    """Run every chunk on JAX; return (failure, failure_step, extras with compile time and device)."""
+    """Run the loop of ``params`` (the system built once from the scenario) for ``n_steps`` steps of its trials
+    on JAX; return (failure, failure_step, extras with compile time and device)."""
     t_start = time.perf_counter()
     first_setup = not _configured  # this process's start-up of JAX is in startup_s (later runs: the warm-up only)
     jax = setup()  # the first call imports JAX: a one-off start-up cost
     _warm_up(jax)
     startup_s = time.perf_counter() - t_start
-    run = _JaxRun(jax, scenario, trial, noise_chunks, chunk_steps, corrupt_at)
+    run = _JaxRun(jax, params, n_steps, trial, noise_chunks, chunk_steps, corrupt_at)
     # The devices run the next chunk while the host hands this one to the sinks (robustrack.sim.driver).
     chunks = driver.Chunks(run.launch, lambda pending: pending, run.all_failed, run.records, run.finish)
-    records_run = driver.drive(chunks, run.N + 1, run.S, scenario.simulation.dt_s, sinks, progress)
+    records_run = driver.drive(chunks, run.N + 1, run.S, params.dt, sinks, progress)
     failure, failure_step = run.finish()
     # compile_s: JAX's one-off costs, kept out of the per-step figure: runtime start-up and compilation.
     return (
@@ -256,7 +257,8 @@ class _JaxRun:
     def __init__(
         self,
         jax: Any,
-        scenario: Scenario,
+        params: closed_loop.LoopParams,
+        n_steps: int,
         trial: closed_loop.TrialParams,
         noise_chunks: Callable[[int], dict[str, np.ndarray]],
         chunk_steps: int,
@@ -266,8 +268,7 @@ class _JaxRun:
         from jax.sharding import Mesh
 
         self.jax, self.jnp, self.noise_chunks, self.corrupt_at = jax, jnp, noise_chunks, corrupt_at
-        self.T, self.N = trial.trials, scenario.simulation.n_steps
-        self.params = closed_loop.LoopParams.from_scenario(scenario)
+        self.T, self.N, self.params = trial.trials, n_steps, params
         self.devs = jax.devices()
         # Trials run in blocks of at most BLOCK_PER_DEVICE per device: per trial-step the fastest block
         # size measured on this 2-core VM (docs/performance.md); blocks also keep one compiled shape

@@ -235,14 +235,16 @@ def run_batch(
         return _draw_noise(noise_rngs, dims, S)
 
     if backend == "jax":
-        return _run_jax(first, trial, noise, sinks, progress, chunk_steps, corrupt_at)
+        return _run_jax(params, first.simulation.n_steps, trial, noise, sinks, progress, chunk_steps, corrupt_at)
     if backend != "numpy":
         raise ValueError(f"unknown backend {backend!r}: use numpy or jax")
-    return _run_numpy(first, params, trial, noise, sinks, progress, chunk_steps, corrupt_at, block_trials, workers)
+    n_steps = first.simulation.n_steps
+    return _run_numpy(params, n_steps, trial, noise, sinks, progress, chunk_steps, corrupt_at, block_trials, workers)
 
 
 def _run_jax(
-    sc: Scenario,
+    params: closed_loop.LoopParams,
+    n_steps: int,
     trial: closed_loop.TrialParams,
     noise: Callable[[int], dict[str, np.ndarray]],
     sinks: Sequence[Sink],
@@ -253,8 +255,8 @@ def _run_jax(
     """The batch on JAX (robustrack.sim.backend_jax)."""
     from robustrack.sim.backend_jax import run_jax
 
-    n_records, t_start = sc.simulation.n_steps + 1, time.perf_counter()
-    failure, failure_step, extras = run_jax(sc, trial, noise, sinks, progress, chunk_steps, corrupt_at)
+    n_records, t_start = n_steps + 1, time.perf_counter()
+    failure, failure_step, extras = run_jax(params, n_steps, trial, noise, sinks, progress, chunk_steps, corrupt_at)
     return RunResult(
         n_records,
         trial.trials,
@@ -268,8 +270,8 @@ def _run_jax(
 
 
 def _run_numpy(
-    sc: Scenario,
     params: closed_loop.LoopParams,
+    n_steps: int,
     trial: closed_loop.TrialParams,
     noise: Callable[[int], dict[str, np.ndarray]],
     sinks: Sequence[Sink],
@@ -280,8 +282,7 @@ def _run_numpy(
     workers: int | None,
 ) -> RunResult:
     """The batch on numpy: contiguous slices of the trials on ``workers`` processes (None: :func:`auto_workers`)."""
-    sim, T = sc.simulation, trial.trials
-    N, n_records, t_start = sim.n_steps, sim.n_steps + 1, time.perf_counter()
+    T, N, n_records, t_start = trial.trials, n_steps, n_steps + 1, time.perf_counter()
     workers = auto_workers(T, n_records) if workers is None else max(1, min(workers, T))
     # Contiguous slices of trials, one per worker (one in all when in-process).
     bounds = np.linspace(0, T, workers + 1).round().astype(int)
@@ -292,7 +293,7 @@ def _run_numpy(
     with contextlib.ExitStack() as stack:
         pool = stack.enter_context(executor.process_pool(workers)) if workers > 1 else None
         chunks = _Chunks(groups, slices, pool, noise)
-        records_run = driver.drive(chunks, n_records, chunk_steps, sim.dt_s, sinks, progress)
+        records_run = driver.drive(chunks, n_records, chunk_steps, params.dt, sinks, progress)
     failure, failure_step = chunks.finish()
     return RunResult(
         n_records=n_records,
