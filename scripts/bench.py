@@ -40,8 +40,19 @@ HERE = Path(__file__).resolve().parent
 ARMS = {"paper": None, "three_link": HERE.parent / "configs" / "three_link.yaml"}
 
 
+def _module(path: str, flat: str):
+    """A module of robustrack by its path in the package's layers, or by its flat name in a commit from before
+    them (scripts/bench_ab.py runs this file on another commit's code)."""
+    import importlib
+
+    # By the layout of the robustrack on the path (an editable install would find a layer's module for any).
+    layered = hasattr(importlib.import_module("robustrack.config"), "__path__")
+    return importlib.import_module(path if layered else flat)
+
+
 def _scenario(trials: int, duration: float, log_every: int = 1, arm: str = "paper"):
-    from robustrack.config.scenario import Scenario, load_scenario
+    config = _module("robustrack.config.scenario", "robustrack.config")
+    Scenario, load_scenario = config.Scenario, config.load_scenario
 
     base = Scenario() if ARMS[arm] is None else load_scenario(ARMS[arm])
     return base.with_overrides(simulation={"trials": trials, "duration_s": duration, "log_every": log_every})
@@ -49,7 +60,7 @@ def _scenario(trials: int, duration: float, log_every: int = 1, arm: str = "pape
 
 def one(backend: str, trials: int, duration: float, log_every: int, arm: str = "paper") -> dict:
     """Run once in this process; return the timings (called in a subprocess by main)."""
-    from robustrack.sim.runner import execute
+    execute = _module("robustrack.sim.runner", "robustrack.runner").execute
 
     sc = _scenario(trials, duration, max(log_every, 1), arm)
     with tempfile.TemporaryDirectory() as tmp:
