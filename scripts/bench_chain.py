@@ -1,4 +1,4 @@
-"""The generic n-link model (robustrack.model.chain) against arm.py's 2-link closed forms: microseconds per call.
+"""The generic n-link model (robustrack.model.chain) against two_link.py's 2-link closed forms: microseconds per call.
 
     python scripts/bench_chain.py                       # numpy and JAX, 1, 100, 10000 trials
     python scripts/bench_chain.py --trials 1,10 --no-jax --min-time 0.05
@@ -6,7 +6,7 @@
 Each function is called on a batch of ``trials`` random states of the paper's
 arm (per-trial parameters, as the filter's sigma points have); the best of
 ``--repeats`` timing runs of at least ``--min-time`` seconds (the two sides'
-runs interleaved) is printed, for arm.py and chain.py side by side, and their ratio (above 1: the generic model
+runs interleaved) is printed, for two_link.py and chain.py side by side, and their ratio (above 1: the generic model
 is slower). JAX: each function compiled with ``jax.jit`` on its own, batch
 first, called on device arrays (dispatch included, as in a host loop).
 """
@@ -28,7 +28,7 @@ from robustrack.model import two_link as arm
 def cases(
     q: Any, w: Any, u: Any, abd: Any, lengths: Any
 ) -> dict[str, tuple[Callable[[], Any], Callable[[], Any], tuple[Any, ...]]]:
-    """name -> (arm.py function, chain.py function, arguments): the same maths, the same inputs."""
+    """name -> (two_link.py function, chain.py function, arguments): the same maths, the same inputs."""
     return {
         "mass_matrix": (lambda q, p, L: arm.mass_matrix(q, p), chain.mass_matrix, (q, abd, lengths)),
         "coriolis": (lambda q, w, p, L: arm.coriolis(q, w, p), chain.coriolis, (q, w, abd, lengths)),
@@ -101,7 +101,7 @@ def main() -> None:
         except RuntimeError as e:
             print(f"skipping JAX: {e}")
 
-    print(f"{'backend':8s} {'function':20s} {'trials':>7s} {'arm.py us':>10s} {'chain.py us':>12s} {'ratio':>6s}")
+    print(f"{'backend':8s} {'function':20s} {'trials':>7s} {'two_link us':>11s} {'chain.py us':>12s} {'ratio':>6s}")
     rng = np.random.default_rng(0)
     for name, to_array, compile_, sync in backends:
         for trials in sizes:

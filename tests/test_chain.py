@@ -1,4 +1,4 @@
-"""The n-link planar chain against arm.py's closed forms (n = 2), Pinocchio (n = 1..4) and its invariants."""
+"""The n-link planar chain against two_link.py's closed forms (n = 2), Pinocchio (n = 1..4) and its invariants."""
 
 from __future__ import annotations
 
@@ -36,7 +36,7 @@ def _states(rng: np.random.Generator, shape: tuple[int, ...], n: int) -> tuple[n
     return rng.uniform(-7.0, 7.0, (*shape, n)), rng.normal(0.0, 2.0, (*shape, n)), rng.normal(0.0, 2.0, (*shape, n))
 
 
-# ----------------------------------------------------------------------------- n = 2: arm.py's closed forms
+# ----------------------------------------------------------------------------- n = 2: two_link.py's closed forms
 
 
 def test_paper_arm_base_parameters_are_table_4() -> None:
@@ -108,7 +108,7 @@ def _pinocchio_model(c: PlanarChain) -> tuple[object, int]:
         )
     tip = pin.SE3(np.eye(3), np.array([c.lengths[-1], 0.0, 0.0]))
     frame = model.addFrame(pin.Frame("tip", parent, 0, tip, pin.FrameType.OP_FRAME))
-    # Horizontal arm: no gravity (arm.py). With RZ joints gravity along -z would give no torque either.
+    # Horizontal arm: no gravity (two_link.py). With RZ joints gravity along -z would give no torque either.
     model.gravity = pin.Motion.Zero()
     return model, frame
 

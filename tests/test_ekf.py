@@ -19,7 +19,7 @@ pytestmark = pytest.mark.unit
 
 
 def _complex_step(g, x: np.ndarray, h: float = 1e-30) -> np.ndarray:
-    """dg/dx (m, n) to machine precision: Im g(x + i h e_j) / h (g analytic: arm.py's closed forms are)."""
+    """dg/dx (m, n) to machine precision: Im g(x + i h e_j) / h (g analytic: two_link.py's closed forms are)."""
     cols = []
     for j in range(x.size):
         xj = x.astype(complex)

@@ -6,11 +6,11 @@ Every field carries its unit in its name or description. A bad scenario
 raises :class:`ScenarioError`, whose message names the file, the field path
 and the reason.
 
-Departure from the team's layering rule (config.py imports no numerical
-module): this module imports numpy and the two tiny pure modules
-``reference`` and ``control`` to run the physical checks (path inside the
-reachable annulus, RK4 step small enough for the closed loop) at validation
-time, so that the formulas live in one place.
+The config layer sits above the model (docs/architecture.md): the validation
+uses the model's maths (``robustrack.model.reference``, ``control_law``, the
+uncertainty box's mass matrix) to run the physical checks (path inside the
+reachable annulus, RK4 step small enough for the closed loop, a box of
+physical arms) at validation time, so that the formulas live in one place.
 """
 
 from __future__ import annotations

@@ -3,7 +3,7 @@
 Link k (0-based here, 1-based in the docs) runs from joint k to joint k + 1;
 it has mass ``m_k`` [kg], length ``l_k`` [m], centre of mass on the link's
 line at ``r_k`` [m] from joint k, and inertia ``I_k`` [kg m^2] about its
-centre of mass. The arm moves in the horizontal plane: no gravity (as arm.py).
+centre of mass. The arm moves in the horizontal plane: no gravity (as two_link.py).
 The derivation and the base parameters are in docs/arm_model.md.
 
 With the absolute link angles ``theta_k = q_0 + ... + q_k`` the kinetic energy

@@ -33,7 +33,7 @@ __all__ = ["DYNAMICS_PARAMS", "LENGTH_PARAMS", "MODEL_PARAMS", "StateLayout"]
 
 Array = Any
 
-#: The 2-link model's parameters (arm.py): the dynamics' base parameters, then the link lengths.
+#: The 2-link model's parameters (two_link.py): the dynamics' base parameters, then the link lengths.
 DYNAMICS_PARAMS = ("a", "b", "d")
 LENGTH_PARAMS = ("L1", "L2")
 MODEL_PARAMS = (*DYNAMICS_PARAMS, *LENGTH_PARAMS)
