@@ -157,11 +157,10 @@ def fmt_number(v: Any) -> str:
     return sci if len(sci) < len(plain) else plain
 
 
-def summary_table(report: dict[str, Any]) -> Table:
-    """The metrics of a run in at most 80 columns: value per metric (1 trial) or median/mean/std/worst (more)."""
-    trials = report["run"]["trials"]
-    table = Table(
-        title=f"{report['scenario']}: {trials} trial(s), mode {report['mode']}",
+def metrics_table(title: str) -> Table:
+    """An empty table of numbers in the commands' style: a rule under the head, no edges, one space apart."""
+    return Table(
+        title=title,
         box=box.SIMPLE_HEAD,
         show_edge=False,
         pad_edge=False,
@@ -169,6 +168,12 @@ def summary_table(report: dict[str, Any]) -> Table:
         title_justify="left",
         collapse_padding=True,
     )
+
+
+def summary_table(report: dict[str, Any]) -> Table:
+    """The metrics of a run in at most 80 columns: value per metric (1 trial) or median/mean/std/worst (more)."""
+    trials = report["run"]["trials"]
+    table = metrics_table(f"{report['scenario']}: {trials} trial(s), mode {report['mode']}")
     cols = ("metric", "value") if trials == 1 else ("metric", "median", "mean", "std", "worst", "trial")
     for col in cols:
         table.add_column(col, justify="left" if col == "metric" else "right", no_wrap=True, overflow="fold")

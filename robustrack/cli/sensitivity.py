@@ -2,23 +2,24 @@
 
 from __future__ import annotations
 
-import json
-import sys
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Annotated, Any
 
 import typer
-from rich import box
 from rich.table import Table
 
-from robustrack.cli.common import EXIT_FAILED, emit, fail, fmt_number, show
+from robustrack.cli.common import emit, fail, fmt_number, metrics_table, show
 from robustrack.cli.study import (
+    StudyBackend,
+    StudyDuration,
     StudyForce,
+    StudyScheduler,
     StudySeeds,
     StudyWorkers,
     check_out_dir,
     run_study,
+    study_attrs,
     study_bar,
     study_executor,
     study_options,
@@ -54,10 +55,10 @@ def sensitivity_command(
     out: Annotated[
         Path | None, typer.Option(help="output directory [default: configs/X.yaml -> results/X_sensitivity]")
     ] = None,
-    duration: Annotated[float | None, typer.Option(help="override simulation.duration_s [s]")] = None,
+    duration: StudyDuration = None,
     seed: Annotated[int | None, typer.Option(help="override simulation.seed (noise seeds and the design's)")] = None,
-    backend: Annotated[str, typer.Option(help="numpy or jax")] = "numpy",
-    scheduler: Annotated[str | None, typer.Option(help="address of a running Dask scheduler")] = None,
+    backend: StudyBackend = "numpy",
+    scheduler: StudyScheduler = None,
     workers: StudyWorkers = None,
     force: StudyForce = False,
 ) -> None:
@@ -85,12 +86,7 @@ def sensitivity_command(
     args = SensitivityArgs(scenario, tuple(metrics), method, n, seeds, backend, scheduler, workers, force)
     state: dict[str, Any] = {"store": out_dir / "sensitivity.zarr"}
     bar, book = study_bar(scenario.stem, state)
-    try:
-        report = run_study(lambda: _sensitivity(sc, args, out_dir, bar, book), args.distributed, state)
-    except typer.Exit:  # a RuntimeError too: the one line is printed already
-        raise
-    except RuntimeError as exc:
-        fail(str(exc), code=EXIT_FAILED)
+    report = run_study(lambda: _sensitivity(sc, args, out_dir, bar, book), scheduler, workers, state)
     _print_report(report, json_out)
     if interrupt.requested():
         interrupt.hard_exit()
@@ -110,10 +106,6 @@ class SensitivityArgs:
     workers: int | None
     force: bool
 
-    @property
-    def distributed(self) -> bool:
-        return self.scheduler is not None or self.workers is not None
-
 
 def _check_design(method: str, n: int | None) -> int:
     """--n, checked for the design (its default when not given)."""
@@ -130,9 +122,7 @@ def _check_design(method: str, n: int | None) -> int:
 def _sensitivity(sc: Scenario, args: SensitivityArgs, out_dir: Path, bar: Any, book: Any) -> dict[str, Any]:
     """The command's work: the design's runs into the study store (a rerun reads the finished ones back), the
     indices, the figure; the report."""
-    import shlex
 
-    from robustrack.io import store
     from robustrack.plot import figures as plot
     from robustrack.plot import robust as plot_robust
     from robustrack.studies import robust, study_store
@@ -146,10 +136,7 @@ def _sensitivity(sc: Scenario, args: SensitivityArgs, out_dir: Path, bar: Any, b
         "levels": 4,
         "backend": args.backend,
     }
-    command = shlex.join(["robustrack", *sys.argv[1:]])
-    attrs = store.study_attrs("sensitivity", sc.to_yaml(), str(args.scenario), command, args.backend)
-    attrs["fingerprint"] = study_store.fingerprint("sensitivity", sc.to_yaml(), settings)
-    attrs["settings_json"] = json.dumps(settings, sort_keys=True)
+    attrs = study_attrs("sensitivity", sc, args.scenario, args.backend, settings)
 
     def empty() -> Any:
         return robust.sensitivity_empty(sc, metrics, method, n, seeds, 4, 0.95, attrs)
@@ -190,15 +177,7 @@ def _print_report(report: dict[str, Any], json_out: bool) -> None:
 def _sensitivity_table(report: dict[str, Any]) -> Table:
     sobol = report["method"] == "sobol"
     conf = f"{100 * report['conf_level']:g} %"
-    table = Table(
-        title=f"{report['scenario']}: {report['method']} indices ({conf} bootstrap half-widths)",
-        box=box.SIMPLE_HEAD,
-        show_edge=False,
-        pad_edge=False,
-        padding=(0, 1),
-        title_justify="left",
-        collapse_padding=True,
-    )
+    table = metrics_table(f"{report['scenario']}: {report['method']} indices ({conf} bootstrap half-widths)")
     cols = ("metric", "param", "S1", "+-", "ST", "+-") if sobol else ("metric", "param", "mu*", "+-", "mu", "sigma")
     keys = ("S1", "S1_conf", "ST", "ST_conf") if sobol else ("mu_star", "mu_star_conf", "mu", "sigma")
     for col in cols:

@@ -12,7 +12,17 @@ from typing import Annotated, Any
 import typer
 from rich.progress import Progress
 
-from robustrack.cli.common import T, check_seed, err_console, fail, fmt_number, guarded, load, progress_bar
+from robustrack.cli.common import (
+    EXIT_FAILED,
+    T,
+    check_seed,
+    err_console,
+    fail,
+    fmt_number,
+    guarded,
+    load,
+    progress_bar,
+)
 from robustrack.config.scenario import Scenario, ScenarioError
 from robustrack.io.outpath import OutputError
 from robustrack.sim.executor import EngineError
@@ -104,6 +114,9 @@ StudySeeds = Annotated[int, typer.Option(min=1, max=4096, help="noise seeds per 
 StudyWorkers = Annotated[
     int | None, typer.Option(min=1, max=4096, help="run on a local Dask cluster of this many processes")
 ]
+StudyDuration = Annotated[float | None, typer.Option(help="override simulation.duration_s [s]")]
+StudyBackend = Annotated[str, typer.Option(help="numpy or jax")]
+StudyScheduler = Annotated[str | None, typer.Option(help="address of a running Dask scheduler")]
 
 
 def check_out_dir(out: Path, files: list[str], stores: list[str]) -> None:
@@ -133,8 +146,15 @@ def is_robustrack_yaml(path: Path) -> bool:
         return False
 
 
-def run_study(work: Callable[[], T], distributed: bool, state: dict[str, Any]) -> T:
-    """Run a study's ``work``; interrupted, say what its store keeps (``state``: 'book', 'store')."""
+def run_study(
+    work: Callable[[], T],
+    scheduler: str | None,
+    workers: int | None,
+    state: dict[str, Any],
+    failures: tuple[type[Exception], ...] = (RuntimeError,),
+) -> T:
+    """Run a study's ``work`` (a cluster's grace to unwind when ``scheduler`` or ``workers`` is given); interrupted,
+    say what its store keeps (``state``: 'book', 'store'); one of ``failures``: its one line, exit 1."""
 
     def message() -> str:
         book = state.get("book")
@@ -145,7 +165,31 @@ def run_study(work: Callable[[], T], distributed: bool, state: dict[str, Any]) -
             "run the same command again to go on from there"
         )
 
-    return guarded_long(work, message) if distributed else guarded(work, message)
+    distributed = scheduler is not None or workers is not None
+    try:
+        return guarded_long(work, message) if distributed else guarded(work, message)
+    except typer.Exit:  # a RuntimeError too: the one line is printed already
+        raise
+    except failures as exc:
+        fail(str(exc), code=EXIT_FAILED)
+        raise  # unreachable
+
+
+def study_attrs(kind: str, sc: Scenario, scenario: Path, backend: str, settings: dict[str, Any]) -> dict[str, Any]:
+    """A study store's attributes: what made it (robustrack.io.store.study_attrs, this command line) and the
+    fingerprint of the scenario and ``settings`` that a rerun must match to resume it."""
+    import json
+    import shlex
+    import sys
+
+    from robustrack.io import store
+    from robustrack.studies import study_store
+
+    text = sc.to_yaml()
+    attrs = store.study_attrs(kind, text, str(scenario), shlex.join(["robustrack", *sys.argv[1:]]), backend)
+    attrs["fingerprint"] = study_store.fingerprint(kind, text, settings)
+    attrs["settings_json"] = json.dumps(settings, sort_keys=True)
+    return attrs
 
 
 def study_bar(name: str, state: dict[str, Any]) -> tuple[Progress, Any]:

@@ -2,25 +2,26 @@
 
 from __future__ import annotations
 
-import json
-import sys
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Annotated, Any
 
 import typer
-from rich import box
 from rich.table import Table
 
-from robustrack.cli.common import EXIT_FAILED, emit, fail, fmt_number, show
+from robustrack.cli.common import emit, fail, fmt_number, metrics_table, show
 from robustrack.cli.study import (
+    StudyBackend,
+    StudyDuration,
     StudyForce,
+    StudyScheduler,
     StudySeeds,
     StudyWorkers,
     check_out_dir,
     is_robustrack_yaml,
     over_seeds,
     run_study,
+    study_attrs,
     study_bar,
     study_executor,
     study_options,
@@ -55,10 +56,10 @@ def worst_case_command(
     out: Annotated[
         Path | None, typer.Option(help="output directory [default: configs/X.yaml -> results/X_worst_case]")
     ] = None,
-    duration: Annotated[float | None, typer.Option(help="override simulation.duration_s [s]")] = None,
+    duration: StudyDuration = None,
     seed: Annotated[int | None, typer.Option(help="override simulation.seed (noise seeds and the search's)")] = None,
-    backend: Annotated[str, typer.Option(help="numpy or jax")] = "numpy",
-    scheduler: Annotated[str | None, typer.Option(help="address of a running Dask scheduler")] = None,
+    backend: StudyBackend = "numpy",
+    scheduler: StudyScheduler = None,
     workers: StudyWorkers = None,
     certificate: Annotated[
         bool, typer.Option(help="check whether synth-gain's LMI certificate of K covers the worst case")
@@ -93,12 +94,9 @@ def worst_case_command(
     args = WorstCaseArgs(scenario, metric, seeds, budget, backend, scheduler, workers, certificate, force)
     state: dict[str, Any] = {"store": out_dir / "worst_case.zarr"}
     bar, book = study_bar(scenario.stem, state)
-    try:
-        report = run_study(lambda: _worst_case(sc, args, out_dir, bar, book), args.distributed, state)
-    except typer.Exit:  # a RuntimeError too: the one line is printed already
-        raise
-    except (RuntimeError, ValueError) as exc:
-        fail(str(exc), code=EXIT_FAILED)
+    report = run_study(
+        lambda: _worst_case(sc, args, out_dir, bar, book), scheduler, workers, state, (RuntimeError, ValueError)
+    )
     _print_report(report, json_out)
     if interrupt.requested():
         interrupt.hard_exit()
@@ -117,10 +115,6 @@ class WorstCaseArgs:
     workers: int | None
     certificate: bool
     force: bool
-
-    @property
-    def distributed(self) -> bool:
-        return self.scheduler is not None or self.workers is not None
 
 
 def _check_budget(sc: Scenario, budget: int) -> None:
@@ -154,18 +148,13 @@ def _worst_case(sc: Scenario, args: WorstCaseArgs, out_dir: Path, bar: Any, book
 def _search(sc: Scenario, args: WorstCaseArgs, path: Path, bar: Any, book: Any) -> tuple[dict[str, Any], Any]:
     """Differential evolution over the box, written to the study store at ``path`` as tasks finish (a rerun
     reads them back); the report and the worst point (k,)."""
-    import shlex
 
     import numpy as np
 
-    from robustrack.io import store
     from robustrack.studies import robust, study_store
 
     settings = {"metric": args.metric, "seeds": args.seeds, "budget": args.budget, "backend": args.backend}
-    command = shlex.join(["robustrack", *sys.argv[1:]])
-    attrs = store.study_attrs("worst-case", sc.to_yaml(), str(args.scenario), command, args.backend)
-    attrs["fingerprint"] = study_store.fingerprint("worst-case", sc.to_yaml(), settings)
-    attrs["settings_json"] = json.dumps(settings, sort_keys=True)
+    attrs = study_attrs("worst-case", sc, args.scenario, args.backend, settings)
     plan = robust.worst_case_plan(sc, args.budget)
 
     def empty() -> Any:
@@ -264,15 +253,7 @@ def _tracking_figure(sc: Scenario, x: Any, out_dir: Path) -> None:
 
 
 def _worst_case_table(report: dict[str, Any]) -> Table:
-    table = Table(
-        title=f"{report['scenario']}: largest {report['metric']} ({over_seeds(len(report['seeds']))})",
-        box=box.SIMPLE_HEAD,
-        show_edge=False,
-        pad_edge=False,
-        padding=(0, 1),
-        title_justify="left",
-        collapse_padding=True,
-    )
+    table = metrics_table(f"{report['scenario']}: largest {report['metric']} ({over_seeds(len(report['seeds']))})")
     rows = [("search", report["search"]), ("random", report["random"])]
     if report["corners"] is not None:
         rows.append(("corners", report["corners"]))

@@ -587,15 +587,7 @@ def certify(K: np.ndarray, cover: NormBoundedCover, bisect: bool = True) -> dict
         return {"formulation": form, "feasible": False, "margin": None, "note": str(exc)}
     result: dict[str, Any] = {"formulation": form, "feasible": m0 > STRICT, "margin": m0}
     if result["feasible"] and bisect:
-        lo, hi = 0.0, 5.0
-        for _ in range(14):
-            mid = 0.5 * (lo + hi)
-            try:
-                ok = margin(mid) > STRICT
-            except LMIError:
-                ok = False
-            lo, hi = (mid, hi) if ok else (lo, mid)
-        result["max_certified_decay"] = lo
+        result["max_certified_decay"] = _largest_certified_decay(margin, 0.0, steps=14)
     return result
 
 
@@ -725,11 +717,13 @@ def _polytopic_lmi(
     return cp.Problem(cp.Maximize(t), cons), S, t, a
 
 
-def _largest_certified_decay(margin: Callable[[float], float], decay: float, high: float = 5.0) -> float:
-    """The largest decay rate alpha in [decay, high] whose ``margin(alpha)`` certifies (> STRICT): 10 bisections
-    from a certified ``decay``; a solver failure counts as not certified."""
+def _largest_certified_decay(
+    margin: Callable[[float], float], decay: float, high: float = 5.0, steps: int = 10
+) -> float:
+    """The largest decay rate alpha in [decay, high] whose ``margin(alpha)`` certifies (> STRICT): ``steps``
+    bisections from a certified ``decay``; a solver failure counts as not certified."""
     lo, hi = decay, high
-    for _ in range(10):
+    for _ in range(steps):
         mid = 0.5 * (lo + hi)
         try:
             ok = margin(mid) > STRICT

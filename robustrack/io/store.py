@@ -188,7 +188,6 @@ def _point_variables(resolved: Any) -> dict[str, Any]:
 
 def _store_attrs(resolved: Any, command: str, backend: str) -> dict[str, Any]:
     """The store's attributes: what made it (sweep file, fingerprint, base scenario, versions, command)."""
-    now = datetime.datetime.now(datetime.UTC).isoformat(timespec="seconds")
     spec = resolved.spec
     return {
         "robustrack_store": STORE_FORMAT,
@@ -201,6 +200,14 @@ def _store_attrs(resolved: Any, command: str, backend: str) -> dict[str, Any]:
         "design": spec.design,
         "axes": json.dumps(resolved.axis_names),
         "trials_per_point": spec.trials,
+        **_provenance(command, backend),
+    }
+
+
+def _provenance(command: str, backend: str) -> dict[str, Any]:
+    """What made a store: the backend, robustrack's and its dependencies' versions, when, and the command line."""
+    now = datetime.datetime.now(datetime.UTC).isoformat(timespec="seconds")
+    return {
         "backend": backend,
         "robustrack_version": __version__,
         "versions": json.dumps(_versions()),
@@ -366,16 +373,10 @@ def check_study(path: Path) -> None:
 
 def study_attrs(kind: str, scenario_yaml: str, source: str, command: str, backend: str) -> dict[str, Any]:
     """Provenance attributes of a study store (the same as a sweep store's, where they apply)."""
-    now = datetime.datetime.now(datetime.UTC).isoformat(timespec="seconds")
     return {
         "robustrack_study": kind,
         "title": f"robustrack {kind} {Path(source).name}",
         "scenario_source": source,
         "scenario_yaml": scenario_yaml,
-        "backend": backend,
-        "robustrack_version": __version__,
-        "versions": json.dumps(_versions()),
-        "created_utc": now,
-        "command": command,
-        "history": f"{now}: {command}",
+        **_provenance(command, backend),
     }

@@ -253,7 +253,7 @@ def execute(
     writer = None
     if out is not None:
         _check_disk(scenario, Path(out))
-        writer = _log_writer(scenario, Path(out), layout, scenario_source, backend)
+        writer = log_writer(scenario, Path(out), layout, scenario_source, backend)
 
     sinks: list[simulate.Sink] = [acc]
     with contextlib.ExitStack() as stack:
@@ -279,8 +279,9 @@ def execute(
         return report
 
 
-def _log_writer(scenario: Scenario, out: Path, layout: StateLayout, source: str, backend: str) -> LogWriter:
-    """The run's HDF5 log writer (docs/hdf5.md), with the attributes that make the log stand alone."""
+def log_writer(scenario: Scenario, out: Path, layout: StateLayout, source: str, backend: str) -> LogWriter:
+    """The HDF5 log writer of a run of ``scenario`` (docs/hdf5.md) at ``out``, with the attributes that make the
+    log stand alone (``source``: where the scenario came from; ``backend``: what ran it)."""
     sim = scenario.simulation
     return LogWriter(
         out,

@@ -234,11 +234,11 @@ def run_batch(
     def noise(S: int) -> dict[str, np.ndarray]:
         return _draw_noise(noise_rngs, dims, S)
 
+    n_steps = first.simulation.n_steps
     if backend == "jax":
-        return _run_jax(params, first.simulation.n_steps, trial, noise, sinks, progress, chunk_steps, corrupt_at)
+        return _run_jax(params, n_steps, trial, noise, sinks, progress, chunk_steps, corrupt_at)
     if backend != "numpy":
         raise ValueError(f"unknown backend {backend!r}: use numpy or jax")
-    n_steps = first.simulation.n_steps
     return _run_numpy(params, n_steps, trial, noise, sinks, progress, chunk_steps, corrupt_at, block_trials, workers)
 
 

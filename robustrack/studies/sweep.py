@@ -598,34 +598,15 @@ class _block_logs:  # noqa: N801 - a context manager used like a function
     def __enter__(self) -> tuple[_BlockLog, ...]:
         if self.log_dir is None:
             return ()
-        from robustrack import __version__
-        from robustrack.io.log import LogWriter
+        from robustrack.sim.runner import log_writer
 
         sinks, a = [], 0
         for (point, lo, hi), sc in zip(self.task.blocks, self.task.scenarios, strict=True):
-            sim = sc.simulation
-            w = LogWriter(
-                Path(self.log_dir) / f"point_{point:05d}_trials_{lo}-{hi - 1}.h5",
-                n_records=sim.n_steps + 1,
-                trials=sim.trials,
-                dt=sim.dt_s,
-                log_every=sim.log_every,
-                float32=sim.log_float32,
-                attrs={
-                    "scenario_yaml": sc.to_yaml(),
-                    "state_names": json.dumps(build.layout(sc).names),
-                    "model_params": json.dumps(build.layout(sc).model_params),
-                    "scenario_source": f"sweep point {point}",
-                    "robustrack_version": __version__,
-                    "seed": sim.seed,
-                    "trials": sim.trials,
-                    "mode": sc.mode,
-                    "backend": "sweep",
-                },
-            )
+            path = Path(self.log_dir) / f"point_{point:05d}_trials_{lo}-{hi - 1}.h5"
+            w = log_writer(sc, path, build.layout(sc), f"sweep point {point}", "sweep")
             self.writers.append(w.__enter__())
-            sinks.append(_BlockLog(w, slice(a, a + sim.trials)))
-            a += sim.trials
+            sinks.append(_BlockLog(w, slice(a, a + sc.simulation.trials)))
+            a += sc.simulation.trials
         return tuple(sinks)
 
     def __exit__(self, *exc: Any) -> None:
