@@ -576,6 +576,12 @@ BUGS = [
         'x, S, sig, ok = srukf.predict(s["x_hat"], s["S"], f, noise.Q, self.weights)',
         "the square-root UKF's time update given Q for its root",
     ),
+    Bug(
+        "robustrack/cli/study.py",
+        'attrs["fingerprint"] = study_store.fingerprint(kind, text, settings)',
+        'attrs["fingerprint"] = study_store.fingerprint(kind, text, {})',
+        "a study's fingerprint without its settings: a rerun with another budget resumes the old store",
+    ),
 ]
 
 
