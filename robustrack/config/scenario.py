@@ -630,6 +630,31 @@ class Arm(_Model):
         """The true arm as a :class:`robustrack.model.chain.PlanarChain`."""
         return _planar_chain(self.links)
 
+    def spec(self, sc: Scenario) -> ArmSpec:
+        """This section's arm as robustrack reads it (:class:`ArmSpec`)."""
+        return ArmSpec.from_arm(self)
+
+    def problems(self, sc: Scenario) -> list[str]:
+        """The scenario's sections this one replaces, where they do not hold their defaults."""
+        # Compared with the defaults, not by the fields set: a resolved scenario (to_yaml, overrides) sets them all.
+        out = [
+            f"{section}: the arm section replaces plant and prior; give these numbers in arm"
+            for section, default in (("plant", Plant()), ("prior", Prior()))
+            if getattr(sc, section) != default
+        ]
+        f = sc.filter
+        if f.param_noise_var != ParamNoise() or tuple(f.estimated_params) != PARAM_NAMES:
+            out.append(
+                "filter: with an arm section give param_noise_var and estimated_params in arm (its parameter names)"
+            )
+        return out
+
+    def shown(self, data: dict[str, Any]) -> dict[str, Any]:
+        """A scenario's mapping ``data`` without the sections this one replaces (they hold their defaults)."""
+        out = {k: v for k, v in data.items() if k not in ("plant", "prior")}
+        replaced = ("param_noise_var", "estimated_params")
+        return out | {"filter": {k: v for k, v in data["filter"].items() if k not in replaced}}
+
     @model_validator(mode="after")
     def _sizes(self) -> Arm:
         n, names, out = self.n, self.names(), []
@@ -757,6 +782,25 @@ class ArmSpec:
             out |= {f"m{i}_kg": link.mass_kg, f"r{i}_m": link.com_m, f"I{i}_kgm2": link.inertia_kgm2}
             out[f"L{i}_m"] = link.length_m
         return out
+
+
+@dataclass(frozen=True)
+class PaperForm:
+    """The paper's form of the file: the arm is the ``plant`` and ``prior`` sections (Tables 2 and 5), with the
+    filter's ``param_noise_var`` and ``estimated_params``. The same three methods as :class:`Arm`, so that no
+    caller tells the two forms apart (:attr:`Scenario.arm_form`)."""
+
+    def spec(self, sc: Scenario) -> ArmSpec:
+        return ArmSpec.from_plant(sc.plant, sc.prior, sc.filter)
+
+    def problems(self, sc: Scenario) -> list[str]:
+        return []
+
+    def shown(self, data: dict[str, Any]) -> dict[str, Any]:
+        return data
+
+
+PAPER_FORM = PaperForm()
 
 
 class Simulation(_Model):
@@ -943,19 +987,7 @@ class Scenario(_Model):
     def _check_arm(self) -> list[str]:
         if self.sensors.orientation.enabled and self.n_joints != 3 and self.mode == "filter":
             return ["sensors.orientation: measures the pose task's orientation, which only a 3-link arm has"]
-        if self.arm is None:
-            return []
-        out = []
-        # Compared with the defaults, not by the fields set: a resolved scenario (to_yaml, overrides) sets them all.
-        for section, default in (("plant", Plant()), ("prior", Prior())):
-            if getattr(self, section) != default:
-                out.append(f"{section}: the arm section replaces plant and prior; give these numbers in arm")
-        f = self.filter
-        if f.param_noise_var != ParamNoise() or tuple(f.estimated_params) != PARAM_NAMES:
-            out.append(
-                "filter: with an arm section give param_noise_var and estimated_params in arm (its parameter names)"
-            )
-        return out
+        return self.arm_form.problems(self)
 
     def _check_controller(self) -> list[str]:
         K = np.asarray(self.controller.K, dtype=float)
@@ -1109,12 +1141,16 @@ class Scenario(_Model):
 
     # --- resolved numbers -------------------------------------------------
 
+    @property
+    def arm_form(self) -> Arm | PaperForm:
+        """How the file gives its arm: its ``arm`` section, or the paper's ``plant`` and ``prior``
+        (:data:`PAPER_FORM`). The one place that tells the two forms apart; both translate into an
+        :class:`ArmSpec` (:meth:`spec`) and are checked and written by the same methods."""
+        return self.arm or PAPER_FORM
+
     def spec(self) -> ArmSpec:
-        """The arm as robustrack reads it (:class:`ArmSpec`): the ``arm`` section's, or the paper's plant and prior
-        (the one place that tells the two forms of the file apart)."""
-        if self.arm is None:
-            return ArmSpec.from_plant(self.plant, self.prior, self.filter)
-        return ArmSpec.from_arm(self.arm)
+        """The arm as robustrack reads it (:class:`ArmSpec`), whichever form the file gives."""
+        return self.arm_form.spec(self)
 
     def uncertain_units(self) -> dict[str, str]:
         """The names this scenario's ``uncertainty`` section may vary -> their units (ArmSpec.uncertain_units)."""
@@ -1212,12 +1248,7 @@ class Scenario(_Model):
         for section in ("uncertainty", "arm"):
             if data[section] is None:  # absent, as in the files written before the section existed
                 data.pop(section)
-        if self.arm is not None:  # the arm section replaces these (they hold the defaults): not shown
-            for section in ("plant", "prior"):
-                data.pop(section)
-            for name in ("param_noise_var", "estimated_params"):
-                data["filter"].pop(name)
-        return yaml.safe_dump(data, sort_keys=False)
+        return yaml.safe_dump(self.arm_form.shown(data), sort_keys=False)
 
 
 def name_problem(root: type[BaseModel], err: Any, see: str) -> str | None:
