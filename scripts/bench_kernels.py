@@ -43,7 +43,7 @@ def main() -> None:
     from robustrack.core.trials_last import TrialsLast, unwrap
     from robustrack.estimation import ukf
     from robustrack.loop import closed_loop
-    from robustrack.sim import simulate
+    from robustrack.sim import system
 
     devs = jax.devices()
     mesh = Mesh(np.asarray(devs), ("t",))
@@ -132,8 +132,8 @@ def main() -> None:
 
     # The whole step, compiled as the driver does, records kept, no host side.
     sc = Scenario().with_overrides(simulation={"trials": B})
-    params = closed_loop.LoopParams.from_scenario(sc)
-    trial_np = closed_loop.TrialParams.from_scenario(sc, simulate.sample_truth(sc))
+    params = system.loop_params(sc)
+    trial_np = system.trial_params(sc, system.sample_truth(sc))
     carry = {k: shard(np.moveaxis(v, 0, -1)) for k, v in closed_loop.init_carry(params, trial_np).items()}
     trial = trial_np.map(lambda a: shard(np.moveaxis(a, 0, -1)), jnp.asarray)
     xs = {

@@ -22,7 +22,7 @@ import numpy as np
 from robustrack.config.scenario import Scenario
 from robustrack.estimation import srukf, ukf
 from robustrack.loop import closed_loop
-from robustrack.sim import simulate
+from robustrack.sim import simulate, system
 
 
 def loop_us_per_step(kind: str, trials: int, steps: int, backend: str) -> float:
@@ -48,7 +48,7 @@ def best_us(f: Callable[[], object], calls: int = 20) -> float:
 def pieces(trials: int) -> dict[str, tuple[float, float]]:
     """(ukf, srukf) microseconds per call of each filter piece for ``trials`` trials (numpy)."""
     sc = Scenario()
-    params = closed_loop.LoopParams.from_scenario(sc)
+    params = system.loop_params(sc)
     w = params.weights
     rng = np.random.default_rng(0)
     x = np.broadcast_to(sc.prior_mean(), (trials, 9)).copy()

@@ -582,6 +582,18 @@ BUGS = [
         'attrs["fingerprint"] = study_store.fingerprint(kind, text, {})',
         "a study's fingerprint without its settings: a rerun with another budget resumes the old store",
     ),
+    Bug(
+        "robustrack/sim/system.py",
+        "seeds = tuple(m.simulation.seed + k for m in members for k in range(m.simulation.trials))",
+        "seeds = tuple(members[0].simulation.seed + k for m in members for k in range(m.simulation.trials))",
+        "the composition root gives every member of a batch the first member's noise seeds",
+    ),
+    Bug(
+        "robustrack/config/scenario.py",
+        'out = {k: v for k, v in data.items() if k not in ("plant", "prior")}',
+        'out = {k: v for k, v in data.items() if k not in ("plant",)}',
+        "an arm scenario written back with the paper's prior section it replaces",
+    ),
 ]
 
 

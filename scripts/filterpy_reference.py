@@ -20,7 +20,8 @@ from robustrack.config.scenario import Scenario
 from robustrack.model import control_law as control
 from robustrack.model import reference
 from robustrack.model import two_link as arm
-from robustrack.sim.simulate import sample_truth, sensor_rngs
+from robustrack.sim.simulate import sensor_rngs
+from robustrack.sim.system import sample_truth
 
 
 def run_filterpy(sc: Scenario, trial: int = 0) -> dict[str, np.ndarray]:

@@ -35,7 +35,7 @@ import numpy as np
 
 from robustrack.config.scenario import Scenario
 from robustrack.loop import closed_loop
-from robustrack.sim import simulate
+from robustrack.sim import simulate, system
 
 MATHS_MODULES = (
     "model.two_link",
@@ -182,8 +182,8 @@ def main() -> None:
     args = ap.parse_args()
 
     sc = Scenario().with_overrides(simulation={"trials": args.trials})
-    params = closed_loop.LoopParams.from_scenario(sc)
-    trial = closed_loop.TrialParams.from_scenario(sc, simulate.sample_truth(sc))
+    params = system.loop_params(sc)
+    trial = system.trial_params(sc, system.sample_truth(sc))
     ops = count_operations(params, trial, 10)
     costs = cheapest_costs(args.trials)
     step_s = measured_step(params, trial, args.steps)

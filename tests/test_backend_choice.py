@@ -119,24 +119,30 @@ def test_the_record_round_trip_and_the_cache_file_it_trusts(tmp_path: Path) -> N
 
 
 def test_model_keys_tell_models_apart_and_are_stable() -> None:
-    from robustrack.sim.runner import _model
+    from robustrack.sim.runner import _model_key
+    from robustrack.sim.system import loop_params
 
-    paper, chain = _model(Scenario()), _model(load_scenario(ROOT / "configs" / "three_link.yaml"))
-    assert paper[1] == "the paper's arm" and chain[1] == "the 3-link arm" and paper[0] != chain[0]
-    assert _model(Scenario().with_overrides(simulation={"trials": 7, "duration_s": 3.0}))[0] == paper[0]
-    assert _model(Scenario().with_overrides(sensors={"position": {"enabled": False}}))[0] != paper[0]
+    def key(sc: Scenario) -> str:
+        return _model_key(loop_params(sc))
+
+    three = load_scenario(ROOT / "configs" / "three_link.yaml")
+    paper, chain = key(Scenario()), key(three)
+    assert Scenario().spec().label == "the paper's arm" and three.spec().label == "the 3-link arm" and paper != chain
+    assert key(Scenario().with_overrides(simulation={"trials": 7, "duration_s": 3.0})) == paper
+    assert key(Scenario().with_overrides(sensors={"position": {"enabled": False}})) != paper
 
 
 def test_choose_backend_reads_the_record(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
     pytest.importorskip("jax")
-    from robustrack.sim.runner import _model
+    from robustrack.sim.runner import _model_key
+    from robustrack.sim.system import loop_params
 
     monkeypatch.setenv("ROBUSTRACK_JAX_CACHE", str(tmp_path))
     monkeypatch.setenv("ROBUSTRACK_JAX_HOST_DEVICES", "2")
     sc = load_scenario(ROOT / "configs" / "three_link.yaml").with_overrides(simulation={"trials": 20})
     backend, why = choose_backend(sc, "auto")
     assert backend == "numpy" and "of the 3-link arm" in why and "compiling its program" in why, why
-    key = _model(sc)[0]
+    key = _model_key(loop_params(sc))
     once = {
         "startup_s": 2.0,
         "compile_s": 35.0,

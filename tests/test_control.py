@@ -10,7 +10,7 @@ from scipy.linalg import expm
 from robustrack.config.scenario import Scenario
 from robustrack.model import control_law as control
 from robustrack.model import two_link as arm
-from robustrack.sim import simulate
+from robustrack.sim import simulate, system
 
 pytestmark = pytest.mark.unit
 
@@ -87,7 +87,7 @@ def test_the_loop_builds_its_controller_by_kind_from_the_registry_that_controlle
 
     choices = typing.get_args(Controller.model_fields["kind"].annotation)
     assert set(choices) == set(ctrl.KINDS)  # every kind the file may name is registered, and only those
-    params = closed_loop.LoopParams.from_scenario(Scenario())
+    params = system.loop_params(Scenario())
     built = closed_loop.controller(params)
     assert built == ctrl.FeedbackLinearising(params.K, params.sin_min, params.dt, TwoLink())
     with pytest.raises(ValueError, match="unknown controller kind 'pid': one of feedback_linearising"):

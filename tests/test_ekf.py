@@ -13,7 +13,8 @@ from robustrack.model import control_law as control
 from robustrack.model import reference
 from robustrack.model import two_link as arm
 from robustrack.sim import simulate
-from robustrack.sim.simulate import sample_truth, sensor_rngs
+from robustrack.sim.simulate import sensor_rngs
+from robustrack.sim.system import sample_truth
 
 pytestmark = pytest.mark.unit
 

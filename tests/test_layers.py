@@ -34,7 +34,7 @@ def test_the_contracts_hold(capsys: pytest.CaptureFixture[str], monkeypatch: pyt
     code = importlinter_cli.lint_imports(config_filename=str(ROOT / "pyproject.toml"), no_cache=True, no_logo=True)
     out = capsys.readouterr().out
     assert code == 0, out
-    assert "2 kept, 0 broken" in out
+    assert "3 kept, 0 broken" in out
 
 
 #: The longest a function of the package may be, in lines from its ``def`` (decorators excluded) to its end.

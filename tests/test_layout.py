@@ -11,9 +11,8 @@ from conftest import Collect
 from robustrack.config import build
 from robustrack.config.scenario import STATE_NAMES, Scenario
 from robustrack.io.log import read_log
-from robustrack.loop import closed_loop
 from robustrack.model.layout import StateLayout
-from robustrack.sim import simulate
+from robustrack.sim import simulate, system
 from robustrack.sim.runner import execute
 
 pytestmark = pytest.mark.unit
@@ -84,4 +83,4 @@ def test_a_log_names_its_states_and_metrics_skip_unestimated_parameters(tmp_path
     assert log.layout.n_state == 6 and log.series["x_hat"].shape[-1] == 6 and log.series["P_diag"].shape[-1] == 6
     errs = report["per_trial"][0]["param_error_final"]
     assert errs["b"] is None and errs["L1"] is None and errs["a"] is not None and errs["L2"] is not None
-    assert closed_loop.LoopParams.from_scenario(sc).Q.shape == (6, 6)
+    assert system.loop_params(sc).Q.shape == (6, 6)

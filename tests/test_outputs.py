@@ -118,13 +118,13 @@ def test_large_log_warning_gives_the_size_and_a_stride_that_fits() -> None:
 def test_run_warns_before_simulating_and_not_with_no_log(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
     monkeypatch.setattr(runner, "LARGE_LOG_BYTES", 1e4)
     steps: list[int] = []
-    real_run = runner.simulate.run
+    real_run = runner.simulate.run_system
 
     def spy(*a: object, **k: object) -> object:
         steps.append(len(steps))
         return real_run(*a, **k)
 
-    monkeypatch.setattr(runner.simulate, "run", spy)
+    monkeypatch.setattr(runner.simulate, "run_system", spy)
     out = tmp_path / "big.h5"
     args = ["run", "--duration", "0.2", "--trials", "3", "--backend", "numpy"]
     res = cli.invoke(app, [*args, "--out", str(out)])

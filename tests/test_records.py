@@ -16,7 +16,7 @@ from robustrack.loop import closed_loop, records
 from robustrack.loop.metrics import METRICS
 from robustrack.model import sensors
 from robustrack.model.layout import StateLayout
-from robustrack.sim import simulate
+from robustrack.sim import system
 from robustrack.sim.runner import execute
 
 pytestmark = pytest.mark.component
@@ -44,8 +44,8 @@ SCENARIOS = {
 def _one_step(sc: Scenario, T: int = 3) -> tuple[closed_loop.LoopParams, dict[str, np.ndarray]]:
     """The records of step 0 of ``T`` trials of ``sc`` (zero noise)."""
     sc = sc.with_overrides(simulation={"trials": T, "duration_s": 0.1})
-    params = closed_loop.LoopParams.from_scenario(sc)
-    trial = closed_loop.TrialParams.from_scenario(sc, simulate.sample_truth(sc))
+    params = system.loop_params(sc)
+    trial = system.trial_params(sc, system.sample_truth(sc))
     carry = closed_loop.init_carry(params, trial)
     inp = {
         "k": 0,

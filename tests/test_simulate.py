@@ -12,7 +12,7 @@ from conftest import Collect
 from robustrack.config.scenario import Scenario
 from robustrack.io.log import LogError, read_log
 from robustrack.loop import closed_loop
-from robustrack.sim import simulate
+from robustrack.sim import simulate, system
 from robustrack.sim.runner import execute
 
 pytestmark = pytest.mark.component
@@ -134,13 +134,13 @@ def test_perfect_mode_reproduces_fig3_over_a_turn() -> None:
 
 def test_sampled_truth_differs_per_trial_and_is_reproducible(short_filter: Scenario) -> None:
     sc = short_filter.with_overrides(simulation={"trials": 4, "truth": "sampled", "seed": 3})
-    p = simulate.sample_truth(sc)
+    p = system.sample_truth(sc)
     assert p.shape == (4, 5) and len({tuple(r) for r in p}) == 4
     z = (p - sc.prior_mean()[4:]) / sc.prior_std()[4:]
     assert np.all(np.abs(z) <= 3.0)
-    np.testing.assert_array_equal(p, simulate.sample_truth(sc))
+    np.testing.assert_array_equal(p, system.sample_truth(sc))
     # Trial k of the batch has the truth of a one-trial run with seed + k.
-    single = simulate.sample_truth(sc.with_overrides(simulation={"trials": 1, "seed": 5}))
+    single = system.sample_truth(sc.with_overrides(simulation={"trials": 1, "seed": 5}))
     np.testing.assert_array_equal(p[2], single[0])
     report = execute(sc, None)
     assert all(m["status"] == "ok" for m in report["per_trial"])
@@ -169,7 +169,7 @@ def test_a_failing_worker_task_is_raised_in_the_parent_with_its_traceback() -> N
             simulate.advance_blocks,
             None,
             10,
-            closed_loop.TrialParams.from_scenario(Scenario(), np.zeros((2, 5))),
+            system.trial_params(Scenario(), np.zeros((2, 5))),
             [{}],
             {},
             [slice(0, 2)],
@@ -267,7 +267,7 @@ def test_a_batch_of_different_scenarios_equals_each_run_alone(backend: str, shor
 
 def test_scenarios_that_differ_in_shared_numbers_cannot_share_a_batch(short_filter: Scenario) -> None:
     other = short_filter.with_overrides(filter={"alpha": 0.5})
-    assert simulate.batch_key(other) != simulate.batch_key(short_filter)
-    assert simulate.batch_key(_members(short_filter)[2]) == simulate.batch_key(short_filter)
+    assert system.batch_key(other) != system.batch_key(short_filter)
+    assert system.batch_key(_members(short_filter)[2]) == system.batch_key(short_filter)
     with pytest.raises(ValueError, match="batch_key"):
         simulate.run_batch([short_filter, other])

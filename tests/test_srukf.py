@@ -15,7 +15,7 @@ from robustrack.core import trials_last as tl
 from robustrack.estimation import srukf, ukf
 from robustrack.loop import closed_loop
 from robustrack.model import two_link as arm
-from robustrack.sim import simulate
+from robustrack.sim import simulate, system
 
 pytestmark = pytest.mark.unit
 
@@ -251,8 +251,8 @@ def test_compiled_step_calls_no_lapack(kind: str) -> None:
 
     T = 4
     sc = Scenario().with_overrides(simulation={"trials": T, "duration_s": 0.1}, filter={"kind": kind})
-    params = closed_loop.LoopParams.from_scenario(sc)
-    trial = closed_loop.TrialParams.from_scenario(sc, simulate.sample_truth(sc))
+    params = system.loop_params(sc)
+    trial = system.trial_params(sc, system.sample_truth(sc))
     carry = {k: jnp.asarray(np.moveaxis(v, 0, -1)) for k, v in closed_loop.init_carry(params, trial).items()}
     trial_last = trial.map(lambda a: jnp.asarray(np.moveaxis(a, 0, -1)), jnp.asarray)
     noise, corrupt = jnp.zeros((4, T)), jnp.zeros(T, dtype=bool)

@@ -12,7 +12,7 @@ from robustrack.core import primitives
 from robustrack.core import trials_last as tl
 from robustrack.core.xp import namespace
 from robustrack.loop import closed_loop
-from robustrack.sim import simulate
+from robustrack.sim import system
 
 pytestmark = pytest.mark.unit
 
@@ -70,8 +70,8 @@ def test_closed_loop_step_equals_batch_first_run(kind: str, forms: str) -> None:
         simulation={"trials": 4, "duration_s": 0.5}, sensors={"joint": {"rate_hz": 50.0}}, filter={"kind": kind}
     )
     T = 4
-    params = closed_loop.LoopParams.from_scenario(sc)
-    trial = closed_loop.TrialParams.from_scenario(sc, simulate.sample_truth(sc))
+    params = system.loop_params(sc)
+    trial = system.trial_params(sc, system.sample_truth(sc))
     ref = closed_loop.init_carry(params, trial)
     last = {k: tl.wrap(v, np) for k, v in ref.items()}
     rng = np.random.default_rng(1)

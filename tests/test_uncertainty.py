@@ -13,7 +13,7 @@ from robustrack.config import uncertainty
 from robustrack.config.scenario import Scenario, ScenarioError, load_scenario, validate_scenario
 from robustrack.model import chain
 from robustrack.model import two_link as arm
-from robustrack.sim import runner, simulate
+from robustrack.sim import runner, simulate, system
 from robustrack.studies import robust
 
 pytestmark = pytest.mark.unit
@@ -34,14 +34,14 @@ def test_no_section_keeps_the_scenario_and_its_yaml() -> None:
     mean, std = sc.prior_mean()[4:], sc.prior_std()[4:]
     _, rngs = simulate.trial_rngs(0, 3)
     expected = mean + std * np.clip(np.stack([r.standard_normal(5) for r in rngs]), -3, 3)
-    assert np.array_equal(simulate.sample_truth(sampled), expected)
+    assert np.array_equal(system.sample_truth(sampled), expected)
 
 
 def test_pct_ranges_are_about_the_nominal_plant_and_fixed_truth_is_nominal() -> None:
     sc = scenario(PCT10)
     nominal = np.array([0.6225, 0.125, 0.1625, 0.5, 0.5])
     assert np.allclose(sc.uncertain_bounds(), np.stack([0.9 * nominal, 1.1 * nominal], axis=1))
-    assert np.allclose(simulate.sample_truth(sc.with_overrides(simulation={"trials": 2})), nominal)
+    assert np.allclose(system.sample_truth(sc.with_overrides(simulation={"trials": 2})), nominal)
     # The filter's prior does not move with the box: it is resolved against the nominal plant.
     assert np.array_equal(sc.prior_mean(), Scenario().prior_mean())
 
@@ -49,7 +49,7 @@ def test_pct_ranges_are_about_the_nominal_plant_and_fixed_truth_is_nominal() -> 
 def test_sampled_truth_is_uniform_or_truncated_normal_on_the_ranges() -> None:
     params = {"a": {"range": [0.5, 0.7]}, "d": {"pct": 10, "distribution": "truncnormal", "std": 0.01}}
     sc = scenario(params, simulation={"truth": "sampled", "trials": 4000})
-    truth = simulate.sample_truth(sc)
+    truth = system.sample_truth(sc)
     assert stats.kstest(truth[:, 0], stats.uniform(0.5, 0.2).cdf).pvalue > 1e-3
     lo, hi = 0.9 * 0.1625, 1.1 * 0.1625
     ref = stats.truncnorm((lo - 0.1625) / 0.01, (hi - 0.1625) / 0.01, loc=0.1625, scale=0.01)
@@ -57,14 +57,14 @@ def test_sampled_truth_is_uniform_or_truncated_normal_on_the_ranges() -> None:
     assert np.all(truth[:, 1] == 0.125) and np.all(truth[:, 3:] == 0.5)  # not listed: the plant's
     # Trial k's draw depends on its seed only (the same as a one-trial run with seed + k).
     one = sc.with_overrides(simulation={"trials": 1, "seed": 17})
-    assert np.array_equal(simulate.sample_truth(one)[0], truth[17])
+    assert np.array_equal(system.sample_truth(one)[0], truth[17])
 
 
 def test_physical_parameters_enter_through_eq_18() -> None:
     params = {"m2_kg": {"pct": 20}, "r2_m": {"range": [0.2, 0.3]}, "L1_m": {"pct": 5}}
     sc = scenario(params, simulation={"truth": "sampled", "trials": 50})
     X = uncertainty.points(sc)
-    truth = simulate.sample_truth(sc)
+    truth = system.sample_truth(sc)
     p = sc.plant
     for x, t in zip(X, truth, strict=True):
         m2, r2, L1 = x
@@ -100,7 +100,7 @@ def test_a_box_point_written_as_yaml_loads_back_to_the_same_numbers() -> None:
     sc = scenario(params, simulation={"truth": "sampled", "trials": 3, "seed": 5})
     x = uncertainty.points(sc)[2]
     replay = validate_scenario(yaml.safe_load(uncertainty.at_scenario(sc, x).to_yaml()))
-    assert np.array_equal(replay.true_params(), simulate.sample_truth(sc)[2])
+    assert np.array_equal(replay.true_params(), system.sample_truth(sc)[2])
     assert float(uncertainty.trial_noise_std(replay)["position"]) == uncertainty.trial_noise_std(sc)["position"][2]
     assert set(uncertainty.trial_noise_std(sc)) == {"position"}  # the joint noise is not in the box
 
@@ -154,7 +154,7 @@ def test_an_arms_physical_box_enters_through_its_own_chain() -> None:
     """Each point's truth equals the base parameters of a PlanarChain built with that point's links."""
     params = {"m2_kg": {"pct": 20}, "r3_m": {"pct": 10}, "I1_kgm2": {"pct": 30}, "L2_m": {"pct": 5}}
     sc = three_link(params, simulation={"truth": "sampled", "trials": 20})
-    X, truth = uncertainty.points(sc), simulate.sample_truth(sc)
+    X, truth = uncertainty.points(sc), system.sample_truth(sc)
     for (m2, r3, i1, l2), t in zip(X, truth, strict=True):  # the links of configs/three_link.yaml
         ch = chain.PlanarChain((1.0, m2, 0.5), (0.5, l2, 0.25), (0.25, 0.2, r3), (i1, 0.0106667, 0.0026042))
         assert np.allclose(t, [*ch.base_parameters(), *ch.lengths], rtol=1e-14, atol=0)

@@ -2,7 +2,7 @@
 
 The one place where the model layer (robustrack.model), which knows no scenario, meets the scenario: each
 function reads the scenario's resolved description (:meth:`robustrack.config.scenario.Scenario.spec`) and
-returns a value of the model. The loop's system (:meth:`robustrack.loop.closed_loop.LoopParams.from_scenario`)
+returns a value of the model. The loop's system (:func:`robustrack.sim.system.loop_params`)
 is built from these.
 """
 

@@ -40,12 +40,10 @@ from typing import Any
 
 import numpy as np
 
-from robustrack.config import build
-from robustrack.config.scenario import Scenario
 from robustrack.control import controller as controller_mod
 from robustrack.core.xp import namespace
 from robustrack.estimation import estimator as estimator_mod
-from robustrack.estimation import srukf, ukf
+from robustrack.estimation import ukf
 from robustrack.loop.records import SHARED as SHARED_RECORDS  # records without a trial axis
 from robustrack.model import arm as model_mod
 from robustrack.model import reference
@@ -91,7 +89,8 @@ class Failure(IntEnum):
 
 @dataclass(frozen=True)
 class LoopParams:
-    """Numbers of a scenario's loop that every trial of a batch shares (numpy arrays and Python scalars)."""
+    """Numbers of a scenario's loop that every trial of a batch shares (numpy arrays and Python scalars); built by
+    the composition root, :func:`robustrack.sim.system.loop_params`."""
 
     dt: float
     substeps: int
@@ -110,34 +109,6 @@ class LoopParams:
     weights: ukf.UKFWeights
     reuse_sigma: bool
     full_cov: bool
-
-    @classmethod
-    def from_scenario(cls, sc: Scenario) -> LoopParams:
-        f = sc.filter
-        layout = build.layout(sc)
-        q_rate = f.rate_noise_std_rad_s**2
-        param_var = layout.select_params(sc.param_noise_var())
-        Q = np.diag([*([0.0] * layout.n_joints), *([q_rate] * layout.n_joints), *param_var])
-        return cls(
-            dt=sc.simulation.dt_s,
-            substeps=sc.simulation.substeps,
-            K=np.asarray(sc.controller.K, dtype=float),
-            sin_min=sc.controller.sin_elbow_min,
-            path=sc.reference.path(),
-            filter=sc.mode == "filter",
-            kind=f.kind,
-            controller_kind=sc.controller.kind,
-            layout=layout,
-            arm=build.arm_model(sc),
-            sensors=build.sensors(sc, layout),
-            nominal=sc.prior_mean()[layout.n_joint_state :],
-            Q=Q,
-            Q_root=srukf.matrix_root(Q),
-            # The EKF uses no weights: its kappa is not checked, so the weights take kappa's default.
-            weights=ukf.ukf_weights(layout.n_state, f.alpha, f.beta, f.kappa if f.kind != "ekf" else 0.0),
-            reuse_sigma=f.update_sigma_points == "propagated",
-            full_cov=sc.simulation.log_full_covariance,
-        )
 
 
 @dataclass(frozen=True)
@@ -160,29 +131,6 @@ class TrialParams:
     bound: Array  # (n_state,) divergence bound per state
     std: dict[str, Array]  # sensor name -> (dim,) noise std per component (joint [rad], position [m], ...)
     every: dict[str, Array]  # sensor name -> () int, steps between its measurements
-
-    @classmethod
-    def from_scenario(cls, sc: Scenario, truth: np.ndarray) -> TrialParams:
-        """The scenario's numbers, shared by its trials, with their true parameters ``truth`` (T, n_model)."""
-        from robustrack.config import uncertainty  # config resolution, not loop maths
-
-        layout = build.layout(sc)
-        std0 = layout.from_full(sc.prior_std())
-        sensors = build.sensors(sc, layout)
-        std = {s.name: np.asarray(s.std, dtype=float) for s in sensors}
-        # The uncertainty section may give each trial its own noise std of a sensor.
-        for name, v in uncertainty.trial_noise_std(sc).items():
-            if name in std:
-                std[name] = np.multiply.outer(v, np.ones_like(std[name]))
-        return cls(
-            truth=np.asarray(truth, dtype=float),
-            x0=sc.initial_state(),
-            x0_hat=layout.from_full(sc.prior_mean()),
-            P0=np.diag(std0**2),
-            bound=sc.filter.divergence_sigma * std0,
-            std=std,
-            every={s.name: np.asarray(s.every, dtype=np.int64) for s in sensors},
-        )
 
     @property
     def trials(self) -> int:

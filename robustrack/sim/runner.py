@@ -19,9 +19,10 @@ from robustrack.config import build
 from robustrack.config.scenario import Scenario, ScenarioError, available_memory_bytes
 from robustrack.io.log import LogWriter
 from robustrack.io.outpath import OutputError, free_bytes
+from robustrack.loop import closed_loop
 from robustrack.loop.metrics import MetricsAccumulator, summarise, to_arrays
 from robustrack.model.layout import StateLayout
-from robustrack.sim import backend_costs, simulate
+from robustrack.sim import backend_costs, simulate, system
 
 __all__ = [
     "MemberResult",
@@ -44,22 +45,22 @@ def decide(numpy_s: float, jax_s: float) -> str:
     return "jax" if numpy_s >= AUTO_MIN_NUMPY_S and jax_s < numpy_s else "numpy"
 
 
-def _model(scenario: Scenario) -> tuple[str, str]:
-    """(key, label) of the scenario's compiled program structure: robustrack.sim.backend_jax's static fields."""
-    from robustrack.loop import closed_loop
+def _model_key(params: closed_loop.LoopParams) -> str:
+    """The key of the loop's compiled program structure: robustrack.sim.backend_jax's static fields."""
     from robustrack.sim.backend_jax import STATIC_FIELDS
 
-    params = closed_loop.LoopParams.from_scenario(scenario)
-    static = tuple(getattr(params, f) for f in STATIC_FIELDS[closed_loop.LoopParams])
-    return backend_costs.model_key(static), scenario.spec().label
+    return backend_costs.model_key(tuple(getattr(params, f) for f in STATIC_FIELDS[closed_loop.LoopParams]))
 
 
-def choose_backend(scenario: Scenario, backend: str, workers: int | None = None) -> tuple[str, str]:
+def choose_backend(
+    scenario: Scenario, backend: str, workers: int | None = None, params: closed_loop.LoopParams | None = None
+) -> tuple[str, str]:
     """``(backend, why)``: 'auto' resolved to numpy or jax from the run's size and its model's costs on this machine.
 
     The costs are :data:`robustrack.sim.backend_costs.DEFAULTS` scaled by what earlier runs of the same model measured
     here, and JAX's one-off cost is its compilation unless the persistent cache holds the program
-    (:func:`robustrack.sim.backend_costs.predict`, pure; this function reads the record).
+    (:func:`robustrack.sim.backend_costs.predict`, pure; this function reads the record). ``params``: the
+    scenario's loop when the caller composed it (:func:`robustrack.sim.system.loop_params`).
     """
     if backend != "auto":
         return backend, "as asked"
@@ -71,7 +72,7 @@ def choose_backend(scenario: Scenario, backend: str, workers: int | None = None)
 
     sim = scenario.simulation
     steps, T, D = sim.n_steps, sim.trials, host_devices()
-    key, label = _model(scenario)
+    key, label = _model_key(params or system.loop_params(scenario)), scenario.spec().label
     data = backend_costs.read(cache_dir())
     cached = backend_costs.in_cache(data, cache_dir(), backend_costs.program_key(key, T, D))
     mine = backend_costs.measured(data, key)
@@ -91,7 +92,7 @@ RECORD_MIN_STEPS = 500
 RECORD_MIN_S = 1.0
 
 
-def _record_costs(scenario: Scenario, result: simulate.RunResult) -> None:
+def _record_costs(composed: system.System, result: simulate.RunResult) -> None:
     """Add the run's per-step time and JAX's one-offs to the cost record beside JAX's cache
     (robustrack.sim.backend_costs).
 
@@ -109,11 +110,11 @@ def _record_costs(scenario: Scenario, result: simulate.RunResult) -> None:
     run_s = result.wall_time_s - ex.get("compile_s", 0.0)
     long_enough = not result.stopped_early and steps >= RECORD_MIN_STEPS and run_s >= RECORD_MIN_S
     backend = ex.get("backend", "numpy")
-    trials = scenario.simulation.trials
+    trials = composed.trials
     once = None
     if not long_enough and not (backend == "jax" and ex.get("program_source") in ("compiled", "cache")):
         return
-    key = _model(scenario)[0]
+    key = _model_key(composed.params)
     if backend == "jax" and ex.get("program_source") in ("compiled", "cache"):
         once = {
             # A later JAX run of the same process had no import to pay: not a figure for a new process.
@@ -242,13 +243,12 @@ def execute(
     numpy or JAX (:func:`choose_backend`). Every number is finite or None,
     so the report is strict JSON.
     """
-    backend, why = choose_backend(scenario, backend, run_options.get("workers"))
+    composed = system.compose([scenario])  # the one build of the run's system
+    backend, why = choose_backend(scenario, backend, run_options.get("workers"), composed.params)
     _check_memory(scenario, backend, run_options.get("workers"), scenario_source)
-    sim = scenario.simulation
-    n_records = sim.n_steps + 1
-    layout = build.layout(scenario)
+    sim, layout = scenario.simulation, composed.layout
     acc = MetricsAccumulator(
-        n_records, sim.trials, sim.dt_s, scenario.mode == "filter", layout=layout, pose=scenario.n_joints == 3
+        composed.n_records, composed.trials, sim.dt_s, composed.params.filter, layout=layout, pose=composed.pose
     )
     writer = None
     if out is not None:
@@ -260,12 +260,10 @@ def execute(
         if writer is not None:
             # Claims and locks the path; leaving the block without finish() removes the partial file.
             sinks.append(stack.enter_context(writer))
-        # The accumulator needs the trials' true parameters before the first chunk.
-        truth = simulate.sample_truth(scenario)
-        acc.set_truth(truth)
-        result = simulate.run(scenario, sinks, progress=progress, truth=truth, backend=backend, **run_options)
+        acc.set_truth(composed.trial.truth)  # before the first chunk
+        result = simulate.run_system(composed, sinks, progress=progress, backend=backend, **run_options)
         if "workers" not in run_options:  # numpy's own choice of processes, as auto's estimate assumes
-            _record_costs(scenario, result)
+            _record_costs(composed, result)
         report = _report(scenario, scenario_source, out, acc, result, why)
         if writer is not None:
             writer.finish(
@@ -361,22 +359,25 @@ class MemberResult:
 def metrics_batch(
     members: list[Scenario], backend: str = "numpy", sinks: tuple[simulate.Sink, ...] = ()
 ) -> tuple[list[MemberResult], float, float]:
-    """Run scenarios that share a :func:`robustrack.sim.simulate.batch_key` as one batch, in this process, no log.
+    """Run scenarios that share a :func:`robustrack.sim.system.batch_key` as one batch, in this process, no log.
 
     Returns each member's per-trial results (trial ``j`` of member ``m`` equals trial ``j`` of running ``m``
     alone), the wall time and JAX's start-up and compilation time within it [s]. The task a sweep's
     worker runs (robustrack.studies.sweep).
     """
-    first = members[0]
-    sim = first.simulation
-    n_records = sim.n_steps + 1
-    truths = [simulate.sample_truth(m) for m in members]
-    T = sum(m.simulation.trials for m in members)
-    layout = build.layout(first)
-    acc = MetricsAccumulator(n_records, T, sim.dt_s, first.mode == "filter", layout=layout, pose=first.n_joints == 3)
-    acc.set_truth(np.concatenate(truths))
+    composed = system.compose(members)
+    sim = members[0].simulation
+    acc = MetricsAccumulator(
+        composed.n_records,
+        composed.trials,
+        sim.dt_s,
+        composed.params.filter,
+        layout=composed.layout,
+        pose=composed.pose,
+    )
+    acc.set_truth(composed.trial.truth)
     t0 = time.perf_counter()
-    result = simulate.run_batch(members, [acc, *sinks], backend=backend, workers=1, truths=truths)
+    result = simulate.run_system(composed, [acc, *sinks], backend=backend, workers=1)
     wall = time.perf_counter() - t0
     arrays = to_arrays(acc.per_trial(result.status(sim.dt_s), result.records_run))
     failure_time = np.where(result.failure_step >= 0, result.failure_step * sim.dt_s, np.nan)

@@ -32,7 +32,6 @@ from __future__ import annotations
 
 import contextlib
 import itertools
-import json
 import os
 import time
 from collections.abc import Callable, Sequence
@@ -49,15 +48,15 @@ from robustrack.core.seeds import seed_rngs, trial_rngs
 from robustrack.loop import closed_loop
 from robustrack.model import sensors
 from robustrack.sim import driver, executor
+from robustrack.sim.system import System, compose
 
 __all__ = [
     "Failure",
     "RunResult",
     "Sink",
-    "batch_key",
     "run",
     "run_batch",
-    "sample_truth",
+    "run_system",
     "seed_rngs",
     "sensor_rngs",
     "trial_rngs",
@@ -106,24 +105,6 @@ class RunResult:
 def sensor_rngs(seeds: Sequence[int], names: Sequence[str]) -> dict[str, list[np.random.Generator]]:
     """Each sensor's noise generators, one per trial seed (:func:`robustrack.model.sensors.noise_seed`)."""
     return {n: [np.random.default_rng(sensors.noise_seed(s, n)) for s in seeds] for n in names}
-
-
-def sample_truth(scenario: Scenario) -> np.ndarray:
-    """True model parameters of each trial (T, n_model), from each trial's own truth stream."""
-    trials = scenario.simulation.trials
-    if scenario.uncertainty is not None:  # fixed at uncertainty.at (or nominal), or drawn from the box
-        from robustrack.config import uncertainty
-
-        return uncertainty.true_params_at(scenario, uncertainty.points(scenario))
-    truth = scenario.true_params()
-    if scenario.simulation.truth == "fixed":
-        return np.broadcast_to(truth, (trials, truth.shape[-1])).copy()
-    n = truth.shape[-1]
-    mean, std = scenario.prior_mean()[-n:], scenario.prior_std()[-n:]
-    _, rngs = trial_rngs(scenario.simulation.seed, trials)
-    draws = np.stack([rng.standard_normal(n) for rng in rngs])
-    # A draw more than 3 std away would not be "within the prior's uncertainty".
-    return mean + std * np.clip(draws, -3.0, 3.0)
 
 
 def _draw_noise(rngs: dict[str, list[np.random.Generator]], dims: dict[str, int], steps: int) -> dict[str, np.ndarray]:
@@ -175,25 +156,6 @@ def run(
     )
 
 
-def batch_key(scenario: Scenario) -> str:
-    """What trials of one batch must share: the scenario without the fields :class:`TrialParams` carries.
-
-    Scenarios with equal keys run as one batch (:func:`run_batch`), trial by
-    trial exactly as they would alone.
-    """
-    d = scenario.model_dump(mode="json")
-    for section in ("plant", "prior"):
-        d.pop(section)
-    for sensor in d["sensors"]:
-        d["sensors"][sensor] = {"enabled": d["sensors"][sensor]["enabled"]}
-    for field_ in ("seed", "trials", "truth"):
-        d["simulation"].pop(field_)
-    d["filter"].pop("divergence_sigma")
-    d.pop("uncertainty")  # its truth and noise stds are per trial
-    d["controller"].pop("gain_file")  # its K is in the key
-    return json.dumps(d, sort_keys=True)
-
-
 def run_batch(
     members: Sequence[Scenario],
     sinks: Sequence[Sink] = (),
@@ -205,36 +167,47 @@ def run_batch(
     workers: int | None = None,
     truths: Sequence[np.ndarray] | None = None,
 ) -> RunResult:
-    """Simulate the trials of several scenarios with one :func:`batch_key` as one batch (see :func:`run`).
+    """Simulate the trials of several scenarios with one :func:`robustrack.sim.system.batch_key` as one batch
+    (see :func:`run`).
 
     Trial ``j`` of member ``m`` is trial ``offset_m + j`` of the batch and
     equals trial ``j`` of ``run(members[m])``: the same seed, truth, prior,
     noise and sensor rates. ``truths`` are the members' true parameters
     when the caller drew them; ``force_covariance_failure`` indexes the batch.
     """
-    key = batch_key(members[0])
-    for m in members[1:]:
-        if batch_key(m) != key:
-            raise ValueError("run_batch: the scenarios differ in more than per-trial numbers (batch_key)")
-    first = members[0]
-    if truths is None:
-        truths = [sample_truth(m) for m in members]
-    seeds = [m.simulation.seed + k for m in members for k in range(m.simulation.trials)]
-    params = closed_loop.LoopParams.from_scenario(first)
-    dims = {s.name: s.dim for s in params.sensors}
-    noise_rngs = sensor_rngs(seeds, list(dims))
-    trial = closed_loop.TrialParams.concat(
-        [closed_loop.TrialParams.from_scenario(m, t) for m, t in zip(members, truths, strict=True)]
+    return run_system(
+        compose(members, truths),
+        sinks,
+        progress,
+        chunk_steps,
+        force_covariance_failure,
+        block_trials,
+        backend,
+        workers,
     )
-    T = trial.trials
+
+
+def run_system(
+    system: System,
+    sinks: Sequence[Sink] = (),
+    progress: Callable[[int], None] | None = None,
+    chunk_steps: int = CHUNK_STEPS,
+    force_covariance_failure: dict[int, int] | None = None,
+    block_trials: int = 512,
+    backend: str = "numpy",
+    workers: int | None = None,
+) -> RunResult:
+    """Simulate the composed ``system`` (:func:`robustrack.sim.system.compose`); see :func:`run`."""
+    params, trial, n_steps = system.params, system.trial, system.n_steps
+    dims = {s.name: s.dim for s in params.sensors}
+    noise_rngs = sensor_rngs(system.seeds, list(dims))
     corrupt_at: dict[int, np.ndarray] = {}
     for index, at in (force_covariance_failure or {}).items():
-        corrupt_at.setdefault(at, np.zeros(T, dtype=bool))[index] = True
+        corrupt_at.setdefault(at, np.zeros(trial.trials, dtype=bool))[index] = True
 
     def noise(S: int) -> dict[str, np.ndarray]:
         return _draw_noise(noise_rngs, dims, S)
 
-    n_steps = first.simulation.n_steps
     if backend == "jax":
         return _run_jax(params, n_steps, trial, noise, sinks, progress, chunk_steps, corrupt_at)
     if backend != "numpy":

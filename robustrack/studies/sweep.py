@@ -14,7 +14,7 @@ recorded in the store), so it re-runs alone with ``robustrack run`` and the
 same numbers (:func:`point_scenario`; ``robustrack sweep FILE --point i``).
 
 Points whose scenarios differ only in per-trial numbers
-(:func:`robustrack.sim.simulate.batch_key`) are packed into the same tasks, each
+(:func:`robustrack.sim.system.batch_key`) are packed into the same tasks, each
 at most ``task_trial_steps`` trial-steps, so a sweep runs as large batches
 as one big run would. Tasks go to any ``concurrent.futures`` executor
 (:mod:`robustrack.sim.executor`: Dask by default); workers return numbers, and
@@ -435,7 +435,7 @@ MIN_SPLIT_TRIALS = 64
 def make_tasks(resolved: ResolvedSweep, todo: list[int], workers: int = 1, powers_of_two: bool = False) -> list[Task]:
     """Tasks for the points ``todo``: points of one batch key packed together, each task bounded in size.
 
-    A group of points with one :func:`robustrack.sim.simulate.batch_key` is cut into tasks of equal size, at most
+    A group of points with one :func:`robustrack.sim.system.batch_key` is cut into tasks of equal size, at most
     ``task_trial_steps`` trial-steps and ``task_trials`` trials; then, while there are fewer than two tasks
     per worker, the largest are cut further (not below :data:`MIN_SPLIT_TRIALS` trials), so that the
     workers finish together. ``powers_of_two`` (the JAX backend, which pads a batch to a power of two):
@@ -445,7 +445,7 @@ def make_tasks(resolved: ResolvedSweep, todo: list[int], workers: int = 1, power
         return []
     if powers_of_two:
         return _power_of_two_tasks(resolved, todo, workers)
-    from robustrack.sim.simulate import batch_key
+    from robustrack.sim.system import batch_key
 
     spec = resolved.spec
     groups: dict[str, list[Point]] = {}
@@ -469,7 +469,7 @@ def make_tasks(resolved: ResolvedSweep, todo: list[int], workers: int = 1, power
 
 
 def _power_of_two_tasks(resolved: ResolvedSweep, todo: list[int], workers: int) -> list[Task]:
-    from robustrack.sim.simulate import batch_key
+    from robustrack.sim.system import batch_key
 
     spec = resolved.spec
     groups: dict[str, list[Point]] = {}
