@@ -63,7 +63,7 @@ def pieces(trials: int) -> dict[str, tuple[float, float]]:
 
         return np.concatenate([arm.rk4_step(sig[..., :4], u[:, None], sig[..., 4:7], 0.01, 1), sig[..., 4:]], -1)
 
-    h = closed_loop._sigma_h(next(s for s in params.sensors if s.name == "position"), params)
+    h = closed_loop.measurement_model(next(s for s in params.sensors if s.name == "position"), params)
     return {
         "time update": (
             best_us(lambda: ukf.predict(x, P, f, params.Q, w)),

@@ -594,6 +594,37 @@ BUGS = [
         'out = {k: v for k, v in data.items() if k not in ("plant",)}',
         "an arm scenario written back with the paper's prior section it replaces",
     ),
+    # robustrack identify (issue 22).
+    Bug(
+        "robustrack/estimation/bound.py",
+        "return symmetrise(matmul(matmul(A, B), xp.matrix_transpose(A)) + KRKt)",
+        "return symmetrise(matmul(matmul(A, B), xp.matrix_transpose(A)))",
+        "the bound's update without the Joseph form's K R K^T: below the information form's",
+    ),
+    Bug(
+        "robustrack/studies/identify.py",
+        "self.B = bound.predict(self.B, F[i], p.Q)",
+        "self.B = bound.predict(self.B, F[i], 0.0 * p.Q)",
+        "the bound without the process noise: the parameters' random walk left out",
+    ),
+    Bug(
+        "robustrack/estimation/bound.py",
+        "return info + matmul(xp.matrix_transpose(G), G / r[..., :, None])",
+        "return info + matmul(xp.matrix_transpose(G), G)",
+        "the measurements' information without the noise variances",
+    ),
+    Bug(
+        "robustrack/studies/identify.py",
+        "fired = {s.name: ~np.isnan(chunk[s.record][..., 0]) for s in p.sensors}",
+        "fired = {s.name: np.isfinite(chunk[s.record][..., 0]) | True for s in p.sensors}",
+        "the bound measures at every step, whatever the sensor's rate",
+    ),
+    Bug(
+        "robustrack/estimation/bound.py",
+        "seen = lam > RANK_TOL * top",
+        "seen = lam > -RANK_TOL * top",
+        "an unobservable direction counted as seen: joint encoders alone 'learn' L1 and L2",
+    ),
 ]
 
 

@@ -15,8 +15,8 @@ def plot(
     files: Annotated[
         list[Path],
         typer.Argument(
-            help="HDF5 logs of 'run', gain files or .poles.h5 of 'synth-gain', sweep stores, worst-case or "
-            "sensitivity stores"
+            help="HDF5 logs of 'run', gain files or .poles.h5 of 'synth-gain', sweep stores, worst-case, "
+            "sensitivity or identify stores"
         ),
     ],
     out: Annotated[Path, typer.Option(help="directory for the figures")] = Path("results/figures"),

@@ -329,6 +329,31 @@ def create_zarr(path: Path, ds: Any, encoding: dict[str, Any]) -> None:
     partial.rename(path)
 
 
+def replace_zarr(path: Path, ds: Any, encoding: dict[str, Any]) -> None:
+    """Write the whole store ``path`` (absent, an empty directory or a study store: :func:`check_study`), locked
+    against another writer; an old store is replaced only once the new one is complete, so a failure or a
+    signal leaves the old one whole."""
+    check_study(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    claim = lock(path.with_name(path.name + ".lock"), "study store")
+    try:
+        if not is_study(path):
+            create_zarr(path, ds, encoding)
+            return
+        new = path.with_name(path.name + ".new")
+        if new.exists():
+            shutil.rmtree(new)
+        create_zarr(new, ds, encoding)
+        old = path.with_name(path.name + ".old")
+        if old.exists():
+            shutil.rmtree(old)
+        path.rename(old)
+        new.rename(path)
+        shutil.rmtree(old)
+    finally:
+        claim.discard()
+
+
 def open_dataset(path: Path, grid: bool = False) -> Any:
     """The store as an xarray Dataset; ``grid``: one dimension per axis (grid designs)."""
     import xarray as xr
@@ -350,9 +375,9 @@ def open_dataset(path: Path, grid: bool = False) -> Any:
 
 
 def is_study(path: Path) -> bool:
-    """Whether ``path`` is a store written by robustrack sensitivity or worst-case."""
+    """Whether ``path`` is a store written by robustrack sensitivity, worst-case or identify."""
     attrs = _attrs(Path(path)) if Path(path).is_dir() else None
-    return bool(attrs) and attrs.get("robustrack_study") in ("sensitivity", "worst-case")
+    return bool(attrs) and attrs.get("robustrack_study") in ("sensitivity", "worst-case", "identify")
 
 
 def check_study(path: Path) -> None:

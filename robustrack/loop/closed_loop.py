@@ -265,7 +265,7 @@ def _measure(
         if sensor.linear:  # ok is None where the update cannot fail
             updated, ok = est.update_selected(est_state, y, std, sensor.states)
         else:
-            updated, ok = est.update_unscented(est_state, _sigma_h(sensor, params), y, std, i == 0)
+            updated, ok = est.update_unscented(est_state, measurement_model(sensor, params), y, std, i == 0)
         est_state = estimator_mod.select(fire, updated, est_state)
         if ok is not None:
             failure, failure_step = _fail(xp, failure, failure_step, fire & ~ok, Failure.COVARIANCE_NOT_PD, k)
@@ -273,10 +273,28 @@ def _measure(
     return est_state, failure, failure_step
 
 
-def _sigma_h(sensor: Sensor, params: LoopParams) -> Any:
-    """``sensor``'s measurement of sigma points (..., n_sigma, n_state), each with its own parameters."""
+def measurement_model(sensor: Sensor, params: LoopParams) -> Any:
+    """``sensor``'s measurement model of the estimator's states: points (..., k, n_state) -> (..., k, dim), each
+    point with its own model parameters (the sigma points; the EKF's and the bound's difference stencils)."""
     layout, nominal, arm = params.layout, params.nominal, params.arm
     return lambda sig: sensor.h(sig, layout.model_vector(sig, nominal), layout, arm)
+
+
+def process_model(params: LoopParams, u: Array) -> Any:
+    """The estimator's process model under torque ``u`` (..., n_joints): points (..., k, n_state) -> (..., k, n_state).
+
+    One RK4 step of dt (the filter's: one substep) of the joint states, each point with its own model
+    parameters; the parameters are a random walk (their mean does not move).
+    """
+    layout, arm = params.layout, params.arm
+
+    def process(sig: Array) -> Array:
+        p_sig = layout.model_vector(sig, params.nominal)
+        abd_sig, L_sig = p_sig[..., layout.model_dynamics], p_sig[..., layout.model_lengths]
+        xj = arm.rk4_step(sig[..., layout.joint], u[..., None, :], abd_sig, L_sig, params.dt, 1)
+        return namespace(sig, u).concat([xj, sig[..., layout.p]], axis=-1)
+
+    return process
 
 
 Fails = tuple[Array, Array]  # (failure (T,) codes, failure_step (T,)): the first failure of each trial
@@ -393,16 +411,9 @@ def _predict(
     rec: dict[str, Array],
 ) -> tuple[estimator_mod.State, Fails]:
     """The NEES record of ``err`` and the filter's time update under torque ``u``: the next state and fails."""
-    layout, arm, est = params.layout, params.arm, estimator(params)
+    est = estimator(params)
     xp = namespace(err, u)
-
-    def process(sig: Array) -> Array:
-        # Each sigma point moves with its own dynamics parameters; the parameters are a random walk.
-        p_sig = layout.model_vector(sig, params.nominal)
-        abd_sig, L_sig = p_sig[..., layout.model_dynamics], p_sig[..., layout.model_lengths]
-        xj = arm.rk4_step(sig[..., layout.joint], u[..., None, :], abd_sig, L_sig, params.dt, 1)
-        return xp.concat([xj, sig[..., layout.p]], axis=-1)
-
+    process = process_model(params, u)
     corrupted = est.corrupt(est_state, inp["corrupt"][..., None, None])
     nees, finite, reuse = est.nees_and_factor(err, corrupted)
     rec["nees"] = xp.where((fails[0] == 0) & finite, nees, xp.nan)

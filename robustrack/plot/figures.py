@@ -394,13 +394,18 @@ def save_figure(fig: Figure, path: Path, fmt: str, dpi: int = DPI) -> None:
 
 
 def _study_figure(path: Path) -> list[tuple[str, Callable[[], Figure]]]:
-    """A worst-case or sensitivity store's figure, redrawn from the store (named as the study names it)."""
+    """A worst-case, sensitivity or identify store's figure, redrawn from the store (named as the study names it)."""
     import xarray as xr
 
     from robustrack.plot import robust as plot_robust
 
     try:
-        kind, report = plot_robust.report_from_store(xr.open_zarr(path).load())
+        ds = xr.open_zarr(path).load()
+        if ds.attrs.get("robustrack_study") == "identify":
+            from robustrack.plot.identify import fig_information
+
+            return [(path.name.removesuffix(".zarr") + "_information", lambda: fig_information(ds))]
+        kind, report = plot_robust.report_from_store(ds)
     except Exception as exc:  # a damaged store: any reader error
         raise LogError(f"{path}: damaged or unreadable study store ({type(exc).__name__}: {exc})") from None
     draw = plot_robust.fig_convergence if kind == "convergence" else plot_robust.fig_sensitivity
