@@ -174,9 +174,10 @@ def _write(
 
 def _table(rep: dict[str, Any]) -> Table:
     t = Table(title=f"{rep['scenario']}: {', '.join(rep['sensors'])} ({rep['trials']} trials, truth {rep['truth']})")
-    t.caption = "bound: the Cramer-Rao bound's std; RMS/bound: efficiency (1: efficient); reported/RMS: honesty"
-    for col in ("parameter", "t [s]", "bound", "RMS error", "reported", "RMS/bound", "reported/RMS"):
-        t.add_column(col, justify="left" if col == "parameter" else "right")
+    t.caption = "bound: the Cramer-Rao bound's std; RMS/bound: efficiency (1: efficient); rep/RMS: honesty"
+    t.add_column("parameter", no_wrap=True)
+    for col in ("t [s]", "bound", "RMS error", "reported", "RMS/bound", "rep/RMS"):
+        t.add_column(col, justify="right")
     for name, p in rep["params"].items():
         for k, time_s in enumerate(rep["times_s"]):
             cells = [p[c][k] for c in ("bound_std", "rms_error", "reported_std", "efficiency", "honesty")]
