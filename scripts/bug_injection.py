@@ -603,8 +603,8 @@ BUGS = [
     ),
     Bug(
         "robustrack/studies/identify.py",
-        "self.B = bound.predict(self.B, F[i], p.Q)",
-        "self.B = bound.predict(self.B, F[i], 0.0 * p.Q)",
+        "self.B = bound.predict(self.B, F[i], self.Q)",
+        "self.B = bound.predict(self.B, F[i], 0.0 * self.Q)",
         "the bound without the process noise: the parameters' random walk left out",
     ),
     Bug(
