@@ -178,8 +178,8 @@ BUGS = [
     ),
     Bug(
         "robustrack/model/reference.py",
-        "return p.theta0 + p.theta_amp * s, p.theta_amp * p.theta_nu * c, -p.theta_amp * p.theta_nu * p.theta_nu * s",
-        "return p.theta0 + p.theta_amp * s, p.theta_amp * c, -p.theta_amp * p.theta_nu * p.theta_nu * s",
+        "out = p.theta0 + p.theta_amp * s, p.theta_amp * p.theta_nu * c, -p.theta_amp * p.theta_nu * p.theta_nu * s",
+        "out = p.theta0 + p.theta_amp * s, p.theta_amp * c, -p.theta_amp * p.theta_nu * p.theta_nu * s",
         "orientation reference's rate missing its frequency",
     ),
     Bug(
@@ -560,8 +560,8 @@ BUGS = [
     ),
     Bug(
         "robustrack/config/scenario.py",
-        'if data["controller"]["kind"] == DEFAULT_CONTROLLER:',
-        'if data["controller"]["kind"] != DEFAULT_CONTROLLER:',
+        "if data[section][name] == default:",
+        "if data[section][name] != default:",
         "controller.kind written at its default: every sweep store of before stops resuming",
     ),
     Bug(
@@ -624,6 +624,24 @@ BUGS = [
         "seen = lam > RANK_TOL * top",
         "seen = lam > -RANK_TOL * top",
         "an unobservable direction counted as seen: joint encoders alone 'learn' L1 and L2",
+    ),
+    Bug(
+        "robustrack/studies/excite.py",
+        "return float(np.linalg.slogdet(S)[1])",
+        "return float(np.linalg.slogdet(B)[1])",
+        "the D criterion on the bound in its own units, not relative: kg m^2 and m weighed apart",
+    ),
+    Bug(
+        "robustrack/model/reference.py",
+        "dw = xp.where(taper, -0.5 * a * xp.sin(math.pi * s), 0.0 * t)",
+        "dw = xp.where(taper, 0.5 * a * xp.sin(math.pi * s), 0.0 * t)",
+        "the exciting path's window with the wrong sign in its rate: the reference's velocity off in the taper",
+    ),
+    Bug(
+        "robustrack/studies/excite.py",
+        "fits = peaks.torque <= limits.torque_Nm and peaks.rate <= limits.rate_rad_s",
+        "fits = peaks.rate <= limits.rate_rad_s",
+        "excite ignores the torque limit",
     ),
 ]
 

@@ -18,7 +18,7 @@ from typing import Annotated, Any
 import typer
 
 from robustrack import __version__
-from robustrack.cli import config, identify, plot, reproduce, run, sensitivity, sweep, synth_gain, worst_case
+from robustrack.cli import config, excite, identify, plot, reproduce, run, sensitivity, sweep, synth_gain, worst_case
 from robustrack.cli.common import emit, err_console, fail
 from robustrack.core import interrupt
 from robustrack.io.outpath import printable
@@ -73,6 +73,7 @@ app.command("sweep")(sweep.sweep_command)
 app.command("sensitivity")(sensitivity.sensitivity_command)
 app.command("worst-case")(worst_case.worst_case_command)
 app.command("identify")(identify.identify_command)
+app.command("excite")(excite.excite_command)
 config_app.command("show")(config.config_show)
 config_app.command("schema")(config.config_schema)
 

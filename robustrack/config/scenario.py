@@ -353,6 +353,37 @@ class Reference(_Model):
         0.0, description="pose task only: orientation amplitude, theta = theta0 + theta_amp sin(theta_nu t) [rad]"
     )
     theta_nu_rad_s: AngleRate = Field(0.0, description="pose task only: orientation frequency theta_nu [rad/s]")
+    kind: Literal["paper", "fourier"] = Field(
+        "paper",
+        description="'paper': the path above; 'fourier': plus harmonics sum_k c_k (1 - cos(k w t)) of the radius, "
+        "the polar angle and (pose task) the orientation until excite_s, then the paper's (robustrack excite, "
+        "docs/identify.md)",
+    )
+    harmonics_rate_rad_s: Annotated[float, Field(ge=0.0, le=1e3), BeforeValidator(_not_bool)] = Field(
+        0.0, description="kind 'fourier': base rate w of the harmonics [rad/s]"
+    )
+    r_harmonics_m: tuple[Angle, ...] = Field((), max_length=8, description="kind 'fourier': radius coefficients [m]")
+    phi_harmonics_rad: tuple[Angle, ...] = Field(
+        (), max_length=8, description="kind 'fourier': polar-angle coefficients [rad]"
+    )
+    theta_harmonics_rad: tuple[Angle, ...] = Field(
+        (), max_length=8, description="kind 'fourier', pose task only: orientation coefficients [rad]"
+    )
+    excite_s: NonNeg = Field(
+        0.0, description="kind 'fourier': end of the excitation [s]; the harmonics taper to 0 over one base period"
+    )
+
+    @model_validator(mode="after")
+    def _harmonics(self) -> Reference:
+        given = any((self.r_harmonics_m, self.phi_harmonics_rad, self.theta_harmonics_rad))
+        if self.kind == "paper" and (given or self.harmonics_rate_rad_s or self.excite_s):
+            raise ValueError("harmonics_rate_rad_s, *_harmonics and excite_s: give them with kind 'fourier'")
+        if self.kind == "fourier" and not (given and self.harmonics_rate_rad_s > 0 and self.excite_s > 0):
+            raise ValueError(
+                "kind 'fourier': give harmonics_rate_rad_s > 0, excite_s > 0 and at least one coefficient "
+                "(r_harmonics_m, phi_harmonics_rad or theta_harmonics_rad)"
+            )
+        return self
 
     def path(self) -> reference.PathParams:
         """As the plain dataclass the maths takes."""
@@ -366,11 +397,28 @@ class Reference(_Model):
             theta0=self.theta0_rad,
             theta_amp=self.theta_amp_rad,
             theta_nu=self.theta_nu_rad_s,
+            harmonics_rate=self.harmonics_rate_rad_s,
+            r_harmonics=tuple(self.r_harmonics_m),
+            phi_harmonics=tuple(self.phi_harmonics_rad),
+            theta_harmonics=tuple(self.theta_harmonics_rad),
+            excite_s=self.excite_s,
         )
 
 
 #: ``controller.kind``'s default, not written by :meth:`Scenario.to_yaml` (so files and fingerprints stay as before).
 DEFAULT_CONTROLLER = "feedback_linearising"
+
+#: Fields added since files and fingerprints were first written -> their defaults (dropped by
+#: :meth:`Scenario.stable_dump` where they hold them).
+ADDED_FIELDS: dict[tuple[str, str], Any] = {
+    ("controller", "kind"): DEFAULT_CONTROLLER,
+    ("reference", "kind"): "paper",
+    ("reference", "harmonics_rate_rad_s"): 0.0,
+    ("reference", "r_harmonics_m"): [],
+    ("reference", "phi_harmonics_rad"): [],
+    ("reference", "theta_harmonics_rad"): [],
+    ("reference", "excite_s"): 0.0,
+}
 
 
 class Controller(_Model):
@@ -1016,6 +1064,8 @@ class Scenario(_Model):
         return []
 
     def _check_path(self) -> list[str]:
+        if self.reference.theta_harmonics_rad and self.n_joints != 3:
+            return ["reference.theta_harmonics_rad: the orientation is the pose task's, which only a 3-link arm has"]
         sim = self.simulation
         # Every step, up to a grid of PATH_CHECK_POINTS (the path is smooth: a finer one finds nothing more).
         t = np.linspace(0.0, sim.duration_s, min(sim.n_steps + 1, PATH_CHECK_POINTS))
@@ -1235,11 +1285,12 @@ class Scenario(_Model):
 
     def stable_dump(self) -> dict[str, Any]:
         """``model_dump(mode="json")`` without the fields added since files and fingerprints were first written,
-        where they hold their defaults (``controller.kind``): what :meth:`to_yaml` writes and a sweep's
+        where they hold their defaults (:data:`ADDED_FIELDS`): what :meth:`to_yaml` writes and a sweep's
         fingerprint hashes, so that both stay what they were."""
         data = self.model_dump(mode="json")
-        if data["controller"]["kind"] == DEFAULT_CONTROLLER:
-            data["controller"].pop("kind")
+        for (section, name), default in ADDED_FIELDS.items():
+            if data[section][name] == default:
+                data[section].pop(name)
         return data
 
     def to_yaml(self) -> str:

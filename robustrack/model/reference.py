@@ -5,10 +5,16 @@ Polar form ``r = r0 + r_amp sin(phi)``, ``phi(t) = phi0 + omega(t) t`` with
 integral of ``omega``), ``z_ref = r [cos phi, sin phi]``. An arm with the
 pose task (3 links) also tracks an orientation ``theta(t) = theta0 + theta_amp
 sin(theta_nu t)`` (:func:`task_reference`; not in the paper).
+
+An exciting path (``reference.kind: fourier``, robustrack excite) adds to the radius, the polar angle and
+the orientation a few harmonics of a base rate ``w``, ``sum_k c_k (1 - cos(k w t))`` (zero, with zero rate,
+at t = 0), under a window that is 1 and tapers to 0 over one base period before ``excite_s``: after it the
+path is the paper's (:func:`harmonics`).
 """
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 from typing import Any
 
@@ -17,7 +23,7 @@ from robustrack.core.xp import namespace
 
 Array = Any
 
-__all__ = ["PathParams", "orientation", "radius", "reference", "task_reference", "wrist"]
+__all__ = ["PathParams", "harmonics", "orientation", "radius", "reference", "task_reference", "wrist"]
 
 
 @dataclass(frozen=True)
@@ -33,6 +39,39 @@ class PathParams:
     theta0: float = 0.0  # mean end-effector orientation of the pose task [rad]
     theta_amp: float = 0.0  # its amplitude [rad]
     theta_nu: float = 0.0  # its frequency [rad/s]
+    harmonics_rate: float = 0.0  # base rate w of the exciting harmonics [rad/s]
+    r_harmonics: tuple[float, ...] = ()  # coefficients c_k of the radius [m]
+    phi_harmonics: tuple[float, ...] = ()  # of the polar angle [rad]
+    theta_harmonics: tuple[float, ...] = ()  # of the orientation [rad]
+    excite_s: float = 0.0  # end of the excitation [s]
+
+
+def _window(t: Array, p: PathParams) -> tuple[Array, Array, Array]:
+    """``(w, w', w'')`` of the excitation's window: 1, then a half cosine to 0 over ``tau`` before ``excite_s``."""
+    xp = namespace(t)
+    # Array maths, not Python's min: the JAX driver traces the path's numbers.
+    tau = xp.minimum(0.0 * t + p.excite_s, 0.0 * t + 2.0 * math.pi / p.harmonics_rate)
+    start = p.excite_s - tau
+    s = xp.clip((t - start) / tau, 0.0, 1.0)
+    taper = (t > start) & (t < p.excite_s)
+    a = math.pi / tau
+    w = 0.5 * (1.0 + xp.cos(math.pi * s))
+    dw = xp.where(taper, -0.5 * a * xp.sin(math.pi * s), 0.0 * t)
+    ddw = xp.where(taper, -0.5 * a * a * xp.cos(math.pi * s), 0.0 * t)
+    return w, dw, ddw
+
+
+def harmonics(t: Array, p: PathParams, coefficients: tuple[float, ...]) -> tuple[Array, Array, Array]:
+    """``(f, f', f'')`` (...,) of ``f = window(t) sum_k c_k (1 - cos(k w t))`` at ``t`` (...,) [s]."""
+    xp = namespace(t)
+    g, dg, ddg = 0.0 * t, 0.0 * t, 0.0 * t
+    for k, c in enumerate(coefficients, start=1):
+        wk = k * p.harmonics_rate
+        g = g + c * (1.0 - xp.cos(wk * t))
+        dg = dg + c * wk * xp.sin(wk * t)
+        ddg = ddg + c * wk * wk * xp.cos(wk * t)
+    w, dw, ddw = _window(t, p)
+    return w * g, dw * g + w * dg, ddw * g + 2.0 * dw * dg + w * ddg
 
 
 def _phi(t: Array, p: PathParams) -> tuple[Array, Array, Array]:
@@ -42,14 +81,29 @@ def _phi(t: Array, p: PathParams) -> tuple[Array, Array, Array]:
     phi = p.phi0 + (p.omega0 + p.omega_dot * c) * t
     dphi = p.omega0 + p.omega_dot * c - p.omega_dot * p.nu * t * s
     ddphi = -2.0 * p.omega_dot * p.nu * s - p.omega_dot * p.nu * p.nu * t * c
+    if p.phi_harmonics:  # static: the paper's path has none
+        h, dh, ddh = harmonics(t, p, p.phi_harmonics)
+        phi, dphi, ddphi = phi + h, dphi + dh, ddphi + ddh
     return phi, dphi, ddphi
+
+
+def _radius(t: Array, p: PathParams, phi: tuple[Array, Array, Array]) -> tuple[Array, Array, Array]:
+    """``(r, r', r'')`` (...,) of the polar angle ``phi`` with its derivatives."""
+    xp = namespace(t)
+    phi_, dphi, ddphi = phi
+    sp, cp = xp.sin(phi_), xp.cos(phi_)
+    r = p.r0 + p.r_amp * sp
+    dr = p.r_amp * cp * dphi
+    ddr = -p.r_amp * sp * dphi * dphi + p.r_amp * cp * ddphi
+    if p.r_harmonics:
+        h, dh, ddh = harmonics(t, p, p.r_harmonics)
+        r, dr, ddr = r + h, dr + dh, ddr + ddh
+    return r, dr, ddr
 
 
 def radius(t: Array, p: PathParams) -> Array:
     """Distance of the reference point from the shoulder, ``r(t)`` (...,) [m]."""
-    xp = namespace(t)
-    phi, _, _ = _phi(t, p)
-    return p.r0 + p.r_amp * xp.sin(phi)
+    return _radius(t, p, _phi(t, p))[0]
 
 
 def reference(t: Array, p: PathParams) -> tuple[Array, Array, Array]:
@@ -61,9 +115,7 @@ def reference(t: Array, p: PathParams) -> tuple[Array, Array, Array]:
     xp = namespace(t)
     phi, dphi, ddphi = _phi(t, p)
     sp, cp = xp.sin(phi), xp.cos(phi)
-    r = p.r0 + p.r_amp * sp
-    dr = p.r_amp * cp * dphi
-    ddr = -p.r_amp * sp * dphi * dphi + p.r_amp * cp * ddphi
+    r, dr, ddr = _radius(t, p, (phi, dphi, ddphi))
     u = stack([cp, sp], axis=-1)
     v = stack([-sp, cp], axis=-1)
     z = r[..., None] * u
@@ -76,7 +128,11 @@ def orientation(t: Array, p: PathParams) -> tuple[Array, Array, Array]:
     """``(theta, theta', theta'')`` (...,) of the pose task's orientation at ``t`` (...,) [rad, rad/s, rad/s^2]."""
     xp = namespace(t)
     s, c = xp.sin(p.theta_nu * t), xp.cos(p.theta_nu * t)
-    return p.theta0 + p.theta_amp * s, p.theta_amp * p.theta_nu * c, -p.theta_amp * p.theta_nu * p.theta_nu * s
+    out = p.theta0 + p.theta_amp * s, p.theta_amp * p.theta_nu * c, -p.theta_amp * p.theta_nu * p.theta_nu * s
+    if not p.theta_harmonics:
+        return out
+    h = harmonics(t, p, p.theta_harmonics)
+    return out[0] + h[0], out[1] + h[1], out[2] + h[2]
 
 
 def task_reference(t: Array, p: PathParams, task: str = "position") -> tuple[Array, Array, Array]:

@@ -57,6 +57,7 @@ class BoundSink:
         self.Phi = np.broadcast_to(np.eye(n), (T, n, n)).copy()
         self.r = {s.name: np.broadcast_to(np.asarray(tr.std[s.name], dtype=float) ** 2, (T, s.dim)) for s in p.sensors}
         self.stored = {k: np.full((len(keep), T, n), np.nan) for k in ("bound", "err2", "reported")}
+        self.B_last = np.full((T, n, n), np.nan)  # B at the last kept record
 
     def __call__(self, start: int, chunk: dict[str, np.ndarray]) -> None:
         p, lay = self.system.params, self.system.layout
@@ -86,6 +87,8 @@ class BoundSink:
         j = np.searchsorted(self.keep, k)
         if j == len(self.keep) or self.keep[j] != k:
             return
+        if j == len(self.keep) - 1:  # the last kept record: the whole matrix, for a design criterion
+            self.B_last = self.B.copy()
         self.stored["bound"][j] = np.diagonal(self.B, axis1=-2, axis2=-1)
         self.stored["err2"][j] = (chunk["x_hat"][i] - z) ** 2
         self.stored["reported"][j] = chunk["P_diag"][i]
