@@ -627,9 +627,9 @@ BUGS = [
     ),
     Bug(
         "robustrack/studies/excite.py",
-        "return float(np.linalg.slogdet(S)[1])",
-        "return float(np.linalg.slogdet(B)[1])",
-        "the D criterion on the bound in its own units, not relative: kg m^2 and m weighed apart",
+        "return float(np.trace(S))",
+        "return float(np.trace(B))",
+        "the A criterion on the bound in its own units, not relative: kg m^2 and m weighed apart",
     ),
     Bug(
         "robustrack/model/reference.py",

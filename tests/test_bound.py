@@ -92,3 +92,17 @@ def test_weak_directions_name_the_null_space_in_relative_units() -> None:
 def test_a_direction_reads_as_a_combination() -> None:
     assert bound._direction(np.array([0.5, -0.98, 0.01]), ("L1", "L2", "a")) == "-0.51 L1 + L2"
     assert bound._direction(np.array([1.0, 0.98]), ("L1", "L2")) == "L1 + 0.98 L2"
+
+
+def test_averaging_the_information_gives_a_smaller_bound_than_averaging_the_covariances() -> None:
+    """Jensen for the matrix inverse: (E J)^-1 <= E[J^-1] in the Loewner order, the update of the posterior bound
+    against the mean of the trials' own updates (and their equality when every trial measures the same)."""
+    rng = np.random.default_rng(3)
+    B = np.diag([0.5, 2.0, 1.0])
+    H, r = rng.standard_normal((8, 2, 3)), np.full((8, 2), 0.3)
+    info = np.mean(np.swapaxes(H, -1, -2) @ (H / r[..., None]), axis=0)
+    posterior = bound.add_information(B, info)
+    mean_of_trials = bound.update(np.broadcast_to(B, (8, 3, 3)), H, r).mean(axis=0)
+    assert np.linalg.eigvalsh(mean_of_trials - posterior).min() > 1e-6
+    same = bound.add_information(B, np.swapaxes(H[0], -1, -2) @ (H[0] / r[0][:, None]))
+    np.testing.assert_allclose(same, bound.update(B, H[0], r[0]), rtol=1e-12)

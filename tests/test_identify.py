@@ -108,6 +108,34 @@ def lay_augment(system: object, records: Collect) -> np.ndarray:
     return lay.augment(x, np.broadcast_to(truth, (*x.shape[:2], truth.shape[-1])))
 
 
+def test_the_posterior_bound_of_one_trial_is_its_trajectorys() -> None:
+    """One trial: the recursion of the mean information is the trajectory's own (the information form with
+    the mean Jacobian against the Joseph form per trial)."""
+    one = ident.identify(_short("position_only", trials=1))
+    np.testing.assert_allclose(one.bound_std, one.bound_std_trajectories, rtol=1e-8)
+    many = ident.identify(_short("position_only", truth="sampled", trials=4))
+    assert not np.allclose(many.bound_std, many.bound_std_trajectories, rtol=1e-6)  # they differ with the truths
+
+
+def test_a_failed_trial_is_left_out_of_the_filters_numbers(monkeypatch: pytest.MonkeyPatch) -> None:
+    sinks: list[ident.BoundSink] = []
+
+    class Kept(ident.BoundSink):
+        def __init__(self, *a: object) -> None:
+            super().__init__(*a)  # type: ignore[arg-type]
+            sinks.append(self)
+
+    real = ident.simulate.run_system
+    monkeypatch.setattr(ident, "BoundSink", Kept)
+    # Trial 1's covariance corrupted at step 30: it fails there (robustrack.sim.simulate's fault injection).
+    monkeypatch.setattr(ident.simulate, "run_system", lambda *a, **k: real(*a, force_covariance_failure={1: 30}, **k))
+    r = ident.identify(_short("both_sensors"))
+    assert r.ok.tolist() == [True, False, True]
+    err2 = sinks[0].stored["err2"]
+    np.testing.assert_array_equal(r.rms_error, np.sqrt(err2[:, [0, 2]].mean(axis=1)))
+    assert ident.report(r, _short("both_sensors"), "x", (1.0,))["trials_failed"] == 1
+
+
 def test_the_report_reduces_over_the_trials_that_did_not_fail() -> None:
     sc = _short("both_sensors", truth="sampled")
     r = ident.identify(sc, (1.0, 2.0))
@@ -204,3 +232,39 @@ def test_the_information_figure_draws_the_stores_numbers(tmp_path: Path) -> None
     )
     res = cli.invoke(app, ["plot", str(out), "--out", str(tmp_path / "fig")])
     assert res.exit_code == 0 and (tmp_path / "fig" / "id_information.png").stat().st_size > 10_000, res.output
+
+
+def test_a_store_of_two_arms_keeps_each_arms_states_and_draws(tmp_path: Path) -> None:
+    """A 2-link and a 3-link scenario in one store: the union of their states with their units, NaN where an arm
+    has none, and one panel per parameter of either (L1, L2 are both arms')."""
+    import xarray as xr
+
+    from robustrack.plot.identify import fig_information
+
+    files = [str(ROOT / "configs" / f"{n}.yaml") for n in ("both_sensors", "three_link")]
+    out = tmp_path / "mix.zarr"
+    res = cli.invoke(app, ["identify", *files, "--duration", "0.2", "--trials", "1", "--out", str(out)])
+    assert res.exit_code == 0, res.output
+    ds = xr.open_zarr(out).load()
+    units = dict(zip(ds["state"].values.tolist(), ds["state_units"].values.tolist(), strict=True))
+    assert units["q3"] == "rad" and units["L3"] == "m" and units["a"] == "kg m^2" and len(units) == 17
+    assert np.isnan(ds["bound_std"].sel(scenario=files[0], state="L3").values).all()
+    assert np.isfinite(ds["bound_std"].sel(scenario=files[1], state="L3").values).all()
+    # a, b, d, then the lengths L1, L2 both arms have, then the 3-link arm's own: 11 panels with data.
+    panels = [a for a in fig_information(ds).axes if a.get_ylabel()]
+    assert len(panels) == 11 and all(len(a.get_lines()) for a in panels)
+
+
+def test_identify_never_replaces_another_studys_store_nor_fails_late_on_its_folder(tmp_path: Path) -> None:
+    """A worst-case store at --out resumes its study: identify refuses it before simulating; a folder that cannot
+    be made is one line too, before any work (not a traceback after the run)."""
+    store = tmp_path / "worst_case.zarr"
+    store.mkdir()
+    (store / ".zattrs").write_text(json.dumps({"robustrack_study": "worst-case"}))
+    res = cli.invoke(app, ["identify", "--duration", "0.1", "--out", str(store)])
+    assert res.exit_code == 2 and "holds a robustrack worst-case study" in res.output, res.output
+    assert json.loads((store / ".zattrs").read_text()) == {"robustrack_study": "worst-case"}
+    blocker = tmp_path / "file"
+    blocker.write_text("x")
+    res = cli.invoke(app, ["identify", "--duration", "0.1", "--out", str(blocker / "sub" / "id.zarr")])
+    assert res.exit_code == 2 and "is a file, not a directory" in res.output and "Traceback" not in res.output

@@ -127,12 +127,16 @@ def _times(text: str | None, loaded: list[tuple[Path | None, Scenario]]) -> dict
 
 
 def _check_out(out: Path) -> None:
-    from robustrack.io.store import StoreError, check_study
+    """Before any simulation: a path the store may take (its folder creatable, no other study's store there)."""
+    from robustrack.io.store import StoreError, check_replaceable
 
     try:
-        check_study(out)
+        check_replaceable(out, "identify")
+        out.parent.mkdir(parents=True, exist_ok=True)
     except StoreError as exc:
         fail(str(exc))
+    except OSError as exc:
+        fail(f"{out}: cannot create its directory {out.parent} ({exc.strerror or exc})")
 
 
 def _run(sc: Scenario, path: Path | None, times_s: tuple[float, ...], backend: str, process_noise: str) -> Any:

@@ -38,7 +38,7 @@ from robustrack.estimation.ukf import symmetrise
 
 Array = Any
 
-__all__ = ["fisher_step", "predict", "schur", "update", "weak_directions"]
+__all__ = ["add_information", "fisher_step", "predict", "schur", "update", "weak_directions"]
 
 
 def predict(B: Array, F: Array, Q: Array) -> Array:
@@ -63,6 +63,13 @@ def update(B: Array, H: Array, r: Array) -> Array:
     A = xp.eye(B.shape[-1], dtype=B.dtype) - matmul(K, H)
     KRKt = matmul(matmul(K, R), xp.matrix_transpose(K))
     return symmetrise(matmul(matmul(A, B), xp.matrix_transpose(A)) + KRKt)
+
+
+def add_information(B: np.ndarray, info: np.ndarray) -> np.ndarray:
+    """``(B^-1 + info)^-1`` (n, n): the bound after measurements of (expected) information ``info`` (numpy)."""
+    J = np.linalg.inv(B) + info
+    out = np.linalg.inv(J)
+    return 0.5 * (out + out.T)
 
 
 def fisher_step(info: Array, Phi: Array, H: Array, r: Array) -> Array:

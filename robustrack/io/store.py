@@ -330,11 +330,15 @@ def create_zarr(path: Path, ds: Any, encoding: dict[str, Any]) -> None:
 
 
 def replace_zarr(path: Path, ds: Any, encoding: dict[str, Any]) -> None:
-    """Write the whole store ``path`` (absent, an empty directory or a study store: :func:`check_study`), locked
-    against another writer; an old store is replaced only once the new one is complete, so a failure or a
-    signal leaves the old one whole."""
-    check_study(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
+    """Write the whole store ``path`` (absent, an empty directory, or a store of the same study kind as ``ds``'s
+    ``robustrack_study``: another study's is refused, StoreError), locked against another writer; an old store is
+    replaced only once the new one is complete, so a failure or a signal leaves the old one whole (a crash
+    between the two renames leaves it as ``NAME.old``)."""
+    check_replaceable(path, ds.attrs["robustrack_study"])
+    try:
+        path.parent.mkdir(parents=True, exist_ok=True)
+    except OSError as exc:
+        raise StoreError(f"{path}: cannot create its directory {path.parent} ({exc.strerror or exc})") from None
     claim = lock(path.with_name(path.name + ".lock"), "study store")
     try:
         if not is_study(path):
@@ -394,6 +398,18 @@ def check_study(path: Path) -> None:
         parent = parent.parent
     if parent.exists() and not parent.is_dir():
         raise StoreError(f"{path}: its parent {parent} is a file, not a directory")
+
+
+def check_replaceable(path: Path, kind: str) -> None:
+    """:func:`check_study`, and a study store at ``path`` must be of ``kind``: robustrack replaces its own
+    results of the same command, never another study's (a worst case or a sensitivity study resumes)."""
+    check_study(path)
+    attrs = _attrs(Path(path)) if Path(path).is_dir() else None
+    if attrs and attrs.get("robustrack_study") not in (None, kind):
+        raise StoreError(
+            f"{path}: holds a robustrack {attrs['robustrack_study']} study; robustrack {kind} does not replace it "
+            "(choose another --out)"
+        )
 
 
 def study_attrs(kind: str, scenario_yaml: str, source: str, command: str, backend: str) -> dict[str, Any]:

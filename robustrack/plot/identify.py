@@ -39,7 +39,8 @@ def fig_information(ds: Any) -> Figure:
             for c, scenario in enumerate(ds["scenario"].values):
                 for var, style, _ in LINES:
                     y = np.asarray(ds[var].sel(scenario=scenario, state=name).values, dtype=float)
-                    a.plot(t[later], y[later], style, color=COLOURS[c % len(COLOURS)])
+                    seen = later & np.isfinite(y)  # a scenario without this parameter, or records of another's
+                    a.plot(t[seen], y[seen], style, color=COLOURS[c % len(COLOURS)])
             a.set_xscale("log")
             a.set_yscale("log")
             a.set_ylabel(labels.with_unit(labels.param(name), units.get(name)))

@@ -127,10 +127,10 @@ def evaluate(sc: Scenario, x: np.ndarray, d: Design, limits: Limits) -> Evaluati
     lay = system.layout
     sink, peaks = BoundSink(system, save_records(system.n_steps, (), system.params.dt, points=2)), _Peaks()
     result = simulate.run_system(system, [sink, peaks])
-    ok = np.asarray(result.failure) == 0
-    if not ok.any():
-        return Evaluation(x, np.inf, np.inf, np.inf, np.full(0, np.nan), False, "every trial failed")
-    B = sink.B_last[ok].mean(axis=0)[lay.p, lay.p]
+    failed = int(np.sum(np.asarray(result.failure) != 0))
+    if failed:  # a path that makes a filter fail is no design, whatever the survivors learn
+        return Evaluation(x, np.inf, np.inf, np.inf, np.full(0, np.nan), False, f"{failed} trial(s) failed")
+    B = sink.B_last.mean(axis=0)[lay.p, lay.p]
     nominal = np.abs(lay.select_params(np.asarray(cand.spec().nominal, dtype=float)))
     value = criterion(B, nominal, d.criterion)
     fits = peaks.torque <= limits.torque_Nm and peaks.rate <= limits.rate_rad_s
@@ -152,14 +152,16 @@ def design(
     seen: dict[bytes, Evaluation] = {}
     paper = evaluate(sc, np.zeros(n), d, limits)
     seen[np.zeros(n).tobytes()] = paper
-    best = [paper]
+    best = [paper]  # replaced by the first feasible candidate when the paper's path is not
 
     def one(u: np.ndarray) -> Evaluation:  # u: the coefficients over their box, in [-1, 1]
         key = np.round(u, 12).tobytes()
         if key not in seen:
             e = evaluate(sc, u * box, d, limits)
+            if np.any(np.abs(u) > 1.0 + 1e-9):  # COBYLA may step outside the box it is constrained to
+                e.feasible, e.why = False, "a coefficient outside its box"
             seen[key] = e
-            if e.feasible and e.value < best[0].value:
+            if e.feasible and (not best[0].feasible or e.value < best[0].value):
                 best[0] = e
             if progress is not None:
                 progress(len(seen), e, best[0])

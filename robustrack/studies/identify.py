@@ -58,6 +58,10 @@ class BoundSink:
         self.r = {s.name: np.broadcast_to(np.asarray(tr.std[s.name], dtype=float) ** 2, (T, s.dim)) for s in p.sensors}
         self.stored = {k: np.full((len(keep), T, n), np.nan) for k in ("bound", "err2", "reported")}
         self.B_last = np.full((T, n, n), np.nan)  # B at the last kept record
+        # The posterior bound of the batch: one recursion, its information averaged over the trials.
+        P0 = np.asarray(tr.P0, dtype=float)
+        self.Bbar = P0 if P0.ndim == 2 else P0.mean(axis=0)
+        self.stored_mean = np.full((len(keep), n), np.nan)
 
     def __call__(self, start: int, chunk: dict[str, np.ndarray]) -> None:
         p, lay = self.system.params, self.system.layout
@@ -72,6 +76,7 @@ class BoundSink:
             self._measure(i, H, fired)
             self._store(start + i, z[i], chunk, i)
             self.B = bound.predict(self.B, F[i], self.Q)
+            self.Bbar = bound.predict(self.Bbar, F[i].mean(axis=0), self.Q)
             self.Phi = F[i] @ self.Phi
 
     def _measure(self, i: int, H: dict[str, np.ndarray], fired: dict[str, np.ndarray]) -> None:
@@ -79,9 +84,11 @@ class BoundSink:
             now = fired[s.name][i]
             if not now.any():  # host-side shortcut: no trial measured with this sensor at this record
                 continue
-            sel = now[:, None, None]
-            self.B = np.where(sel, bound.update(self.B, H[s.name][i], self.r[s.name]), self.B)
-            self.info = np.where(sel, bound.fisher_step(self.info, self.Phi, H[s.name][i], self.r[s.name]), self.info)
+            sel, Hs, r = now[:, None, None], H[s.name][i], self.r[s.name]
+            self.B = np.where(sel, bound.update(self.B, Hs, r), self.B)
+            self.info = np.where(sel, bound.fisher_step(self.info, self.Phi, Hs, r), self.info)
+            gained = np.mean(np.where(sel, np.swapaxes(Hs, -1, -2) @ (Hs / r[..., :, None]), 0.0), axis=0)
+            self.Bbar = bound.add_information(self.Bbar, gained)
 
     def _store(self, k: int, z: np.ndarray, chunk: dict[str, np.ndarray], i: int) -> None:
         j = np.searchsorted(self.keep, k)
@@ -90,6 +97,7 @@ class BoundSink:
         if j == len(self.keep) - 1:  # the last kept record: the whole matrix, for a design criterion
             self.B_last = self.B.copy()
         self.stored["bound"][j] = np.diagonal(self.B, axis1=-2, axis2=-1)
+        self.stored_mean[j] = np.diagonal(self.Bbar)
         self.stored["err2"][j] = (chunk["x_hat"][i] - z) ** 2
         self.stored["reported"][j] = chunk["P_diag"][i]
 
@@ -107,7 +115,8 @@ class Identified:
     units: tuple[str, ...]  # of each state (UDUNITS)
     param_names: tuple[str, ...]
     times_s: np.ndarray
-    bound_std: np.ndarray
+    bound_std: np.ndarray  # the posterior bound: the recursion of the information averaged over the trials
+    bound_std_trajectories: np.ndarray  # sqrt of the mean over the trials of each trajectory's own recursion
     rms_error: np.ndarray
     reported_std: np.ndarray
     fisher: np.ndarray
@@ -158,7 +167,8 @@ def identify(
         units=tuple(_unit(n, lay.length_params) for n in lay.names),
         param_names=lay.params,
         times_s=keep[kept] * dt,
-        bound_std=rms(sink.stored["bound"]),
+        bound_std=np.sqrt(sink.stored_mean[kept]),
+        bound_std_trajectories=rms(sink.stored["bound"]),
         rms_error=rms(sink.stored["err2"]),
         reported_std=rms(sink.stored["reported"]),
         fisher=fisher,
@@ -193,6 +203,7 @@ def report(r: Identified, scenario: Scenario, source: str, times_s: Sequence[flo
             "unit": r.units[i],
             "nominal": float(nominal),
             "bound_std": [float(v) for v in b],
+            "bound_std_per_trajectory": [float(v) for v in r.bound_std_trajectories[j, i]],
             "rms_error": [float(v) for v in e],
             "reported_std": [float(v) for v in s],
             "efficiency": _ratio(e, b),
@@ -219,27 +230,37 @@ def dataset(results: Sequence[tuple[str, Identified]], attrs: dict[str, Any]) ->
     param_) the measurements' information about the estimated parameters."""
     import xarray as xr
 
+    # The states of every scenario, in order of appearance (arms of different sizes: NaN where one has none).
+    units = {n: u for _, r in results for n, u in zip(r.state_names, r.units, strict=True)}
+    params = list(dict.fromkeys(p for _, r in results for p in r.param_names))
     parts = []
     for name, r in results:
         dims = ("time", "state")
-        coords = {"time": r.times_s, "state": list(r.state_names), "state_units": ("state", list(r.units))}
+        coords = {"time": r.times_s, "state": list(r.state_names)}
         names = list(r.param_names)
         fisher = xr.DataArray(r.fisher, dims=("param", "param_"), coords={"param": names, "param_": names})
         parts.append(
             xr.Dataset(
                 {
                     "bound_std": xr.DataArray(r.bound_std, dims=dims, coords=coords),
+                    "bound_std_per_trajectory": xr.DataArray(r.bound_std_trajectories, dims=dims, coords=coords),
                     "rms_error": xr.DataArray(r.rms_error, dims=dims, coords=coords),
                     "reported_std": xr.DataArray(r.reported_std, dims=dims, coords=coords),
                     "fisher": fisher,
                 }
-            ).expand_dims(scenario=[name])
+            )
+            .reindex(state=list(units), param=params, param_=params)
+            .expand_dims(scenario=[name])
         )
-    ds = xr.concat(parts, dim="scenario", join="outer")
+    ds = xr.concat(parts, dim="scenario", join="outer", coords="minimal")
+    ds = ds.assign_coords(state_units=("state", [units[n] for n in ds["state"].values]))
     # Fixed-width strings: the coordinate a netCDF or Zarr reader of any language reads.
     ds = ds.assign_coords(scenario=np.array([n for n, _ in results], dtype=str))
     descriptions = {
-        "bound_std": "posterior Cramer-Rao bound's std, sqrt of its mean variance over the trials (unit: state_units)",
+        "bound_std": "posterior Cramer-Rao bound's std: the recursion of the trials' mean information "
+        "(unit: state_units)",
+        "bound_std_per_trajectory": "sqrt of the mean over the trials of each trajectory's own linearised "
+        "recursion (unit: state_units)",
         "rms_error": "the filter's RMS error over the trials that did not fail (unit: state_units)",
         "reported_std": "the filter's reported std, sqrt of its mean variance over those trials (unit: state_units)",
         "fisher": "the measurements' Fisher information about the estimated parameters, joint states a nuisance, "
