@@ -110,11 +110,11 @@ def lay_augment(system: object, records: Collect) -> np.ndarray:
 
 def test_the_posterior_bound_of_one_trial_is_its_trajectorys() -> None:
     """One trial: the recursion of the mean information is the trajectory's own (the information form with
-    the mean Jacobian against the Joseph form per trial)."""
+    the mean Jacobian against the Joseph form per trial); several trials with their own truths: they differ."""
     one = ident.identify(_short("position_only", trials=1))
-    np.testing.assert_allclose(one.bound_std, one.bound_std_trajectories, rtol=1e-8)
+    np.testing.assert_allclose(one.bound_std_mean_information, one.bound_std, rtol=1e-8)
     many = ident.identify(_short("position_only", truth="sampled", trials=4))
-    assert not np.allclose(many.bound_std, many.bound_std_trajectories, rtol=1e-6)  # they differ with the truths
+    assert not np.allclose(many.bound_std_mean_information, many.bound_std, rtol=1e-6)  # they differ with the truths
 
 
 def test_a_failed_trial_is_left_out_of_the_filters_numbers(monkeypatch: pytest.MonkeyPatch) -> None:

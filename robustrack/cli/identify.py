@@ -178,7 +178,7 @@ def _write(
 
 def _table(rep: dict[str, Any]) -> Table:
     t = Table(title=f"{rep['scenario']}: {', '.join(rep['sensors'])} ({rep['trials']} trials, truth {rep['truth']})")
-    t.caption = "bound: the Cramer-Rao bound's std; RMS/bound: efficiency (1: efficient); rep/RMS: honesty"
+    t.caption = "bound: the linearised Cramer-Rao bound's std; RMS/bound: efficiency (1: efficient); rep/RMS: honesty"
     t.add_column("parameter", no_wrap=True)
     for col in ("t [s]", "bound", "RMS error", "reported", "RMS/bound", "rep/RMS"):
         t.add_column(col, justify="right")

@@ -5,9 +5,10 @@
 trajectory (central differences, robustrack.estimation.ekf: the same on numpy and JAX) and runs the bound's
 recursion (robustrack.estimation.bound) and the measurements' Fisher information. At a log-spaced set of
 records it keeps, per trial, the bound's variances, the filter's squared errors and its reported variances;
-the report reduces them over the trials that did not fail: the bound's std ``sqrt(mean B_ii)``, the RMS error
-and the reported std ``sqrt(mean P_ii)``, so that efficiency = RMS error / bound and honesty = reported std /
-RMS error. docs/identify.md.
+the report reduces them over the trials that did not fail: the bound's std ``sqrt(mean B_ii)`` (each trial's
+recursion linearised at its true state), the RMS error and the reported std ``sqrt(mean P_ii)``, so that
+efficiency = RMS error / bound and honesty = reported std / RMS error; beside them, one recursion of the trials'
+mean information. Neither is a strict lower bound for this nonlinear model (docs/identify.md).
 """
 
 from __future__ import annotations
@@ -115,8 +116,8 @@ class Identified:
     units: tuple[str, ...]  # of each state (UDUNITS)
     param_names: tuple[str, ...]
     times_s: np.ndarray
-    bound_std: np.ndarray  # the posterior bound: the recursion of the information averaged over the trials
-    bound_std_trajectories: np.ndarray  # sqrt of the mean over the trials of each trajectory's own recursion
+    bound_std: np.ndarray  # sqrt of the mean over the trials of each trajectory's own recursion (linearised at truth)
+    bound_std_mean_information: np.ndarray  # one recursion of the trials' mean information and mean Jacobian
     rms_error: np.ndarray
     reported_std: np.ndarray
     fisher: np.ndarray
@@ -167,8 +168,8 @@ def identify(
         units=tuple(_unit(n, lay.length_params) for n in lay.names),
         param_names=lay.params,
         times_s=keep[kept] * dt,
-        bound_std=np.sqrt(sink.stored_mean[kept]),
-        bound_std_trajectories=rms(sink.stored["bound"]),
+        bound_std=rms(sink.stored["bound"]),
+        bound_std_mean_information=np.sqrt(sink.stored_mean[kept]),
         rms_error=rms(sink.stored["err2"]),
         reported_std=rms(sink.stored["reported"]),
         fisher=fisher,
@@ -203,7 +204,7 @@ def report(r: Identified, scenario: Scenario, source: str, times_s: Sequence[flo
             "unit": r.units[i],
             "nominal": float(nominal),
             "bound_std": [float(v) for v in b],
-            "bound_std_per_trajectory": [float(v) for v in r.bound_std_trajectories[j, i]],
+            "bound_std_mean_information": [float(v) for v in r.bound_std_mean_information[j, i]],
             "rms_error": [float(v) for v in e],
             "reported_std": [float(v) for v in s],
             "efficiency": _ratio(e, b),
@@ -243,7 +244,7 @@ def dataset(results: Sequence[tuple[str, Identified]], attrs: dict[str, Any]) ->
             xr.Dataset(
                 {
                     "bound_std": xr.DataArray(r.bound_std, dims=dims, coords=coords),
-                    "bound_std_per_trajectory": xr.DataArray(r.bound_std_trajectories, dims=dims, coords=coords),
+                    "bound_std_mean_information": xr.DataArray(r.bound_std_mean_information, dims=dims, coords=coords),
                     "rms_error": xr.DataArray(r.rms_error, dims=dims, coords=coords),
                     "reported_std": xr.DataArray(r.reported_std, dims=dims, coords=coords),
                     "fisher": fisher,
@@ -257,10 +258,10 @@ def dataset(results: Sequence[tuple[str, Identified]], attrs: dict[str, Any]) ->
     # Fixed-width strings: the coordinate a netCDF or Zarr reader of any language reads.
     ds = ds.assign_coords(scenario=np.array([n for n, _ in results], dtype=str))
     descriptions = {
-        "bound_std": "posterior Cramer-Rao bound's std: the recursion of the trials' mean information "
+        "bound_std": "the linearised Cramer-Rao bound's std: sqrt of the mean over the trials that did not fail of "
+        "each trajectory's recursion with the Jacobians at its true state (unit: state_units)",
+        "bound_std_mean_information": "one recursion of all trials' mean information and mean Jacobian "
         "(unit: state_units)",
-        "bound_std_per_trajectory": "sqrt of the mean over the trials of each trajectory's own linearised "
-        "recursion (unit: state_units)",
         "rms_error": "the filter's RMS error over the trials that did not fail (unit: state_units)",
         "reported_std": "the filter's reported std, sqrt of its mean variance over those trials (unit: state_units)",
         "fisher": "the measurements' Fisher information about the estimated parameters, joint states a nuisance, "
