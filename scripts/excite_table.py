@@ -55,11 +55,12 @@ def run(sc: Scenario) -> dict[str, object]:
     m = res.metrics
     rel = {p: np.abs(m[f"param_error_final_{p}"]) / np.abs(conv.truth[:, i]) for i, p in enumerate(names)}
     return {
-        "t1": {p: float(np.median(t1[:, i])) for i, p in enumerate(names)},
-        "final_pct": {p: 100 * float(np.median(v)) for p, v in rel.items()},
-        "nees": float(np.median(m["nees_mean"])),
-        "torque": float(np.max(m["torque_max_Nm"])),
-        "tracking": float(np.median(m["tracking_error_final_m"])),
+        # Medians over the trials that did not fail (a failed trial's metrics are NaN; its count is a column).
+        "t1": {p: float(np.median(t1[res.failure == 0, i])) for i, p in enumerate(names)},
+        "final_pct": {p: 100 * float(np.nanmedian(v)) for p, v in rel.items()},
+        "nees": float(np.nanmedian(m["nees_mean"])),
+        "torque": float(np.nanmax(m["torque_max_Nm"])),
+        "tracking": float(np.nanmedian(m["tracking_error_final_m"])),
         "failed": int(np.sum(res.failure != 0)),
         "wall_s": wall,
     }
@@ -76,14 +77,15 @@ def main() -> None:
     ap.add_argument("--excite", type=float, default=20.0, help="T: the excitation's length [s]")
     ap.add_argument("--harmonics", type=int, default=2)
     ap.add_argument("--budget", type=int, default=30)
+    ap.add_argument("--groups", nargs="+", default=list(GROUPS), choices=GROUPS)
     a = ap.parse_args()
     d = excite.Design("D", a.excite, a.harmonics, None, a.budget)
     print(f"python scripts/excite_table.py --trials {a.trials} --duration {a.duration:g} --excite {a.excite:g} "
           f"--harmonics {a.harmonics} --budget {a.budget}\n")  # fmt: skip
     head = "| sensors | path | time to 1 % [s]: " + ", ".join(("a", "b", "d", "L1", "L2")) + " | final error [%] "
-    print(head + "| NEES mean | peak torque [N m] | tracking error after [m] |")
-    print("| --- | --- | --- | --- | --- | --- | --- |")
-    for group in GROUPS:
+    print(head + "| NEES mean | peak torque [N m] | tracking error after [m] | failed |")
+    print("| --- | --- | --- | --- | --- | --- | --- | --- |")
+    for group in a.groups:
         sc = load_scenario(ROOT / "configs" / f"{group}.yaml").with_overrides(
             simulation={"trials": a.trials, "duration_s": a.duration}
         )
@@ -94,7 +96,8 @@ def main() -> None:
             r = run(s)
             t1 = ", ".join(_t(v, a.duration) for v in r["t1"].values())  # type: ignore[attr-defined]
             fin = ", ".join(f"{v:.2g}" for v in r["final_pct"].values())  # type: ignore[attr-defined]
-            print(f"| {group} | {label} | {t1} | {fin} | {r['nees']:.3g} | {r['torque']:.3g} | {r['tracking']:.3g} |")
+            row = f"| {group} | {label} | {t1} | {fin} | {r['nees']:.3g} | {r['torque']:.3g} | {r['tracking']:.3g} "
+            print(row + f"| {r['failed']} of {a.trials} |")
         print(f"<!-- {group}: design {time.perf_counter() - t0:.0f} s, coefficients {np.round(best.x, 4).tolist()} -->")
 
 
