@@ -44,10 +44,11 @@ def identify_command(
     ] = "scenario",
     backend: Annotated[str, typer.Option(help="numpy (the reference) or jax")] = "numpy",
 ) -> None:
-    """The posterior Cramer-Rao bound of each scenario's estimated parameters beside the filter's error.
+    """The Cramer-Rao bound of each scenario's estimated parameters beside the filter's error.
 
-    Along the closed-loop trajectories of the trials 'robustrack run' draws: per estimated parameter and at
-    each report time, the bound's std, the filter's RMS error and its reported std (efficiency = RMS error /
+    Linearised on the closed-loop trajectories of the trials 'robustrack run' draws (Tichavsky et al.'s
+    recursion for additive Gaussian noise, the Jacobians at each trial's true state): per estimated parameter
+    and at each report time, the bound's std, the filter's RMS error and its reported std (efficiency = RMS error /
     bound, honesty = reported std / RMS error); and the measurements' Fisher information about the
     parameters (its rank, condition number and unobservable directions). docs/identify.md.
 

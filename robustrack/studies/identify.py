@@ -1,4 +1,4 @@
-"""How much a sensor set can learn about the arm: the posterior Cramer-Rao bound beside the filter's error.
+"""How much a sensor set can learn about the arm: the Cramer-Rao bound beside the filter's error.
 
 :func:`identify` runs a scenario's closed loop (the trials and truths ``robustrack run`` draws) with a
 :class:`BoundSink` that, chunk by chunk, evaluates the process and measurement Jacobians on each trial's true
