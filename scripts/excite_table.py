@@ -35,7 +35,7 @@ class Convergence:
         system = compose([sc])
         lay = system.layout
         self.p, self.tol = lay.p, tol
-        self.truth = lay.augment(np.zeros((system.trials, lay.n_joint_state)), system.trial.truth)[:, lay.p]
+        self.truth = lay.select_params(system.trial.truth)  # (T, k) the estimated parameters' truths
         self.last_bad = np.full(self.truth.shape, -1)
 
     def __call__(self, start: int, chunk: dict[str, np.ndarray]) -> None:

@@ -114,6 +114,18 @@ def load(scenario: Path | None) -> Scenario:
         raise  # unreachable
 
 
+def overridden(sc: Scenario, scenario: Path | None, **simulation: Any) -> Scenario:
+    """``sc`` with the command line's ``simulation`` fields that were given (None: not given)."""
+    overrides = {k: v for k, v in simulation.items() if v is not None}
+    if not overrides:
+        return sc
+    try:
+        return sc.with_overrides(simulation=overrides)
+    except ScenarioError as exc:
+        fail(str(exc).replace("<overrides>", f"{scenario or '<default>'} with command-line overrides"))
+        raise  # unreachable
+
+
 def guarded(work: Callable[[], T], message: Callable[[], str], grace_s: float = interrupt.GRACE_S) -> T:
     """Run a command's work so that signals stop it (robustrack.core.interrupt) and its errors get one line each.
 

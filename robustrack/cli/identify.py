@@ -9,8 +9,8 @@ from typing import Annotated, Any
 import typer
 from rich.table import Table
 
-from robustrack.cli.common import check_seed, emit, fail, fmt_number, guarded, load, run_progress, show
-from robustrack.config.scenario import Scenario, ScenarioError
+from robustrack.cli.common import check_seed, emit, fail, fmt_number, guarded, load, overridden, run_progress, show
+from robustrack.config.scenario import Scenario
 from robustrack.io import jsonout
 
 
@@ -61,7 +61,7 @@ def identify_command(
     _check_options(seed, backend, process_noise)
     paths: list[Path | None] = list(scenarios) if scenarios else [None]
     sim = {"duration_s": duration, "trials": trials, "seed": seed, "truth": truth}
-    loaded = [(p, _overridden(load(p), p, sim)) for p in paths]
+    loaded = [(p, _filter_scenario(p, sim)) for p in paths]
     at = _times(times, loaded)
     if out is not None:
         _check_out(out)
@@ -95,12 +95,9 @@ def _print(reports: list[dict[str, Any]], out: Path | None, json_out: bool) -> N
         emit(f"store: {out}\n")
 
 
-def _overridden(sc: Scenario, path: Path | None, given: dict[str, Any]) -> Scenario:
-    sim = {k: v for k, v in given.items() if v is not None}
-    try:
-        sc = sc.with_overrides(simulation=sim) if sim else sc
-    except ScenarioError as exc:
-        fail(str(exc).replace("<overrides>", f"{path or '<default>'} with command-line overrides"))
+def _filter_scenario(path: Path | None, given: dict[str, Any]) -> Scenario:
+    """The scenario at ``path`` with the command line's ``simulation`` fields; mode 'filter' only."""
+    sc = overridden(load(path), path, **given)
     if sc.mode != "filter":
         fail(f"{path or '<default>'}: mode 'perfect' runs no filter: nothing to bound (give mode 'filter')")
     return sc

@@ -15,11 +15,12 @@ from robustrack.cli.common import (
     fail,
     guarded,
     load,
+    overridden,
     run_progress,
     show,
     summary_table,
 )
-from robustrack.config.scenario import Scenario, ScenarioError
+from robustrack.config.scenario import Scenario
 from robustrack.core import interrupt
 from robustrack.io import jsonout, outnames
 
@@ -60,7 +61,7 @@ def run(
     """
     _check_backend(backend, workers)
     check_seed(seed)
-    sc = _overridden(load(scenario), scenario, duration_s=duration, trials=trials, seed=seed, log_every=log_every)
+    sc = overridden(load(scenario), scenario, duration_s=duration, trials=trials, seed=seed, log_every=log_every)
     log_path = None if no_log else (out or outnames.log_path(scenario))
     report = _execute(sc, scenario, log_path, backend, workers)
     if json_out:
@@ -81,18 +82,6 @@ def _check_backend(backend: str, workers: int | None) -> None:
         fail("--workers is a numpy option; the JAX backend splits the trials over its devices itself")
     if backend == "jax" and importlib.util.find_spec("jax") is None:  # not imported: XLA flags come first
         fail("--backend jax needs JAX: pip install 'robustrack[jax]'")
-
-
-def _overridden(sc: Scenario, scenario: Path | None, **simulation: Any) -> Scenario:
-    """``sc`` with the command line's ``simulation`` fields that were given (None: not given)."""
-    overrides = {k: v for k, v in simulation.items() if v is not None}
-    if not overrides:
-        return sc
-    try:
-        return sc.with_overrides(simulation=overrides)
-    except ScenarioError as exc:
-        fail(str(exc).replace("<overrides>", f"{scenario or '<default>'} with command-line overrides"))
-        raise  # unreachable
 
 
 def _execute(
