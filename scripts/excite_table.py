@@ -7,7 +7,7 @@ stays below 1 % of its true value (median over trials; '> duration' when it neve
 task afterwards (the run's last 10 %, after the excitation has ended). Prints the Markdown table of
 docs/identify.md.
 
-    python scripts/excite_table.py                      # 20 trials x 100 s, T = 20 s (about 15 min on 2 cores)
+    python scripts/excite_table.py                      # 20 trials x 100 s, T = 20 s (about 40 min on 2 cores)
     python scripts/excite_table.py --trials 4 --duration 40 --budget 10
 """
 
@@ -77,11 +77,12 @@ def main() -> None:
     ap.add_argument("--excite", type=float, default=20.0, help="T: the excitation's length [s]")
     ap.add_argument("--harmonics", type=int, default=2)
     ap.add_argument("--budget", type=int, default=30)
+    ap.add_argument("--design-trials", type=int, default=4, help="the trials each candidate is scored on")
     ap.add_argument("--groups", nargs="+", default=list(GROUPS), choices=GROUPS)
     a = ap.parse_args()
     d = excite.Design("D", a.excite, a.harmonics, None, a.budget)
     print(f"python scripts/excite_table.py --trials {a.trials} --duration {a.duration:g} --excite {a.excite:g} "
-          f"--harmonics {a.harmonics} --budget {a.budget}\n")  # fmt: skip
+          f"--harmonics {a.harmonics} --budget {a.budget} --design-trials {a.design_trials}\n")  # fmt: skip
     head = "| sensors | path | time to 1 % [s]: " + ", ".join(("a", "b", "d", "L1", "L2")) + " | final error [%] "
     print(head + "| NEES mean | peak torque [N m] | tracking error after [m] | failed |")
     print("| --- | --- | --- | --- | --- | --- | --- | --- |")
@@ -90,7 +91,7 @@ def main() -> None:
             simulation={"trials": a.trials, "duration_s": a.duration}
         )
         t0 = time.perf_counter()
-        _, best, _ = excite.design(sc.with_overrides(simulation={"trials": 1}), d, excite.Limits())
+        _, best, _ = excite.design(sc.with_overrides(simulation={"trials": a.design_trials}), d, excite.Limits())
         designed = excite.with_harmonics(sc, best.x, d, duration_s=a.duration)
         for label, s in (("paper's", sc), ("designed", designed)):
             r = run(s)

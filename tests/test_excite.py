@@ -71,6 +71,8 @@ def test_the_design_file_replays_the_designed_trajectory(tmp_path: Path) -> None
         "3",
         "--budget",
         "5",
+        "--trials",
+        "2",
         "--out",
         str(out),
         "--json",
@@ -81,7 +83,8 @@ def test_the_design_file_replays_the_designed_trajectory(tmp_path: Path) -> None
     assert out.read_text().startswith("# robustrack excite: criterion D at T = 1 s")
     design = load_scenario(out)
     assert design.reference.kind == "fourier" and design.simulation.duration_s == Scenario().simulation.duration_s
-    # Its first T seconds are the trajectory the search scored: the same peaks and bound.
+    assert design.simulation.trials == 2  # scored on two trials: the peaks their largest, the bound their mean
+    # Its first T seconds are the trajectories the search scored: the same peaks and bound.
     first = design.with_overrides(simulation={"duration_s": 1.0})
     records = Collect()
     simulate.run(first, [records])
@@ -109,6 +112,7 @@ def test_the_design_file_replays_the_designed_trajectory(tmp_path: Path) -> None
         (["--duration", "0"], "--duration: give a positive finite number", 2),
         (["--duration", "1.005"], "--duration", 2),
         (["configs/perfect.yaml"], "mode 'perfect' runs no filter", 2),
+        (["--trials", "0"], "simulation.trials", 2),
         (["--duration", "0.5", "--budget", "2", "--max-torque", "0.05"], "no path within the limits", 1),
     ],
 )

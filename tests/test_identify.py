@@ -175,6 +175,14 @@ def test_identify_cli_prints_json_and_writes_a_store_with_the_same_numbers(tmp_p
     assert res.exit_code == 2 and "is not a robustrack study store" in res.output
 
 
+def test_identify_filter_option_bounds_each_estimator_in_the_loop() -> None:
+    """--filter replaces filter.kind: the EKF's reported std is its own, not the UKF's, and the report says which."""
+    args = ["identify", "--duration", "0.3", "--trials", "1", "--times", "0.3", "--json"]
+    ukf, ekf = (json.loads(cli.invoke(app, [*args, "--filter", k]).output)[0] for k in ("ukf", "ekf"))
+    assert (ukf["filter"], ekf["filter"]) == ("ukf", "ekf")
+    assert ekf["params"]["a"]["reported_std"] != ukf["params"]["a"]["reported_std"]
+
+
 @pytest.mark.parametrize(
     ("args", "message"),
     [
@@ -183,6 +191,7 @@ def test_identify_cli_prints_json_and_writes_a_store_with_the_same_numbers(tmp_p
         (["--times", "1,x"], "--times: give times in seconds separated by commas"),
         (["--backend", "gpu"], "--backend: 'gpu' is not one of numpy, jax"),
         (["--process-noise", "some"], "--process-noise: 'some' is not one of scenario, none"),
+        (["--filter", "kf"], "--filter: 'kf' is not one of ukf, srukf, ekf"),
         (["--trials", "0"], "simulation.trials"),
         (["--truth", "random"], "simulation.truth: 'random' is not a valid choice (known: fixed, sampled)"),
     ],

@@ -63,8 +63,8 @@ EXCITE = PathParams(
 
 
 def test_an_exciting_path_has_its_derivatives_through_the_window() -> None:
-    """The harmonics and their window (flat, a half cosine over one base period before excite_s, then 0) against
-    finite differences, on a grid through the taper and its ends."""
+    """The harmonics and their window (flat, a quintic smoothstep over one base period before excite_s, then 0)
+    against finite differences, on a grid through the taper and its ends."""
     t = np.concatenate([np.linspace(0.0, 30.0, 301), [20.0 - 2 * np.pi / 0.8, 20.0]]) + 1e-3
     h = 1e-5
     z, dz, ddz = task_reference(t, EXCITE, "pose")
@@ -73,6 +73,19 @@ def test_an_exciting_path_has_its_derivatives_through_the_window() -> None:
     np.testing.assert_allclose(dz, (zp - zm) / (2 * h), atol=1e-7)
     np.testing.assert_allclose(ddz, (dzp - dzm) / (2 * h), atol=1e-6)
     np.testing.assert_allclose(np.linalg.norm(z[:, :2], axis=-1), radius(t, EXCITE), atol=1e-15)
+
+
+def test_an_exciting_paths_acceleration_is_continuous_at_the_tapers_ends() -> None:
+    """At a rate whose periods do not end on the taper's ends the harmonics are not 0 there: a window whose own
+    acceleration jumps (a half cosine: by pi^2 / (2 tau^2) times the harmonics) steps the reference's."""
+    start = 20.0 - 2 * np.pi / 0.8
+    for at in (start, 20.0):
+        before, after = (
+            task_reference(np.array([at - 1e-7]), EXCITE, "pose"),
+            task_reference(np.array([at + 1e-7]), EXCITE, "pose"),
+        )
+        np.testing.assert_allclose(after[2], before[2], atol=1e-5)
+    assert abs(harmonics(np.array([start]), EXCITE, EXCITE.r_harmonics)[0][0]) > 0.02  # what a jump would scale
 
 
 def test_an_exciting_path_starts_and_ends_on_the_papers() -> None:

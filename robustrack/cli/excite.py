@@ -2,14 +2,23 @@
 
 from __future__ import annotations
 
-import os
 from pathlib import Path
 from typing import Annotated, Any
 
 import typer
 from rich.table import Table
 
-from robustrack.cli.common import EXIT_FAILED, emit, fail, fmt_number, guarded, load, progress_bar, show
+from robustrack.cli.common import (
+    EXIT_FAILED,
+    emit,
+    fail,
+    fmt_number,
+    guarded,
+    load,
+    overridden,
+    progress_bar,
+    show,
+)
 from robustrack.config.scenario import Scenario, ScenarioError
 from robustrack.io import jsonout
 from robustrack.io.outnames import study_path
@@ -34,6 +43,13 @@ def excite_command(
         int,
         typer.Option(min=1, max=10_000, help="closed-loop evaluations of the search (at least the coefficients + 2)"),
     ] = 60,
+    trials: Annotated[
+        int | None,
+        typer.Option(
+            help="override simulation.trials: the trials each candidate is scored on (the peak torque and rate"
+            " are their largest, the criterion is that of their mean bound)"
+        ),
+    ] = None,
     out: Annotated[
         Path | None, typer.Option(help="the design scenario [default: results/<scenario>_excite.yaml]")
     ] = None,
@@ -53,7 +69,7 @@ def excite_command(
     """
     from robustrack.studies import excite
 
-    sc = load(scenario)
+    sc = overridden(load(scenario), scenario, trials=trials)
     d, limits = _settings(sc, criterion, duration, harmonics, rate, budget, max_torque, max_rate)
     path = out or (study_path(scenario, "_excite.yaml") if scenario is not None else Path("results/paper_excite.yaml"))
     _check_out(path)
@@ -98,16 +114,12 @@ def _settings(
     return Design(criterion, duration, harmonics, rate, budget), Limits(max_torque, max_rate)
 
 
-def _is_design(path: Path) -> bool:
-    with open(path, "rb") as f:
-        return f.read(len(HEADER)).decode("utf-8", "replace") == HEADER
-
-
 def _check_out(path: Path) -> None:
-    from robustrack.io.outpath import OutputError, check
+    from robustrack.io import scenario_file
+    from robustrack.io.outpath import OutputError
 
     try:
-        check(path, _is_design, "excite design")
+        scenario_file.check(path, HEADER, "excite design")
     except OutputError as exc:
         fail(str(exc))
 
@@ -129,19 +141,13 @@ def _search(sc: Scenario, d: Any, limits: Any) -> Any:
 
 
 def _write(path: Path, design: Scenario, d: Any, best: Any) -> None:
-    from robustrack.io.outpath import claim
+    from robustrack.io import scenario_file
 
-    text = f"{HEADER} criterion {d.criterion} at T = {d.duration_s:g} s, value {best.value:.6g}\n" + design.to_yaml()
-
-    def work() -> None:
-        with claim(path, _is_design, "excite design") as c:
-            with open(c.partial, "w", encoding="utf-8") as f:
-                f.write(text)
-                f.flush()
-                os.fsync(f.fileno())
-            c.commit()
-
-    guarded(work, lambda: "interrupted: no design written")
+    line = f"criterion {d.criterion} at T = {d.duration_s:g} s, value {best.value:.6g}"
+    guarded(
+        lambda: scenario_file.write(path, HEADER, line, design.to_yaml(), "excite design"),
+        lambda: "interrupted: no design written",
+    )
 
 
 def _report(sc: Scenario, paper: Any, best: Any, evaluations: list[Any], d: Any, limits: Any, path: Path) -> dict:

@@ -42,6 +42,10 @@ def identify_command(
             "walk) or 'none' (the plant as simulated: deterministic, constant parameters)"
         ),
     ] = "scenario",
+    filter_kind: Annotated[
+        str | None,
+        typer.Option("--filter", help="override filter.kind: ukf, srukf or ekf (each estimator against one bound)"),
+    ] = None,
     backend: Annotated[str, typer.Option(help="numpy (the reference) or jax")] = "numpy",
 ) -> None:
     """The Cramer-Rao bound of each scenario's estimated parameters beside the filter's error.
@@ -56,28 +60,38 @@ def identify_command(
 
       robustrack identify configs/both_sensors.yaml configs/joint_only.yaml configs/position_only.yaml
 
-      robustrack identify configs/both_sensors.yaml --trials 50 --truth sampled --json
+      robustrack identify configs/both_sensors.yaml --trials 50 --truth sampled --json --filter ekf
     """
-    _check_options(seed, backend, process_noise)
+    _check_options(seed, backend, process_noise, filter_kind)
     paths: list[Path | None] = list(scenarios) if scenarios else [None]
     sim = {"duration_s": duration, "trials": trials, "seed": seed, "truth": truth}
-    loaded = [(p, _filter_scenario(p, sim)) for p in paths]
+    loaded = [(p, _filter_scenario(p, sim, filter_kind)) for p in paths]
     at = _times(times, loaded)
     if out is not None:
         _check_out(out)
+    reports, results = _identify_all(loaded, at, backend, process_noise)
+    if out is not None:
+        _write(out, results, loaded, {"backend": backend, "process_noise": process_noise})
+    _print(reports, out, json_out)
+
+
+def _identify_all(
+    loaded: list[tuple[Path | None, Scenario]], at: dict[str, tuple[float, ...]], backend: str, process_noise: str
+) -> tuple[list[dict[str, Any]], list[tuple[str, Any]]]:
+    """Each scenario's report and result, in the given order."""
     reports, results = [], []
     for path, sc in loaded:
         name = str(path) if path is not None else "<default>"
         r = _run(sc, path, at[name], backend, process_noise)
         results.append((name, r))
         reports.append({**_report(r, sc, name, at[name]), "process_noise": process_noise})
-    if out is not None:
-        _write(out, results, loaded, {"backend": backend, "process_noise": process_noise})
-    _print(reports, out, json_out)
+    return reports, results
 
 
-def _check_options(seed: int | None, backend: str, process_noise: str) -> None:
+def _check_options(seed: int | None, backend: str, process_noise: str, filter_kind: str | None) -> None:
     check_seed(seed)
+    if filter_kind not in (None, "ukf", "srukf", "ekf"):
+        fail(f"--filter: '{filter_kind}' is not one of ukf, srukf, ekf")
     if backend not in ("numpy", "jax"):
         fail(f"--backend: '{backend}' is not one of numpy, jax")
     if process_noise not in ("scenario", "none"):
@@ -95,12 +109,12 @@ def _print(reports: list[dict[str, Any]], out: Path | None, json_out: bool) -> N
         emit(f"store: {out}\n")
 
 
-def _filter_scenario(path: Path | None, given: dict[str, Any]) -> Scenario:
-    """The scenario at ``path`` with the command line's ``simulation`` fields; mode 'filter' only."""
+def _filter_scenario(path: Path | None, given: dict[str, Any], kind: str | None) -> Scenario:
+    """The scenario at ``path`` with the command line's ``simulation`` fields and filter; mode 'filter' only."""
     sc = overridden(load(path), path, **given)
     if sc.mode != "filter":
         fail(f"{path or '<default>'}: mode 'perfect' runs no filter: nothing to bound (give mode 'filter')")
-    return sc
+    return sc if kind is None else sc.with_overrides(filter={"kind": kind})
 
 
 def _times(text: str | None, loaded: list[tuple[Path | None, Scenario]]) -> dict[str, tuple[float, ...]]:
@@ -175,7 +189,10 @@ def _write(
 
 
 def _table(rep: dict[str, Any]) -> Table:
-    t = Table(title=f"{rep['scenario']}: {', '.join(rep['sensors'])} ({rep['trials']} trials, truth {rep['truth']})")
+    t = Table(
+        title=f"{rep['scenario']}: {', '.join(rep['sensors'])}, {rep['filter']} ({rep['trials']} trials, truth"
+        f" {rep['truth']})"
+    )
     t.caption = "bound: the linearised Cramer-Rao bound's std; RMS/bound: efficiency (1: efficient); rep/RMS: honesty"
     t.add_column("parameter", no_wrap=True)
     for col in ("t [s]", "bound", "RMS error", "reported", "RMS/bound", "rep/RMS"):

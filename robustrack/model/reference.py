@@ -47,17 +47,16 @@ class PathParams:
 
 
 def _window(t: Array, p: PathParams) -> tuple[Array, Array, Array]:
-    """``(w, w', w'')`` of the excitation's window: 1, then a half cosine to 0 over ``tau`` before ``excite_s``."""
+    """``(w, w', w'')`` of the excitation's window: 1, then a quintic smoothstep to 0 over ``tau`` before
+    ``excite_s``; its rate and acceleration vanish at both ends, so the reference's acceleration is continuous."""
     xp = namespace(t)
     # Array maths, not Python's min: the JAX driver traces the path's numbers.
     tau = xp.minimum(0.0 * t + p.excite_s, 0.0 * t + 2.0 * math.pi / p.harmonics_rate)
     start = p.excite_s - tau
     s = xp.clip((t - start) / tau, 0.0, 1.0)
-    taper = (t > start) & (t < p.excite_s)
-    a = math.pi / tau
-    w = 0.5 * (1.0 + xp.cos(math.pi * s))
-    dw = xp.where(taper, -0.5 * a * xp.sin(math.pi * s), 0.0 * t)
-    ddw = xp.where(taper, -0.5 * a * a * xp.cos(math.pi * s), 0.0 * t)
+    w = 1.0 - s * s * s * (10.0 - 15.0 * s + 6.0 * s * s)
+    dw = -30.0 * s * s * (1.0 - s) * (1.0 - s) / tau
+    ddw = -60.0 * s * (1.0 - s) * (1.0 - 2.0 * s) / (tau * tau)
     return w, dw, ddw
 
 
