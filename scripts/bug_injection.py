@@ -633,8 +633,8 @@ BUGS = [
     ),
     Bug(
         "robustrack/model/reference.py",
-        "dw = xp.where(taper, -0.5 * a * xp.sin(math.pi * s), 0.0 * t)",
-        "dw = xp.where(taper, 0.5 * a * xp.sin(math.pi * s), 0.0 * t)",
+        "dw = -30.0 * s * s * (1.0 - s) * (1.0 - s) / tau",
+        "dw = 30.0 * s * s * (1.0 - s) * (1.0 - s) / tau",
         "the exciting path's window with the wrong sign in its rate: the reference's velocity off in the taper",
     ),
     Bug(
@@ -642,6 +642,30 @@ BUGS = [
         "fits = peaks.torque <= limits.torque_Nm and peaks.rate <= limits.rate_rad_s",
         "fits = peaks.rate <= limits.rate_rad_s",
         "excite ignores the torque limit",
+    ),
+    Bug(
+        "robustrack/model/reference.py",
+        "ddw = -60.0 * s * (1.0 - s) * (1.0 - 2.0 * s) / (tau * tau)",
+        "ddw = -60.0 * s * (1.0 - s) * (2.0 * s - 1.0) / (tau * tau)",
+        "the exciting path's window with the wrong sign in its acceleration: the reference's acceleration off",
+    ),
+    Bug(
+        "robustrack/studies/calibrate.py",
+        "low, high = (mid, high) if mid.nees > target else (low, mid)",
+        "low, high = (low, mid) if mid.nees > target else (mid, high)",
+        "calibrate bisects away from the crossing: the walk it writes is not the consistent one",
+    ),
+    Bug(
+        "robustrack/cli/identify.py",
+        'return sc if kind is None else sc.with_overrides(filter={"kind": kind})',
+        "return sc",
+        "identify --filter ignored: every estimator reported as the scenario's",
+    ),
+    Bug(
+        "robustrack/cli/excite.py",
+        "sc = overridden(load(scenario), scenario, trials=trials)",
+        "sc = load(scenario)",
+        "excite --trials ignored: the design scored on the scenario's one trial",
     ),
 ]
 

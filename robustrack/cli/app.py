@@ -18,7 +18,19 @@ from typing import Annotated, Any
 import typer
 
 from robustrack import __version__
-from robustrack.cli import config, excite, identify, plot, reproduce, run, sensitivity, sweep, synth_gain, worst_case
+from robustrack.cli import (
+    calibrate,
+    config,
+    excite,
+    identify,
+    plot,
+    reproduce,
+    run,
+    sensitivity,
+    sweep,
+    synth_gain,
+    worst_case,
+)
 from robustrack.cli.common import emit, err_console, fail
 from robustrack.core import interrupt
 from robustrack.io.outpath import printable
@@ -74,6 +86,7 @@ app.command("sensitivity")(sensitivity.sensitivity_command)
 app.command("worst-case")(worst_case.worst_case_command)
 app.command("identify")(identify.identify_command)
 app.command("excite")(excite.excite_command)
+app.command("calibrate")(calibrate.calibrate_command)
 config_app.command("show")(config.config_show)
 config_app.command("schema")(config.config_schema)
 

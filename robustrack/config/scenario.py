@@ -703,6 +703,10 @@ class Arm(_Model):
         replaced = ("param_noise_var", "estimated_params")
         return out | {"filter": {k: v for k, v in data["filter"].items() if k not in replaced}}
 
+    def walk(self, variances: dict[str, float]) -> dict[str, Any]:
+        """The overrides that set the parameters' random-walk ``variances`` per step, by name."""
+        return {"arm": {"param_noise_var": variances}}
+
     @model_validator(mode="after")
     def _sizes(self) -> Arm:
         n, names, out = self.n, self.names(), []
@@ -835,7 +839,7 @@ class ArmSpec:
 @dataclass(frozen=True)
 class PaperForm:
     """The paper's form of the file: the arm is the ``plant`` and ``prior`` sections (Tables 2 and 5), with the
-    filter's ``param_noise_var`` and ``estimated_params``. The same three methods as :class:`Arm`, so that no
+    filter's ``param_noise_var`` and ``estimated_params``. The same methods as :class:`Arm`, so that no
     caller tells the two forms apart (:attr:`Scenario.arm_form`)."""
 
     def spec(self, sc: Scenario) -> ArmSpec:
@@ -846,6 +850,9 @@ class PaperForm:
 
     def shown(self, data: dict[str, Any]) -> dict[str, Any]:
         return data
+
+    def walk(self, variances: dict[str, float]) -> dict[str, Any]:
+        return {"filter": {"param_noise_var": variances}}
 
 
 PAPER_FORM = PaperForm()
@@ -1244,6 +1251,11 @@ class Scenario(_Model):
     def param_noise_var(self) -> np.ndarray:
         """Random-walk variance per step of every model parameter (n_model,)."""
         return np.asarray(self.spec().noise_var, dtype=float)
+
+    def with_param_noise(self, variances: np.ndarray) -> Scenario:
+        """A copy whose model parameters' random-walk variances per step are ``variances`` (n_model,)."""
+        names = self.spec().names
+        return self.with_overrides(**self.arm_form.walk(dict(zip(names, map(float, variances), strict=True))))
 
     def initial_state(self) -> np.ndarray:
         """True initial plant state ``[q, w]`` (2n,) [rad, rad/s]."""
