@@ -77,10 +77,25 @@ def test_an_override_replaces_a_table_whole_and_refuses_what_contradicts_itself(
     assert q0 == [0.0, 1.0]  # the caller's list is not changed
 
 
-@pytest.mark.parametrize("name", sorted(p.name for p in (ROOT / "configs").glob("*.yaml")))
+@pytest.mark.parametrize(
+    "name",
+    sorted(
+        str(p.relative_to(ROOT / "configs"))
+        for p in [*(ROOT / "configs").glob("*.yaml"), *(ROOT / "configs" / "identify").glob("*.yaml")]
+    ),
+)
 def test_config_files_load_and_round_trip(name: str) -> None:
     sc = load_scenario(ROOT / "configs" / name)
     assert Scenario.model_validate(yaml.safe_load(sc.to_yaml())) == sc
+
+
+def test_the_3_link_sensor_groups_are_three_link_yaml_with_one_sensor_off() -> None:
+    """configs/identify's files are the 3-link arm of three_link.yaml with one sensor disabled, nothing else."""
+    base = load_scenario(ROOT / "configs" / "three_link.yaml")
+    for off in ("position", "joint"):
+        name = {"position": "joint_only", "joint": "position_only"}[off]
+        sc = load_scenario(ROOT / "configs" / "identify" / f"three_link_{name}.yaml")
+        assert sc == base.with_overrides(sensors={off: {"enabled": False}})
 
 
 BAD = {

@@ -160,6 +160,7 @@ def test_identify_cli_prints_json_and_writes_a_store_with_the_same_numbers(tmp_p
     assert res.exit_code == 0, res.output
     reps = json.loads(res.output)
     assert [r["sensors"] for r in reps] == [["joint", "position"], ["joint"]]
+    assert all(0 < r["bound_s"] < r["wall_time_s"] for r in reps)  # the bound's share of the run's time
     ds = xr.open_zarr(out)
     assert ds.attrs["robustrack_study"] == "identify" and list(ds["scenario"].values) == files
     for rep in reps:

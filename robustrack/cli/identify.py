@@ -105,6 +105,7 @@ def _print(reports: list[dict[str, Any]], out: Path | None, json_out: bool) -> N
     for rep in reports:
         show(_table(rep))
         emit(_fisher_line(rep["fisher"]) + "\n")
+        emit(f"time: {rep['wall_time_s']:.3g} s, of which the bound {rep['bound_s']:.3g} s\n")
     if out is not None:
         emit(f"store: {out}\n")
 

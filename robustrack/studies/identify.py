@@ -13,6 +13,7 @@ mean information. Neither is a strict lower bound for this nonlinear model (docs
 
 from __future__ import annotations
 
+import time
 from collections.abc import Sequence
 from dataclasses import dataclass
 from typing import TYPE_CHECKING, Any
@@ -63,8 +64,14 @@ class BoundSink:
         P0 = np.asarray(tr.P0, dtype=float)
         self.Bbar = P0 if P0.ndim == 2 else P0.mean(axis=0)
         self.stored_mean = np.full((len(keep), n), np.nan)
+        self.seconds = 0.0
 
     def __call__(self, start: int, chunk: dict[str, np.ndarray]) -> None:
+        t0 = time.perf_counter()
+        self._chunk(start, chunk)
+        self.seconds += time.perf_counter() - t0  # the bound's own cost, apart from the loop it accompanies
+
+    def _chunk(self, start: int, chunk: dict[str, np.ndarray]) -> None:
         p, lay = self.system.params, self.system.layout
         truth = np.broadcast_to(self.system.trial.truth, (*chunk["q"].shape[:2], self.system.trial.truth.shape[-1]))
         z = lay.augment(np.concatenate([chunk["q"], chunk["w"]], axis=-1), truth)  # (S, T, n) true states
@@ -123,6 +130,8 @@ class Identified:
     fisher: np.ndarray
     nominal: np.ndarray
     ok: np.ndarray
+    wall_s: float = 0.0  # the whole run, the bound's sink included [s]
+    bound_s: float = 0.0  # of which the bound's [s]
 
 
 def default_times(duration_s: float) -> tuple[float, ...]:
@@ -175,6 +184,8 @@ def identify(
         fisher=fisher,
         nominal=nominal,
         ok=ok,
+        wall_s=result.wall_time_s,
+        bound_s=sink.seconds,
     )
 
 
@@ -220,6 +231,9 @@ def report(r: Identified, scenario: Scenario, source: str, times_s: Sequence[flo
         "trials": int(r.ok.size),
         "trials_failed": int((~r.ok).sum()),
         "times_s": [float(v) for v in r.times_s[j]],
+        # The bound's cost beside the closed loop's (the rest of the wall time, JAX's compilation included).
+        "wall_time_s": r.wall_s,
+        "bound_s": r.bound_s,
         "params": params,
         "fisher": fisher,
     }
