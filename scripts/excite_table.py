@@ -63,7 +63,17 @@ def run(sc: Scenario) -> dict[str, object]:
         "tracking": float(np.nanmedian(m["tracking_error_final_m"])),
         "failed": int(np.sum(res.failure != 0)),
         "wall_s": wall,
+        "t1_trials": t1,  # (T, k): each trial's time to 1 %, for the paired comparison
     }
+
+
+def _paired(paper: np.ndarray, designed: np.ndarray) -> str:
+    """Trial by trial (the same seeds): in how many trials each parameter's time to 1 % is shorter on the designed
+    path, and the median of the differences [s]."""
+    faster = np.sum(designed < paper, axis=0).tolist()
+    with np.errstate(invalid="ignore"):  # inf - inf: never on either path
+        diff = np.nan_to_num(np.median(designed - paper, axis=0), nan=0.0)
+    return f"designed faster in {faster} of {len(paper)} trials, median difference {np.round(diff, 3).tolist()} s"
 
 
 def _t(v: float, duration: float) -> str:
@@ -93,13 +103,16 @@ def main() -> None:
         t0 = time.perf_counter()
         _, best, _ = excite.design(sc.with_overrides(simulation={"trials": a.design_trials}), d, excite.Limits())
         designed = excite.with_harmonics(sc, best.x, d, duration_s=a.duration)
+        rows = []
         for label, s in (("paper's", sc), ("designed", designed)):
             r = run(s)
+            rows.append(r["t1_trials"])
             t1 = ", ".join(_t(v, a.duration) for v in r["t1"].values())  # type: ignore[attr-defined]
             fin = ", ".join(f"{v:.2g}" for v in r["final_pct"].values())  # type: ignore[attr-defined]
             row = f"| {group} | {label} | {t1} | {fin} | {r['nees']:.3g} | {r['torque']:.3g} | {r['tracking']:.3g} "
             print(row + f"| {r['failed']} of {a.trials} |")
         print(f"<!-- {group}: design {time.perf_counter() - t0:.0f} s, coefficients {np.round(best.x, 4).tolist()} -->")
+        print(f"<!-- {group}: paired, {_paired(rows[0], rows[1])} -->")
 
 
 if __name__ == "__main__":
