@@ -651,13 +651,13 @@ BUGS = [
     ),
     Bug(
         "robustrack/studies/calibrate.py",
-        "low, high = (mid, high) if mid.nees > target else (low, mid)",
-        "low, high = (low, mid) if mid.nees > target else (mid, high)",
+        "low, high = (mid, high) if _too_little(mid, target) else (low, mid)",
+        "low, high = (low, mid) if _too_little(mid, target) else (mid, high)",
         "calibrate bisects away from the crossing: the walk it writes is not the consistent one",
     ),
     Bug(
         "robustrack/cli/identify.py",
-        'return sc if kind is None else sc.with_overrides(filter={"kind": kind})',
+        'return sc.with_overrides(filter={"kind": kind})',
         "return sc",
         "identify --filter ignored: every estimator reported as the scenario's",
     ),
@@ -666,6 +666,12 @@ BUGS = [
         "sc = overridden(load(scenario), scenario, trials=trials)",
         "sc = load(scenario)",
         "excite --trials ignored: the design scored on the scenario's one trial",
+    ),
+    Bug(
+        "robustrack/studies/calibrate.py",
+        "return min(finite, key=lambda p: (not _inside(p, band), abs(p.nees - target)))",
+        "return min(finite, key=lambda p: abs(math.log(p.nees / target)))",
+        "calibrate keeps the run nearest the target in ratio, outside the skewed band, over one inside it",
     ),
 ]
 

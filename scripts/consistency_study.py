@@ -60,7 +60,7 @@ def measure(sc: Scenario, truth: Callable[[Scenario], np.ndarray] | None, backen
     status = result.status(sc.simulation.dt_s)
     run = acc.run_level()
     per_trial = acc.per_trial(status, result.records_run)
-    first = round(1.0 / (sc.simulation.dt_s * sc.simulation.log_every))
+    first = round(1.0 / sc.simulation.dt_s)  # sinks receive every step, whatever log_every
     track = [m["tracking_error_final_m"] for m in per_trial if m["tracking_error_final_m"] is not None]
     return {
         "nees": run["nees_mean"],
@@ -87,7 +87,7 @@ def variants(base: Scenario) -> list[tuple[str, Scenario, Callable[[Scenario], n
     fixed = sampled.with_overrides(prior=true_rates)
     wide = sampled.with_overrides(prior={"w_std_rad_s": [0.03, 0.03]})
 
-    def walk(var: float) -> dict:
+    def walk(var: float) -> dict[str, dict[str, float]]:
         return {"param_noise_var": dict.fromkeys(("a", "b", "d", "L1", "L2"), var)}
 
     return [

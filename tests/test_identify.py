@@ -184,6 +184,14 @@ def test_identify_filter_option_bounds_each_estimator_in_the_loop() -> None:
     assert ekf["params"]["a"]["reported_std"] != ukf["params"]["a"]["reported_std"]
 
 
+def test_a_filter_the_scenario_cannot_take_is_one_line(tmp_path: Path) -> None:
+    """--filter ekf on a scenario with the UKF's propagated sigma points: the scenario's own message, exit 2."""
+    sc = tmp_path / "propagated.yaml"
+    sc.write_text("filter: {update_sigma_points: propagated}\n")
+    res = cli.invoke(app, ["identify", str(sc), "--filter", "ekf", "--duration", "0.1"])
+    assert res.exit_code == 2 and f"{sc} with --filter ekf: filter.update_sigma_points" in res.output
+
+
 @pytest.mark.parametrize(
     ("args", "message"),
     [

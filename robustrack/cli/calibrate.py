@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import math
 from pathlib import Path
-from typing import Annotated, Any
+from typing import TYPE_CHECKING, Annotated, Any
 
 import typer
 from rich.table import Table
@@ -24,6 +24,10 @@ from robustrack.cli.common import (
 from robustrack.config.scenario import Scenario
 from robustrack.io import jsonout
 from robustrack.io.outnames import study_path
+
+if TYPE_CHECKING:  # the study's modules load numpy and the loop: only when the command runs
+    from robustrack.io.outpath import Claim
+    from robustrack.studies.calibrate import Calibration, Point
 
 #: The first line of a calibrated scenario: what robustrack replaces at --out (nothing else).
 HEADER = "# robustrack calibrate:"
@@ -49,9 +53,9 @@ def calibrate_command(
 
     Each trial's true parameters are drawn from the filter's prior (or the scenario's uncertainty box:
     simulation.truth 'sampled'); the search runs the closed loop at walk variances decades apart, then bisects,
-    and writes the scenario with the consistent walk (its truth setting as given). Prints the NEES, the steps in
-    band and the tracking error for the given walk and the calibrated one. Exit 1 when no walk puts the NEES in
-    its band. docs/filter.md.
+    and writes the scenario with the consistent walk and sampled truths (what 'robustrack run' of it replays).
+    Prints the NEES, the steps in band and the tracking error for the given walk and the calibrated one. Exit 1
+    when no walk puts the NEES in its band. docs/filter.md.
 
     Examples:
 
@@ -65,74 +69,85 @@ def calibrate_command(
     sc = overridden(load(scenario), scenario, duration_s=duration, trials=trials, seed=seed)
     if sc.mode != "filter":
         fail("calibrate: mode 'perfect' runs no filter: nothing to calibrate (give mode 'filter')")
-    path = out or (
-        study_path(scenario, "_calibrated.yaml") if scenario is not None else Path("results/paper_calibrated.yaml")
-    )
-    _check_out(path)
-    cal = _search(sc, budget, backend)
-    report = _report(cal, sc, path)
-    if not cal.consistent:
+    default = Path("results/paper_calibrated.yaml")
+    path = out or (study_path(scenario, "_calibrated.yaml") if scenario is not None else default)
+    with _claim(path) as claimed:  # before the search: a path it cannot write fails now, not after it
+        cal = _search(sc, budget, backend)
+        report = _report(cal, sc, path)
         if json_out:
             emit(jsonout.dumps(report, indent=2) + "\n")
-        fail(_why(cal), EXIT_FAILED)
-    _write(path, sc.with_param_noise(cal.unit * cal.best.scale), cal)
-    if json_out:
-        emit(jsonout.dumps(report, indent=2) + "\n")
-        return
-    show(_table(report))
-    emit(f"calibrated: {path} (robustrack run {path})\n")
+        if not cal.consistent:
+            fail(_why(cal), EXIT_FAILED)
+        from robustrack.studies.calibrate import sampled
+
+        # The file runs what was calibrated: sampled truths, so that 'robustrack run' replays the NEES.
+        _write(claimed, sampled(sc).with_param_noise(cal.unit * cal.best.scale), cal)
+    if not json_out:
+        show(_table(report))
+        if cal.at_limit:
+            emit(f"note: the walk is at an end of its range ({cal.best.scale:g} x): a longer run may need less\n")
+        emit(f"calibrated: {path} (robustrack run {path})\n")
 
 
-def _why(cal: Any) -> str:
+def _why(cal: Calibration) -> str:
+    """The one line of a search that found no consistent walk."""
+    if not math.isfinite(cal.best.nees):
+        return f"calibrate: every trial failed in each of the {len(cal.points)} runs: nothing to calibrate"
     lo, hi = cal.band
     side = "conservative" if cal.best.nees < lo else "overconfident"
+    failed = f", {cal.best.failed} trial(s) failed" if cal.best.failed else ""
     return (
         f"calibrate: no random walk puts the NEES mean in its band {lo:.3g}..{hi:.3g} in {len(cal.points)} runs; "
-        f"the nearest, {cal.best.nees:.3g} at {cal.best.scale:g} x the walk, is {side}: nothing written"
+        f"the nearest, {cal.best.nees:.3g} at {cal.best.scale:g} x the walk{failed}, is {side}: nothing written"
     )
 
 
-def _check_out(path: Path) -> None:
+def _claim(path: Path) -> Claim:
+    """The locked partial file of the scenario at ``path`` (exit 2 when it may not or cannot be written)."""
     from robustrack.io import scenario_file
     from robustrack.io.outpath import OutputError
 
     try:
-        scenario_file.check(path, HEADER, "calibrated scenario")
+        return scenario_file.claim(path, HEADER, "calibrated scenario")
     except OutputError as exc:
         fail(str(exc))
+        raise  # unreachable
 
 
-def _search(sc: Scenario, budget: int, backend: str) -> Any:
-    from robustrack.studies import calibrate
-
+def _search(sc: Scenario, budget: int, backend: str) -> Calibration:
+    """The search under a progress bar; a signal stops it with one line."""
     progress = progress_bar("nees")
     task = progress.add_task("calibrate", total=budget, nees="")
 
-    def step(p: Any) -> None:
+    def step(p: Point) -> None:
         progress.update(task, advance=1, nees=f"NEES {p.nees:.4g} at {p.scale:g} x the walk")
 
-    def work() -> Any:
+    def work() -> Calibration:
+        from robustrack.studies.calibrate import calibrate
+
         with progress:
-            return calibrate.calibrate(sc, budget, backend, step)
+            return calibrate(sc, budget, backend, step)
 
     return guarded(work, lambda: "interrupted: no calibrated scenario written")
 
 
-def _write(path: Path, calibrated: Scenario, cal: Any) -> None:
+def _write(claimed: Claim, calibrated: Scenario, cal: Calibration) -> None:
+    """The calibrated scenario, its first line the header with the NEES it was calibrated to."""
     from robustrack.io import scenario_file
 
     t = calibrated.simulation
     line = f"NEES {cal.best.nees:.4g} in {cal.band[0]:.3g}..{cal.band[1]:.3g} at {t.trials} trials x {t.duration_s:g} s"
     guarded(
-        lambda: scenario_file.write(path, HEADER, line, calibrated.to_yaml(), "calibrated scenario"),
+        lambda: scenario_file.write(claimed, HEADER, line + " (truth sampled)", calibrated.to_yaml()),
         lambda: "interrupted: no calibrated scenario written",
     )
 
 
-def _report(cal: Any, sc: Scenario, path: Path) -> dict[str, Any]:
+def _report(cal: Calibration, sc: Scenario, path: Path) -> dict[str, Any]:
+    """The JSON report: the given and the calibrated walk's runs, the band, the tracking error's cost."""
     names = sc.spec().names
 
-    def one(p: Any) -> dict[str, Any]:
+    def one(p: Point) -> dict[str, Any]:
         return {
             "walk_scale": p.scale,
             "param_noise_var": dict(zip(names, (float(v) for v in cal.unit * p.scale), strict=True)),
@@ -146,6 +161,7 @@ def _report(cal: Any, sc: Scenario, path: Path) -> dict[str, Any]:
         "nees_expected": cal.target,
         "nees_band_95": list(cal.band),
         "consistent": cal.consistent,
+        "at_limit": cal.at_limit,
         "runs": len(cal.points),
         "given": one(cal.given),
         "calibrated": one(cal.best),
@@ -155,10 +171,12 @@ def _report(cal: Any, sc: Scenario, path: Path) -> dict[str, Any]:
 
 
 def _num(v: float) -> float | None:
+    """``v``, or None (JSON null) when it is not finite."""
     return v if math.isfinite(v) else None
 
 
 def _table(rep: dict[str, Any]) -> Table:
+    """The given walk beside the calibrated one."""
     lo, hi = rep["nees_band_95"]
     t = Table(title=f"NEES over sampled truths: expected {rep['nees_expected']:g}, 95 % band {lo:.3g}..{hi:.3g}")
     t.add_column("", no_wrap=True)

@@ -72,12 +72,12 @@ def excite_command(
     sc = overridden(load(scenario), scenario, trials=trials)
     d, limits = _settings(sc, criterion, duration, harmonics, rate, budget, max_torque, max_rate)
     path = out or (study_path(scenario, "_excite.yaml") if scenario is not None else Path("results/paper_excite.yaml"))
-    _check_out(path)
-    paper, best, evaluations = _search(sc, d, limits)
-    if not best.feasible:
-        fail(f"excite: no path within the limits, not even the paper's: {best.why}", EXIT_FAILED)
-    design = excite.with_harmonics(sc, best.x, d, duration_s=max(sc.simulation.duration_s, d.duration_s))
-    _write(path, design, d, best)
+    with _claim(path) as claimed:  # before the search: a path it cannot write fails now, not after it
+        paper, best, evaluations = _search(sc, d, limits)
+        if not best.feasible:
+            fail(f"excite: no path within the limits, not even the paper's: {best.why}", EXIT_FAILED)
+        design = excite.with_harmonics(sc, best.x, d, duration_s=max(sc.simulation.duration_s, d.duration_s))
+        _write(claimed, design, d, best)
     report = _report(sc, paper, best, evaluations, d, limits, path)
     if json_out:
         emit(jsonout.dumps(report, indent=2) + "\n")
@@ -114,12 +114,13 @@ def _settings(
     return Design(criterion, duration, harmonics, rate, budget), Limits(max_torque, max_rate)
 
 
-def _check_out(path: Path) -> None:
+def _claim(path: Path) -> Any:
+    """The locked partial file of the design at ``path`` (exit 2 when it may not or cannot be written)."""
     from robustrack.io import scenario_file
     from robustrack.io.outpath import OutputError
 
     try:
-        scenario_file.check(path, HEADER, "excite design")
+        return scenario_file.claim(path, HEADER, "excite design")
     except OutputError as exc:
         fail(str(exc))
 
@@ -140,12 +141,12 @@ def _search(sc: Scenario, d: Any, limits: Any) -> Any:
     return guarded(work, lambda: "interrupted: no design written")
 
 
-def _write(path: Path, design: Scenario, d: Any, best: Any) -> None:
+def _write(claimed: Any, design: Scenario, d: Any, best: Any) -> None:
     from robustrack.io import scenario_file
 
     line = f"criterion {d.criterion} at T = {d.duration_s:g} s, value {best.value:.6g}"
     guarded(
-        lambda: scenario_file.write(path, HEADER, line, design.to_yaml(), "excite design"),
+        lambda: scenario_file.write(claimed, HEADER, line, design.to_yaml()),
         lambda: "interrupted: no design written",
     )
 

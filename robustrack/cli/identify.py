@@ -10,7 +10,7 @@ import typer
 from rich.table import Table
 
 from robustrack.cli.common import check_seed, emit, fail, fmt_number, guarded, load, overridden, run_progress, show
-from robustrack.config.scenario import Scenario
+from robustrack.config.scenario import Scenario, ScenarioError
 from robustrack.io import jsonout
 
 
@@ -115,7 +115,13 @@ def _filter_scenario(path: Path | None, given: dict[str, Any], kind: str | None)
     sc = overridden(load(path), path, **given)
     if sc.mode != "filter":
         fail(f"{path or '<default>'}: mode 'perfect' runs no filter: nothing to bound (give mode 'filter')")
-    return sc if kind is None else sc.with_overrides(filter={"kind": kind})
+    if kind is None:
+        return sc
+    try:
+        return sc.with_overrides(filter={"kind": kind})
+    except ScenarioError as exc:
+        fail(str(exc).replace("<overrides>", f"{path or '<default>'} with --filter {kind}"))
+        raise  # unreachable
 
 
 def _times(text: str | None, loaded: list[tuple[Path | None, Scenario]]) -> dict[str, tuple[float, ...]]:

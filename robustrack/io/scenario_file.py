@@ -1,8 +1,10 @@
-"""Scenario files a command writes (``excite``'s design, ``calibrate``'s setting): claimed, atomic, never
-another file.
+"""Scenario files a command writes (``excite``'s design, ``calibrate``'s setting): claimed before the work,
+atomic, never another file.
 
-A file is ours when its first line is the command's header; :func:`check` refuses any other file at the path
-before the work, :func:`write` replaces only ours, through a claimed partial file that is fsynced and renamed.
+A file is ours when its first line is the command's header. :func:`claim` refuses any other file at the path
+and locks its partial file before the work starts (so an unwritable path, or another run writing it, is found
+before any simulation); :func:`write` fills the partial, fsyncs it and renames it over the path. Leaving the
+claim's ``with`` block without writing removes the partial.
 """
 
 from __future__ import annotations
@@ -11,8 +13,7 @@ import os
 from collections.abc import Callable
 from pathlib import Path
 
-from robustrack.io.outpath import check as check_path
-from robustrack.io.outpath import claim
+from robustrack.io import outpath
 
 
 def ours(header: str) -> Callable[[Path], bool]:
@@ -25,16 +26,15 @@ def ours(header: str) -> Callable[[Path], bool]:
     return test
 
 
-def check(path: Path, header: str, what: str) -> None:
-    """Raise :class:`~robustrack.io.outpath.OutputError` unless ``path`` may take a file of ``header``."""
-    check_path(path, ours(header), what)
+def claim(path: Path, header: str, what: str) -> outpath.Claim:
+    """Lock ``path``'s partial file for a file of ``header``; raise :class:`~robustrack.io.outpath.OutputError`."""
+    return outpath.claim(path, ours(header), what)
 
 
-def write(path: Path, header: str, first_line: str, yaml_text: str, what: str) -> None:
-    """``header first_line`` then ``yaml_text`` at ``path``, all or nothing."""
-    with claim(path, ours(header), what) as c:
-        with open(c.partial, "w", encoding="utf-8") as f:
-            f.write(f"{header} {first_line}\n{yaml_text}")
-            f.flush()
-            os.fsync(f.fileno())
-        c.commit()
+def write(claimed: outpath.Claim, header: str, first_line: str, yaml_text: str) -> None:
+    """``header first_line`` then ``yaml_text`` at the claimed path, all or nothing."""
+    with open(claimed.partial, "w", encoding="utf-8") as f:
+        f.write(f"{header} {first_line}\n{yaml_text}")
+        f.flush()
+        os.fsync(f.fileno())
+    claimed.commit()
