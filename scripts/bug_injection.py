@@ -673,6 +673,18 @@ BUGS = [
         "return min(finite, key=lambda p: abs(math.log(p.nees / target)))",
         "calibrate keeps the run nearest the target in ratio, outside the skewed band, over one inside it",
     ),
+    Bug(
+        "robustrack/config/scenario.py",
+        "return (r_min <= np.abs(L[:, 0] - L[:, 1])) | (r_max >= L[:, 0] + L[:, 1]), r_min, r_max",
+        "return (r_min <= np.abs(L[:, 0] - L[:, 1])), r_min, r_max",
+        "a sampled arm too short for the path's outer radius counted as one that can follow it",
+    ),
+    Bug(
+        "robustrack/cli/run.py",
+        "for warning in (large_log_warning(sc, log_path), unreachable_note(sc)):",
+        "for warning in (large_log_warning(sc, log_path),):",
+        "run says nothing of the sampled arms that cannot follow the path: their trials just fail",
+    ),
 ]
 
 

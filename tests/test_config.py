@@ -156,3 +156,37 @@ def test_config_show_and_schema() -> None:
     assert yaml.safe_load(res.output)["sensors"]["position"]["enabled"] is False
     res = runner.invoke(app, ["config", "schema", "--json"])
     assert res.exit_code == 0 and '"Scenario"' in res.output and "[kg]" in res.output
+
+
+@pytest.mark.unit
+def test_sampled_arms_that_cannot_follow_the_path_are_the_ones_outside_its_annulus() -> None:
+    """The paper's path runs from 0.2 to 0.8 m from the base in 100 s: an arm with |L1 - L2| >= 0.2 m or
+    L1 + L2 <= 0.8 m cannot follow it. Of the 200 sampled truths of seed 0, the 21 with |L1 - L2| > 0.2 m (the
+    trials that fail at 29-35 s, docs/filter.md); and two hand-made arms either side of each edge."""
+    import numpy as np
+
+    from robustrack.model.reference import radius
+    from robustrack.sim.system import sample_truth
+
+    sc = Scenario().with_overrides(simulation={"trials": 200, "truth": "sampled"})
+    truth = sample_truth(sc)
+    bad, r_min, r_max = sc.unreachable(truth)
+    t = np.linspace(0.0, 100.0, 10_001)
+    assert r_min[0] == radius(t, sc.reference.path()).min() and r_max[0] == radius(t, sc.reference.path()).max()
+    L1, L2 = truth[:, 3], truth[:, 4]
+    np.testing.assert_array_equal(bad, (np.abs(L1 - L2) >= r_min) | (r_max >= L1 + L2))
+    assert bad.sum() == 21 and bad[6] and not bad[0]
+    lo, hi = r_min[0], r_max[0]
+    arms = np.array([sc.true_params()] * 4)
+    arms[:, 3:] = [[0.5, 0.5 + lo + 1e-3], [0.5, 0.5 + lo - 1e-3], [(hi - 1e-3) / 2] * 2, [(hi + 1e-3) / 2] * 2]
+    assert sc.unreachable(arms)[0].tolist() == [True, False, True, False]
+
+
+def test_run_says_before_simulating_how_many_sampled_arms_cannot_follow_the_path(tmp_path: Path) -> None:
+    """A path that reaches its inner radius within the run (0.2 m at about 0.8 s at 5 rad/s): one note on stderr
+    with the count and the first such trial's lengths."""
+    sc = tmp_path / "fast.yaml"
+    sc.write_text("reference: {omega0_rad_s: 5.0}\nsimulation: {truth: sampled}\n")
+    res = runner.invoke(app, ["run", str(sc), "--duration", "1", "--trials", "50", "--no-log", "--json"])
+    assert "note: 4 of 50 trials draw arms that cannot follow the path (trial 6: |L1 - L2| = 0.206 m" in res.output
+    assert res.output.count("note:") == 1

@@ -13,6 +13,7 @@ from robustrack.cli.common import (
     EXIT_FAILED,
     check_seed,
     emit,
+    err_console,
     fail,
     fmt_number,
     guarded,
@@ -123,8 +124,12 @@ def _search(sc: Scenario, budget: int, backend: str) -> Calibration:
         progress.update(task, advance=1, nees=f"NEES {p.nees:.4g} at {p.scale:g} x the walk")
 
     def work() -> Calibration:
-        from robustrack.studies.calibrate import calibrate
+        from robustrack.sim.runner import unreachable_note
+        from robustrack.studies.calibrate import calibrate, sampled
 
+        note = unreachable_note(sampled(sc))
+        if note is not None:  # their trials fail, and the NEES is over the others
+            err_console.print(note, markup=False, soft_wrap=True)
         with progress:
             return calibrate(sc, budget, backend, step)
 

@@ -9,7 +9,18 @@ from typing import Annotated, Any
 import typer
 from rich.table import Table
 
-from robustrack.cli.common import check_seed, emit, fail, fmt_number, guarded, load, overridden, run_progress, show
+from robustrack.cli.common import (
+    check_seed,
+    emit,
+    err_console,
+    fail,
+    fmt_number,
+    guarded,
+    load,
+    overridden,
+    run_progress,
+    show,
+)
 from robustrack.config.scenario import Scenario, ScenarioError
 from robustrack.io import jsonout
 
@@ -162,8 +173,12 @@ def _run(sc: Scenario, path: Path | None, times_s: tuple[float, ...], backend: s
     progress, on_progress = run_progress(path.stem if path is not None else "paper", sc)
 
     def work() -> Any:
+        from robustrack.sim.runner import unreachable_note
         from robustrack.studies.identify import identify
 
+        note = unreachable_note(sc)
+        if note is not None:
+            err_console.print(note, markup=False, soft_wrap=True)
         with progress:
             return identify(sc, times_s, backend=backend, progress=on_progress, process_noise=process_noise)
 

@@ -93,11 +93,11 @@ def _execute(
 
     def work() -> dict[str, Any]:
         # scipy's import in the work thread: signals seen at once
-        from robustrack.sim.runner import execute, large_log_warning
+        from robustrack.sim.runner import execute, large_log_warning, unreachable_note
 
-        warning = large_log_warning(sc, log_path)
-        if warning is not None:  # before any simulation: Ctrl-C now costs nothing
-            err_console.print(warning, markup=False, soft_wrap=True)
+        for warning in (large_log_warning(sc, log_path), unreachable_note(sc)):
+            if warning is not None:  # before any simulation: Ctrl-C now costs nothing
+                err_console.print(warning, markup=False, soft_wrap=True)
         with progress, interrupt.on_hard_exit(progress.stop):
             report = execute(
                 sc,

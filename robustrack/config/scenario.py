@@ -1180,6 +1180,20 @@ class Scenario(_Model):
             )
         return out
 
+    def unreachable(self, truth: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Which trials' true arms cannot follow the path: for the true parameters ``truth`` (T, n_model), the
+        trials (T,) whose path (for 3 links, its wrist) leaves their reachable annulus (|L1 - L2|, L1 + L2) at
+        some time of the run, and each trial's least and largest distance of it from the base (T,) [m]. Such a
+        trial fails where the path gets there (a singular Jacobian); a sampled truth is not checked otherwise."""
+        names, n = self.spec().names, self.n_joints
+        L = truth[:, [names.index(f"L{i}") for i in range(1, n + 1)]]
+        t = np.linspace(0.0, self.simulation.duration_s, min(self.simulation.n_steps + 1, 1001 if n == 3 else 10_001))
+        r_min, r_max = np.empty(len(L)), np.empty(len(L))
+        for k in range(0, len(L), 256):  # 3 links: each trial's wrist, (256, N, 2) at a time
+            r = self._reach_radius(t, L[k : k + 256].T[..., None, None])
+            r_min[k : k + 256], r_max[k : k + 256] = r.min(axis=-1), r.max(axis=-1)
+        return (r_min <= np.abs(L[:, 0] - L[:, 1])) | (r_max >= L[:, 0] + L[:, 1]), r_min, r_max
+
     def _reach_range(self, t: np.ndarray, lo: np.ndarray, hi: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """The least and the largest of :meth:`_reach_radius` (N,) [m] at times ``t`` over lengths in [lo, hi] (n,).
 

@@ -195,6 +195,26 @@ def large_log_warning(scenario: Scenario, out: Path | None, limit: float | None 
     )
 
 
+def unreachable_note(scenario: Scenario) -> str | None:
+    """One line when some trials' truths, drawn from the prior (``simulation.truth: sampled``, no uncertainty
+    box, which is checked against the path when loaded), are arms that cannot follow the path; else None."""
+    if scenario.simulation.truth != "sampled" or scenario.uncertainty is not None:
+        return None
+    truth = system.sample_truth(scenario)
+    bad, r_min, r_max = scenario.unreachable(truth)
+    if not bad.any():
+        return None
+    i, names = int(np.argmax(bad)), scenario.spec().names
+    L1, L2 = truth[i, names.index("L1")], truth[i, names.index("L2")]
+    where = "its wrist" if scenario.n_joints == 3 else "the path"
+    return (
+        f"note: {int(bad.sum())} of {len(bad)} trials draw arms that cannot follow the path (trial {i}: |L1 - L2| = "
+        f"{abs(L1 - L2):.3g} m, L1 + L2 = {L1 + L2:.3g} m; {where} {r_min[i]:.3g} to {r_max[i]:.3g} m from the base); "
+        "they fail where it leaves their reach. A narrower prior on the lengths, or an uncertainty: box (checked "
+        "against the path), avoids them"
+    )
+
+
 def _check_disk(scenario: Scenario, out: Path) -> None:
     need = log_size_estimate_bytes(scenario)
     free = free_bytes(out.parent if out.parent != Path("") else Path("."))
