@@ -68,6 +68,15 @@ def test_the_best_run_is_one_inside_the_band_before_any_outside() -> None:
     assert cal._best([cal.Point(1.0, math.nan, 0.0, math.nan, 4)], 9.0, (5.33, 13.61)).scale == 1.0
 
 
+def test_a_walk_at_the_end_of_the_range_is_written_with_a_note(monkeypatch: pytest.MonkeyPatch, tmp_path: Path) -> None:
+    """NEES(s) = 9 (4e6 / s)^0.1 crosses 9 beyond 1e6 x the walk: the last decade's run is kept, and said to be."""
+    _closed_form(monkeypatch, lambda s: 9.0 * (4e6 / s) ** 0.1)
+    out = tmp_path / "c.yaml"
+    res = cli.invoke(app, ["calibrate", "--out", str(out)])  # one trial: the band 2.70..19.0
+    assert res.exit_code == 0, res.output
+    assert "1e+06 x the walk is an end of the range searched" in res.output and out.exists()
+
+
 @pytest.mark.unit
 def test_a_filter_conservative_without_any_walk_is_reported_not_calibrated(monkeypatch: pytest.MonkeyPatch) -> None:
     """With no walk in the scenario the given run is at 0; a NEES below the target there cannot be raised."""

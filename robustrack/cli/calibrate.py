@@ -86,7 +86,7 @@ def calibrate_command(
     if not json_out:
         show(_table(report))
         if cal.at_limit:
-            emit(f"note: the walk is at an end of its range ({cal.best.scale:g} x): a longer run may need less\n")
+            emit(f"note: {cal.best.scale:g} x the walk is an end of the range searched: the best may lie beyond it\n")
         emit(f"calibrated: {path} (robustrack run {path})\n")
 
 
