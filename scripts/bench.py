@@ -3,6 +3,7 @@
     python scripts/bench.py                                # N = 1, 10, 100, 1000; 20 s; numpy and jax
     python scripts/bench.py --trials 1,1000 --duration 100 --log-every 10 --json
     python scripts/bench.py --arms paper                   # the paper's 2-link arm only
+    python scripts/bench.py --vs-plain --trials 100,1000,10000 --repeats 2   # JAX beside the plain JAX loop
 
 Arms: ``paper`` (Scenario(), 9 states) and ``three_link`` (configs/three_link.yaml: 14 states, the
 pose task); the targets and the filterpy loop are the paper's.
@@ -17,6 +18,14 @@ estimates on identical measurements, and the speed targets (docs/performance.md)
 that loop (this shared machine's speed varies by 2x between hours; ratios
 measured in one run do not). numpy runs use their worker processes (one per
 core); their peak memory includes them.
+
+``--vs-plain``: robustrack's JAX backend (``robustrack run`` of the paper's
+case, no log) beside the plain JAX loop of the same maths
+(scripts/jax_plain_loop.py), both compiled first, then alternated
+``--repeats`` times in one process per trial count (the machine's speed
+moves within minutes; alternation puts both under the same load): each
+one's microseconds per trial-step and robustrack's speed as a fraction of
+the plain loop's (>= 1: robustrack is as fast or faster).
 """
 
 from __future__ import annotations
@@ -159,6 +168,57 @@ def reference(trials: int, duration: float, backends: list[str]) -> dict:
     return out
 
 
+def vs_plain(trials: int, duration: float, repeats: int) -> dict:
+    """robustrack's JAX run and the plain loop of the same scenario, alternated ``repeats`` times (this process)."""
+    sys.path.insert(0, str(HERE))
+    import jax_plain_loop
+
+    from robustrack.sim import runner
+
+    sc = _scenario(trials, duration)
+    # Compile (or load) both programs first: the alternated runs time the loops only.
+    first = runner.execute(sc, None, backend="jax")["run"]
+    plain_first = jax_plain_loop.run(sc)
+    ours, plain = [], []
+    for i in range(repeats):
+        # Each goes first in every other pair (a run can leave the machine warmer or its memory fuller).
+        for which in ("ours", "plain") if i % 2 == 0 else ("plain", "ours"):
+            if which == "ours":
+                ours.append(runner.execute(sc, None, backend="jax")["run"]["us_per_trial_step"])
+            else:
+                plain.append(jax_plain_loop.run(sc)["us_per_trial_step"])
+    return {
+        "trials": trials,
+        "duration_s": duration,
+        "robustrack_us": ours,
+        "plain_us": plain,
+        # Per pair (the same minutes of the machine), then the median over pairs.
+        "ratio": float(np.median([p / o for o, p in zip(ours, plain, strict=True)])),
+        "robustrack_first": {"compile_s": first["compile_s"], "us_per_trial_step": first["us_per_trial_step"]},
+        "plain_first": {k: plain_first[k] for k in ("startup_s", "compile_s", "us_per_trial_step")},
+    }
+
+
+def main_vs_plain(args: argparse.Namespace) -> None:
+    rows = []
+    for n in (int(x) for x in args.trials.split(",")):
+        cmd = [sys.executable, __file__, "--vs-plain-one", str(n), str(args.duration), str(args.repeats)]
+        res = subprocess.run(cmd, capture_output=True, text=True, check=False, env=os.environ.copy())
+        if res.returncode != 0:
+            print(res.stderr, file=sys.stderr)
+            raise SystemExit(f"benchmark run failed: {' '.join(cmd)}")
+        rows.append(json.loads(res.stdout.strip().splitlines()[-1]))
+    if args.json:
+        print(json.dumps(rows, indent=2))
+        return
+    print(f"paper's arm, both sensors, {args.duration:g} s simulated, no log; us per trial-step, alternated in one run")
+    print(f"{'trials':>7s}  {'robustrack JAX':>24s}  {'plain JAX loop':>24s}  {'robustrack / plain speed':>24s}")
+    for r in rows:
+        ours = ", ".join(f"{v:.2f}" for v in r["robustrack_us"])
+        plain = ", ".join(f"{v:.2f}" for v in r["plain_us"])
+        print(f"{r['trials']:7d}  {ours:>24s}  {plain:>24s}  {r['ratio']:24.2f}")
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--trials", default="1,10,100,1000", help="comma-separated trial counts")
@@ -169,9 +229,18 @@ def main() -> None:
     ap.add_argument("--ref-duration", type=float, default=None, help="its simulated time [s] (default --duration)")
     ap.add_argument("--arms", default="paper,three_link", help="comma-separated: paper, three_link")
     ap.add_argument("--json", action="store_true", help="print JSON instead of a table")
+    ap.add_argument("--vs-plain", action="store_true", help="JAX beside the plain JAX loop (see above)")
+    ap.add_argument("--repeats", type=int, default=2, help="--vs-plain: alternated runs of each")
+    ap.add_argument("--vs-plain-one", nargs=3, metavar=("TRIALS", "DURATION", "REPEATS"), help=argparse.SUPPRESS)
     ap.add_argument("--one", nargs=3, metavar=("BACKEND", "TRIALS", "DURATION"), help=argparse.SUPPRESS)
     ap.add_argument("--arm", default="paper", help=argparse.SUPPRESS)
     args = ap.parse_args()
+    if args.vs_plain_one:
+        print(json.dumps(vs_plain(int(args.vs_plain_one[0]), float(args.vs_plain_one[1]), int(args.vs_plain_one[2]))))
+        return
+    if args.vs_plain:
+        main_vs_plain(args)
+        return
     if args.one:
         print(json.dumps(one(args.one[0], int(args.one[1]), float(args.one[2]), args.log_every, args.arm)))
         return

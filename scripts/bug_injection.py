@@ -60,8 +60,8 @@ BUGS = [
     ),
     Bug(
         "robustrack/loop/metrics.py",
-        "self.inside_count += np.all(np.abs(err) <= 3.0 * sd, axis=-1).sum(axis=0)",
-        "self.inside_count += np.all(np.abs(err) <= 2.0 * sd, axis=-1).sum(axis=0)",
+        'v["inside"] = xp.all(xp.abs(err) <= 3.0 * xp.sqrt(rec["P_diag"]), axis=-1)',
+        'v["inside"] = xp.all(xp.abs(err) <= 2.0 * xp.sqrt(rec["P_diag"]), axis=-1)',
         "2-sigma instead of 3-sigma bound in the consistency metric",
     ),
     # Ten more of our own.
@@ -184,8 +184,8 @@ BUGS = [
     ),
     Bug(
         "robustrack/loop/metrics.py",
-        'track = np.linalg.norm(chunk["z_ref"][:, None, POSITION] - chunk["z"][..., POSITION], axis=-1)  # (S, T)',
-        'track = np.linalg.norm(chunk["z_ref"][:, None, :] - chunk["z"], axis=-1)  # (S, T)',
+        '"track": _norm(rec["z_ref"][..., POSITION] - rec["z"][..., POSITION]),',
+        '"track": _norm(rec["z_ref"] - rec["z"]),',
         "tracking error counts the pose's orientation [rad] as metres",
     ),
     Bug(
@@ -684,6 +684,24 @@ BUGS = [
         "for warning in (large_log_warning(sc, log_path), unreachable_note(sc)):",
         "for warning in (large_log_warning(sc, log_path),):",
         "run says nothing of the sampled arms that cannot follow the path: their trials just fail",
+    ),
+    Bug(
+        "robustrack/sim/backend_costs.py",
+        "return size + 16 if size % ALIASING == 0 else size",
+        "return size",
+        "a JAX block of a multiple of 512 trials per device (rows 4 KB apart alias in L1: 30 % slower)",
+    ),
+    Bug(
+        "robustrack/sim/backend_jax.py",
+        "nees_sum, good = (sum(np.asarray(p[1][j])[:S_real].sum(axis=-1) for p in parts) for j in (0, 1))",
+        "nees_sum, good = (sum(np.asarray(p[1][j])[:S_real, 0] for p in parts) for j in (0, 1))",
+        "the batch's NEES per record summed over the first device's trials only: its in-band count wrong",
+    ),
+    Bug(
+        "robustrack/sim/backend_jax.py",
+        "real = np.arange(Tp) < T",
+        "real = np.arange(Tp) <= T",
+        "a JAX padding trial counted in the batch's NEES: no record has every trial's, the in-band fraction lost",
     ),
 ]
 

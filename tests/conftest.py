@@ -13,7 +13,7 @@ import sys
 import warnings
 from collections.abc import Iterator
 from pathlib import Path
-from typing import IO
+from typing import IO, Any
 
 import numpy as np
 import pytest
@@ -231,3 +231,36 @@ def pytest_runtest_protocol(item: pytest.Item, nextitem: pytest.Item | None) -> 
         if not _alone(nextitem):  # the block ends: closing the files releases the locks
             while _exclusive:
                 _exclusive.pop().close()
+
+
+def metrics_of(sc: Any, backend: str, sinks: tuple = (), **kw: Any) -> tuple[list, dict, Any]:
+    """Per-trial and run-level metrics of ``sc`` on ``backend`` (and the run's result)."""
+    from robustrack.loop.metrics import MetricsAccumulator
+    from robustrack.sim import simulate, system
+
+    composed = system.compose([sc])
+    p, dt = composed.params, sc.simulation.dt_s
+    acc = MetricsAccumulator(
+        composed.n_records, composed.trials, dt, p.filter, layout=composed.layout, pose=composed.pose
+    )
+    acc.set_truth(composed.trial.truth)
+    result = simulate.run_system(composed, [acc, *sinks], backend=backend, **kw)
+    return acc.per_trial(result.status(dt)), acc.run_level(), result
+
+
+def assert_same_metrics(ours: list[dict], theirs: list[dict]) -> None:
+    """Every per-trial metric of two runs equal to 1e-9 (relative), None in the same places."""
+    for a, b in zip(ours, theirs, strict=True):
+        assert a.keys() == b.keys()
+        for key, va in a.items():
+            vb = b[key]
+            if isinstance(va, dict):
+                assert va.keys() == vb.keys()
+                for sub in va:
+                    assert (va[sub] is None) == (vb[sub] is None), (key, sub)
+                    if va[sub] is not None:
+                        assert vb[sub] == pytest.approx(va[sub], rel=1e-9, abs=1e-12), (key, sub)
+            elif isinstance(va, float):
+                assert vb == pytest.approx(va, rel=1e-9, abs=1e-12), key
+            else:
+                assert va == vb, key

@@ -25,10 +25,24 @@ PAPER, CHAIN = bc.DEFAULTS["paper"], bc.DEFAULTS["chain"]
 
 @pytest.mark.unit
 def test_padded_trials_are_the_jax_drivers_blocks() -> None:
-    assert [bc.padded_trials(t, 2) for t in (1, 2, 3, 20, 1000, 1024, 1025, 1500)] == [
-        2, 2, 4, 32, 1024, 1024, 2048, 2048
+    assert [bc.padded_trials(t, 2) for t in (1, 2, 3, 20, 100, 1000, 1024, 1500, 10_000, 100_000)] == [
+        2, 2, 4, 20, 100, 1000, 1200, 1600, 10_000, 100_000
     ]  # fmt: skip
-    assert bc.padded_trials(5, 1) == 8 and bc.padded_trials(3000, 4) == 4096
+    assert bc.padded_trials(5, 1) == 5 and bc.padded_trials(3000, 4) == 3200
+
+
+@pytest.mark.unit
+def test_block_shapes_are_few_pad_little_and_avoid_4_kB_rows() -> None:
+    """Per device: never a multiple of 512 trials (rows of 4 kB alias in L1), at most a third of padding, ten
+    shapes per decade; round counts exact."""
+    sizes = {n: bc.per_device(n) for n in range(1, 20_000)}
+    assert all(s >= n and s % 512 != 0 for n, s in sizes.items())
+    assert all(s <= n * 4 / 3 for n, s in sizes.items())
+    assert len({s for n, s in sizes.items() if 1000 < n <= 10_000}) == 10
+    assert bc.per_device(8_000_000) == 8_000_016  # the one multiple of 512 in the series
+    assert all(bc.per_device(n) == n for n in (1, 5, 10, 50, 100, 500, 1000))
+    # The cap's padding: a batch a little over one block is split evenly, not into two full blocks.
+    assert all(bc.padded_trials(t, 2) <= t * 4 / 3 + 2 for t in range(1, 20_000, 7))
 
 
 @pytest.mark.unit
@@ -42,7 +56,7 @@ def test_prediction_of_the_papers_arm() -> None:
     assert decide(numpy_s, cold) == "numpy" and decide(numpy_s, warm) == "jax"
     # 1000 trials x 20 s: JAX either way (measured: numpy 20.6 s, JAX 14.5 s cold and 8.3 s warm).
     numpy_s, cold = bc.predict(2000, 1000, 2, PAPER, cached=False)
-    assert numpy_s == pytest.approx(2000 * 1000 * 10e-6) and cold == pytest.approx(10.0 + 2000 * 1024 * 3e-6)
+    assert numpy_s == pytest.approx(2000 * 1000 * 10e-6) and cold == pytest.approx(10.0 + 2000 * 1000 * 3e-6)
     assert decide(numpy_s, cold) == "jax"
     # Short runs stay on numpy whatever JAX would take.
     assert decide(4.9, 0.1) == "numpy"
@@ -67,7 +81,7 @@ def test_measured_figures_replace_the_defaults() -> None:
     assert bc.predict(1000, 20, 2, CHAIN, False, slow)[0] == pytest.approx(2 * base_20)
     assert bc.predict(1000, 200, 2, CHAIN, False, slow)[0] == pytest.approx(2 * base_200)
     # JAX not measured yet: its steps take numpy's factor (the machine's speed), its one-offs stay the defaults'.
-    jax_steps = 1000 * max(CHAIN.jax_step_floor_s, 32 * CHAIN.jax_trial_step_s)
+    jax_steps = 1000 * max(CHAIN.jax_step_floor_s, 20 * CHAIN.jax_trial_step_s)
     once_s = CHAIN.jax_startup_s + CHAIN.jax_compile_s
     assert bc.predict(1000, 20, 2, CHAIN, False, slow)[1] == pytest.approx(once_s + 2 * jax_steps)
     assert bc.predict(1000, 20, 2, CHAIN, False)[1] == pytest.approx(once_s + jax_steps)
@@ -76,7 +90,7 @@ def test_measured_figures_replace_the_defaults() -> None:
     assert bc.predict(1000, 150, 2, CHAIN, False, two)[0] == pytest.approx(bc.predict(1000, 150, 2, CHAIN, False)[0])
     # JAX's one-offs: the measured compilation for a cold cache, the measured load for a warm one.
     once = bc.Measured(jax_startup_s=1.0, jax_compile_s=60.0, jax_load_s=4.0)
-    steps_s = 1000 * max(CHAIN.jax_step_floor_s, 32 * CHAIN.jax_trial_step_s)
+    steps_s = 1000 * max(CHAIN.jax_step_floor_s, 20 * CHAIN.jax_trial_step_s)
     assert bc.predict(1000, 20, 2, CHAIN, False, once)[1] == pytest.approx(61.0 + steps_s)
     assert bc.predict(1000, 20, 2, CHAIN, True, once)[1] == pytest.approx(5.0 + steps_s)
 

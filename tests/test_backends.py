@@ -7,7 +7,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from conftest import Collect
+from conftest import Collect, assert_same_metrics, metrics_of
 
 from robustrack.config.scenario import Scenario
 from robustrack.sim import simulate
@@ -90,3 +90,24 @@ def test_filterpy_loop_equals_robustrack_on_identical_measurements(case: str) ->
         np.testing.assert_allclose(ours["x_hat"][:, trial], ref["x_hat"], rtol=0, atol=1e-10)
         np.testing.assert_allclose(ours["P_diag"][:, trial], ref["P_diag"], rtol=1e-8, atol=1e-15)
         np.testing.assert_allclose(ours["u"][:, trial], ref["u"], rtol=0, atol=1e-10)
+
+
+@pytest.mark.component
+def test_jax_metrics_folded_on_the_device_equal_numpys(monkeypatch: pytest.MonkeyPatch) -> None:
+    """Without a log no record leaves the devices, and the metrics folded there equal numpy's from the records:
+    across blocks and padding trials (5 trials in blocks of 2 per device), with a failed trial, past 10 s
+    (the after-10-s maxima) and in the final window; the in-band count needs every device's NEES sums."""
+    pytest.importorskip("jax")
+    from robustrack.sim import backend_jax
+
+    monkeypatch.setattr(backend_jax, "BLOCK_PER_DEVICE", 2)
+    rates = {name: {"rate_hz": 20.0} for name in ("joint", "position")}
+    sc = Scenario().with_overrides(simulation={"duration_s": 10.5, "dt_s": 0.05, "trials": 5}, sensors=rates)
+    ours, run_ours, _ = metrics_of(sc, "numpy", force_covariance_failure={1: 40})
+    theirs, run_theirs, res = metrics_of(sc, "jax", force_covariance_failure={1: 40})
+    assert res.extras["records_to_host"] == [] and res.trials == 5
+    assert ours[1]["status"] == theirs[1]["status"] != "ok" and ours[1]["nees_mean"] is None
+    assert ours[0]["tracking_error_max_after_10s_m"] is not None
+    assert_same_metrics(ours, theirs)
+    assert run_theirs["nees_in_band_fraction"] == run_ours["nees_in_band_fraction"]
+    assert run_theirs["nees_mean"] == pytest.approx(run_ours["nees_mean"], rel=1e-10)

@@ -8,7 +8,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from conftest import Collect
+from conftest import Collect, assert_same_metrics, metrics_of
 from scipy.linalg import expm
 
 from robustrack.config import build
@@ -187,10 +187,13 @@ def test_three_link_jax_equals_numpy() -> None:
     # 3 trials: one padding trial in JAX's block of 4; 1 s: every sensor fires at its rate; JAX's cost is tracing.
     sc = _three(simulation={"duration_s": 1.0, "trials": 3}, sensors={"orientation": on, "tachometer": on})
     a, b = Collect(), Collect()
-    simulate.run(sc, [a], backend="numpy")
-    simulate.run(sc, [b], backend="jax")
+    ours, _, _ = metrics_of(sc, "numpy", (a,))
+    # The pose's metrics folded on the devices while the records also go to a sink.
+    theirs, _, res = metrics_of(sc, "jax", (b,))
     for name in ("z", "u", "x_hat", "P_diag"):
         np.testing.assert_allclose(b[name], a[name], rtol=1e-8, atol=1e-11, err_msg=name)
+    assert "orientation_error_max_after_10s_rad" in theirs[0] and "x_hat" in res.extras["records_to_host"]
+    assert_same_metrics(ours, theirs)
 
 
 # ----------------------------------------------------------------------------- the gain

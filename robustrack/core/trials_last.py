@@ -266,6 +266,12 @@ class Namespace:
     def any(self, x: Any, axis: int | tuple[int, ...] | None = None) -> Any:
         return self._reduce("any", x, axis)
 
+    def max(self, x: Any, axis: int | tuple[int, ...] | None = None) -> Any:
+        return self._reduce("max", x, axis)
+
+    def min(self, x: Any, axis: int | tuple[int, ...] | None = None) -> Any:
+        return self._reduce("min", x, axis)
+
 
 def _elementwise(name: str) -> Callable[[Namespace, Any], Any]:
     def method(self: Namespace, x: Any) -> Any:

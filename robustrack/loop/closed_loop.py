@@ -24,11 +24,13 @@ lower Cholesky factor of P and ``sig`` for the square-root UKF, ``P`` for the
 EKF); the controller's under its ``state_keys`` (``e_int`` (T, n_task)); ``failure`` (T,) int8 codes,
 ``failure_step`` (T,). inputs: ``k`` step index, ``noise_<sensor>`` (T, dim)
 standard normals of each enabled sensor (:func:`noise_key`; its own stream,
-:func:`robustrack.model.sensors.noise_seed`), ``last`` (scalar), ``corrupt`` (T,)
-bool (fault injection: replace P by -I, or S by NaN, before the predict, for
-tests). The sensors are :class:`~robustrack.model.sensors.Sensor` records, updated
-in their order (a static loop). The records are the same for both filters
-(``P_diag``, ``P`` from ``S S^T``).
+:func:`robustrack.model.sensors.noise_seed`), ``last`` (scalar), and only in a
+run with injected faults ``corrupt`` (T,) bool (replace P by -I, or S by NaN,
+before the predict, for tests; absent, the step has no such branch: on XLA an
+always-false mask as an input cost 8-15 % of the step). The sensors are
+:class:`~robustrack.model.sensors.Sensor` records, updated in their order (a
+static loop). The records are the same for both filters (``P_diag``, ``P``
+from ``S S^T``).
 """
 
 from __future__ import annotations
@@ -414,7 +416,8 @@ def _predict(
     est = estimator(params)
     xp = namespace(err, u)
     process = process_model(params, u)
-    corrupted = est.corrupt(est_state, inp["corrupt"][..., None, None])
+    # A structural choice (the input's presence), not a test of array values.
+    corrupted = est.corrupt(est_state, inp["corrupt"][..., None, None]) if "corrupt" in inp else est_state
     nees, finite, reuse = est.nees_and_factor(err, corrupted)
     rec["nees"] = xp.where((fails[0] == 0) & finite, nees, xp.nan)
     noise = estimator_mod.ProcessNoise(

@@ -14,6 +14,7 @@ from typing import Any
 import numpy as np
 from scipy import stats
 
+from robustrack.core.xp import namespace
 from robustrack.model.arm import ELBOW, ORIENTATION, POSITION
 from robustrack.model.layout import StateLayout
 
@@ -116,15 +117,129 @@ def nees_verdict(mean: float, band: tuple[float, float]) -> str:
     return "inside the band: the filter is consistent"
 
 
-def true_states(q: np.ndarray, w: np.ndarray, true_params: np.ndarray, layout: StateLayout | None = None) -> np.ndarray:
-    """The true estimated states (R, T, n_state) from logged q, w (R, T, n) and the trials' parameters (T, n_model)."""
+def true_states(q: Any, w: Any, true_params: Any, layout: StateLayout | None = None) -> Any:
+    """The true estimated states (..., n_state) from q, w (..., n) and the trials' parameters (..., n_model)
+    (a logged chunk: (R, T, n) and (T, n_model)), in the namespace of its arguments."""
     layout = StateLayout() if layout is None else layout
-    model = np.broadcast_to(true_params, (*q.shape[:-1], true_params.shape[-1]))
-    return layout.augment(np.concatenate([q, w], axis=-1), model)
+    xp = namespace(q, true_params)
+    model = xp.broadcast_to(true_params, (*q.shape[:-1], true_params.shape[-1]))
+    return layout.augment(xp.concat([q, w], axis=-1), model)
+
+
+def _norm(v: Any) -> Any:
+    xp = namespace(v)
+    return xp.sqrt(xp.sum(v * v, axis=-1))
+
+
+def record_values(
+    rec: dict[str, Any], truth: Any, layout: StateLayout, pose: bool, filter_mode: bool
+) -> dict[str, Any]:
+    """What the metrics reduce, per trial, from records ``rec`` (one step's, or a chunk's (S, T, ...)).
+
+    Every array has the records' leading shape ``L`` (the JAX driver's step: (); a numpy chunk: (S, T)):
+    the scalars track (tracking error [m]), torque (largest |u| [N m]), q1, q2 [rad], theta (pose only,
+    orientation error [rad]), est (position estimation error [m]), inside (every state error within 3 sigma),
+    nees; and the vectors x_hat, P_diag, truth (L + (n_state,)). ``truth`` are the trials' true model
+    parameters, broadcastable to L + (n_model,); shared records (the reference) broadcast against ``L``.
+    The namespace is the records' (numpy, JAX, or the JAX driver's trials-last wrapper).
+    """
+    xp = namespace(rec["z"])
+    v: dict[str, Any] = {
+        "track": _norm(rec["z_ref"][..., POSITION] - rec["z"][..., POSITION]),
+        "torque": xp.max(xp.abs(rec["u"]), axis=-1),
+        "q1": rec["q"][..., 0],
+        "q2": rec["q"][..., ELBOW],
+    }
+    if pose:
+        v["theta"] = xp.abs(rec["z_ref"][..., ORIENTATION] - rec["z"][..., ORIENTATION])[..., 0]
+    if filter_mode:
+        v["est"] = _norm(rec["z_hat"][..., POSITION] - rec["z"][..., POSITION])
+        truth_states = true_states(rec["q"], rec["w"], truth, layout)
+        err = rec["x_hat"] - truth_states
+        v["inside"] = xp.all(xp.abs(err) <= 3.0 * xp.sqrt(rec["P_diag"]), axis=-1)
+        v.update(nees=rec["nees"], x_hat=rec["x_hat"], P_diag=rec["P_diag"], truth=truth_states)
+    return v
+
+
+#: Values of :func:`record_values` kept as the last record's, not reduced.
+LAST = ("x_hat", "P_diag", "truth")
+
+
+def initial_state(trials: int, n_state: int, pose: bool, filter_mode: bool, xp: Any = np) -> dict[str, Any]:
+    """The running reductions before the first record: (T,) each, (T, n_state) the last record's vectors."""
+    T = trials
+    zeros, nan = xp.zeros(T), xp.full((T, n_state), math.nan)
+    state = {
+        "track_max": zeros,
+        "track_max_after": zeros,
+        "track_final_sum": zeros,
+        "torque_max": zeros,
+        "elbow_min": xp.full(T, math.inf),
+        "elbow_max": xp.full(T, -math.inf),
+        "q1_first": zeros,
+        "q1_last": zeros,
+    }
+    if pose:
+        state["theta_max_after"] = zeros
+    if filter_mode:
+        state.update(est_max=zeros, est_final_sum=zeros, inside_count=zeros, nees_sum=zeros, nees_count=zeros)
+        state.update({f"last_{k}": nan for k in LAST})
+    return state
+
+
+def fold(state: dict[str, Any], v: dict[str, Any], idx: Any, after_start: Any, final_start: Any) -> dict[str, Any]:
+    """``state`` after the records ``idx`` (S,) whose :func:`record_values` are ``v``: scalars (S, T), the
+    vectors of :data:`LAST` (S, ...) in any layout (the last one is kept).
+
+    Pure and in the values' namespace: the numpy accumulator folds a chunk, the JAX driver one step (S = 1)
+    on the device. A failed trial's NaN records make its maxima NaN (reported as None).
+    """
+    xp = namespace(v["track"], idx)
+    after, final = (idx >= after_start)[:, None], (idx >= final_start)[:, None]
+    track = v["track"]
+    new = {
+        "track_max": xp.maximum(state["track_max"], xp.max(track, axis=0)),
+        "track_max_after": xp.maximum(state["track_max_after"], xp.max(xp.where(after, track, 0.0), axis=0)),
+        "track_final_sum": state["track_final_sum"] + xp.sum(xp.where(final, track, 0.0), axis=0),
+        "torque_max": xp.maximum(state["torque_max"], xp.max(v["torque"], axis=0)),
+        "elbow_min": xp.minimum(state["elbow_min"], xp.min(v["q2"], axis=0)),
+        "elbow_max": xp.maximum(state["elbow_max"], xp.max(v["q2"], axis=0)),
+        "q1_first": xp.where(idx[0] == 0, v["q1"][0], state["q1_first"]),
+        "q1_last": v["q1"][-1],
+    }
+    if "theta_max_after" in state:
+        new["theta_max_after"] = xp.maximum(state["theta_max_after"], xp.max(xp.where(after, v["theta"], 0.0), axis=0))
+    if "nees_sum" in state:
+        good = xp.isfinite(v["nees"])
+        new.update(
+            est_max=xp.maximum(state["est_max"], xp.max(v["est"], axis=0)),
+            est_final_sum=state["est_final_sum"] + xp.sum(xp.where(final, v["est"], 0.0), axis=0),
+            inside_count=state["inside_count"] + xp.sum(xp.astype(v["inside"], track.dtype), axis=0),
+            nees_sum=state["nees_sum"] + xp.sum(xp.where(good, v["nees"], 0.0), axis=0),
+            nees_count=state["nees_count"] + xp.sum(xp.astype(good, track.dtype), axis=0),
+        )
+        new.update({f"last_{k}": v[k][-1] for k in LAST})
+    return new
+
+
+def trial_sums(nees: Any, real: Any) -> tuple[Any, Any]:
+    """The NEES summed over the trials (last axis) of each record, and the trials with a finite one: (...,) each.
+
+    ``real`` (T,) excludes the JAX driver's padding trials. From these the batch's average NEES per record
+    is checked against its band (:meth:`MetricsAccumulator.add_trial_sums`).
+    """
+    xp = namespace(nees)
+    good = xp.isfinite(nees) & real
+    return xp.sum(xp.where(good, nees, 0.0), axis=-1), xp.sum(xp.astype(good, nees.dtype), axis=-1)
 
 
 class MetricsAccumulator:
-    """Running reductions over records ``0 .. n_records - 1`` of ``trials`` trials."""
+    """Running reductions over records ``0 .. n_records - 1`` of ``trials`` trials.
+
+    A sink of a run (numpy: called with each chunk of records); the JAX driver instead folds every step
+    on the device with the same :func:`record_values` and :func:`fold` and hands over the result
+    (:meth:`absorb`), so no record leaves the device for the metrics.
+    """
 
     def __init__(
         self,
@@ -145,29 +260,11 @@ class MetricsAccumulator:
         self.filter_mode = filter_mode
         self.final_start = n_records - max(1, math.ceil(final_fraction * n_records))
         self.after_start = round(10.0 / dt)
-        T = trials
-        self.track_max = np.zeros(T)
-        self.track_max_after = np.zeros(T)
         self.pose = pose
-        self.theta_max_after = np.zeros(T)
-        self.track_final_sum = np.zeros(T)
-        self.torque_max = np.zeros(T)
-        self.elbow_min = np.full(T, np.inf)
-        self.elbow_max = np.full(T, -np.inf)
-        self.q1_first = np.zeros(T)
-        self.q1_last = np.zeros(T)
-        self.final_count = 0
-        self.est_max = np.zeros(T)
-        self.est_final_sum = np.zeros(T)
-        self.inside_count = np.zeros(T)
-        self.nees_sum = np.zeros(T)
-        self.nees_count = np.zeros(T)
+        self.state = initial_state(trials, n, pose, filter_mode)
         self.nees_avg_in_band = 0
         self.nees_avg_steps = 0
         self.band = nees_band(n, trials)
-        self.last_x_hat = np.full((T, n), np.nan)
-        self.last_P_diag = np.full((T, n), np.nan)
-        self.last_truth = np.full((T, n), np.nan)
         self.true_params: np.ndarray | None = None
 
     def set_truth(self, true_params: np.ndarray) -> None:
@@ -175,49 +272,27 @@ class MetricsAccumulator:
         self.true_params = np.asarray(true_params)
 
     def __call__(self, start: int, chunk: dict[str, np.ndarray]) -> None:
-        S = chunk["t"].shape[0]
-        idx = np.arange(start, start + S)
-        # The tracking error is the position's (x, y) [m]; a pose's orientation is its own metric.
-        track = np.linalg.norm(chunk["z_ref"][:, None, POSITION] - chunk["z"][..., POSITION], axis=-1)  # (S, T)
-        self.track_max = np.maximum(self.track_max, track.max(axis=0))
-        after = idx >= self.after_start
-        if after.any():
-            self.track_max_after = np.maximum(self.track_max_after, track[after].max(axis=0))
-            if self.pose:
-                theta = np.abs(chunk["z_ref"][after, None, ORIENTATION] - chunk["z"][after][..., ORIENTATION])[..., 0]
-                self.theta_max_after = np.maximum(self.theta_max_after, theta.max(axis=0))
-        final = idx >= self.final_start
-        self.final_count += int(final.sum())
-        self.track_final_sum += track[final].sum(axis=0)
-        self.torque_max = np.maximum(self.torque_max, np.abs(chunk["u"]).max(axis=(0, 2)))
-        q2 = chunk["q"][..., ELBOW]
-        self.elbow_min = np.minimum(self.elbow_min, q2.min(axis=0))
-        self.elbow_max = np.maximum(self.elbow_max, q2.max(axis=0))
-        if start == 0:
-            self.q1_first = chunk["q"][0, :, 0].copy()
-        self.q1_last = chunk["q"][-1, :, 0].copy()
-        if not self.filter_mode:
-            return
-        if self.true_params is None:
+        """Fold the records ``start ..`` of ``chunk`` ((S, T, ...) each; (S, ...) the shared ones)."""
+        if self.filter_mode and self.true_params is None:
             raise RuntimeError("MetricsAccumulator.set_truth() must be called before the first chunk")
-        est = np.linalg.norm(chunk["z_hat"][..., POSITION] - chunk["z"][..., POSITION], axis=-1)
-        self.est_max = np.maximum(self.est_max, est.max(axis=0))
-        self.est_final_sum += est[final].sum(axis=0)
-        truth = true_states(chunk["q"], chunk["w"], self.true_params, self.layout)
-        err = chunk["x_hat"] - truth
-        sd = np.sqrt(chunk["P_diag"])
-        self.inside_count += np.all(np.abs(err) <= 3.0 * sd, axis=-1).sum(axis=0)
-        nees = chunk["nees"]
-        good = np.isfinite(nees)
-        self.nees_sum += np.where(good, nees, 0.0).sum(axis=0)
-        self.nees_count += good.sum(axis=0)
-        all_good = good.all(axis=1)
-        avg = nees[all_good].mean(axis=1)
+        S = chunk["t"].shape[0]
+        rec = {k: v[:, None] if k in ("z_ref",) else v for k, v in chunk.items()}
+        truth = self.true_params if self.filter_mode else None
+        v = record_values(rec, truth, self.layout, self.pose, self.filter_mode)
+        self.state = fold(self.state, v, np.arange(start, start + S), self.after_start, self.final_start)
+        if self.filter_mode:
+            self.add_trial_sums(*trial_sums(chunk["nees"], np.ones(self.trials, dtype=bool)))
+
+    def add_trial_sums(self, nees_sum: np.ndarray, good: np.ndarray) -> None:
+        """Count the records (S,) whose NEES is finite in every trial and whose trial average is in the band."""
+        all_good = good == self.trials
+        avg = nees_sum[all_good] / self.trials
         self.nees_avg_steps += int(all_good.sum())
         self.nees_avg_in_band += int(((avg >= self.band[0]) & (avg <= self.band[1])).sum())
-        self.last_x_hat = chunk["x_hat"][-1]
-        self.last_P_diag = chunk["P_diag"][-1]
-        self.last_truth = truth[-1]
+
+    def absorb(self, state: dict[str, np.ndarray]) -> None:
+        """Take the reductions the JAX driver folded on the device (numpy, the trials first)."""
+        self.state = {k: np.asarray(v) for k, v in state.items()}
 
     def per_trial(self, status: list[str], records_run: int | None = None) -> list[dict[str, Any]]:
         """One dict of metrics per trial.
@@ -231,7 +306,8 @@ class MetricsAccumulator:
         complete = records_run == self.n_records
         has_after = records_run > self.after_start
         out = []
-        n_final = max(self.final_count, 1)
+        n_final = self.n_records - self.final_start  # records in the final window (>= 1)
+        st = self.state
         for i in range(self.trials):
             ok = status[i] == "ok"
 
@@ -240,29 +316,29 @@ class MetricsAccumulator:
                 return v if ok and computable and math.isfinite(v) else None
 
             m: dict[str, Any] = {
-                "tracking_error_max_m": val(self.track_max[i]),
-                "tracking_error_max_after_10s_m": val(self.track_max_after[i], has_after),
-                "tracking_error_final_m": val(self.track_final_sum[i] / n_final, complete),
-                "torque_max_Nm": val(self.torque_max[i]),
-                "elbow_min_rad": val(self.elbow_min[i]),
-                "elbow_max_rad": val(self.elbow_max[i]),
-                "link1_turns": val((self.q1_last[i] - self.q1_first[i]) / (2 * math.pi)),
+                "tracking_error_max_m": val(st["track_max"][i]),
+                "tracking_error_max_after_10s_m": val(st["track_max_after"][i], has_after),
+                "tracking_error_final_m": val(st["track_final_sum"][i] / n_final, complete),
+                "torque_max_Nm": val(st["torque_max"][i]),
+                "elbow_min_rad": val(st["elbow_min"][i]),
+                "elbow_max_rad": val(st["elbow_max"][i]),
+                "link1_turns": val((st["q1_last"][i] - st["q1_first"][i]) / (2 * math.pi)),
             }
             if self.pose:
-                m["orientation_error_max_after_10s_rad"] = val(self.theta_max_after[i], has_after)
+                m["orientation_error_max_after_10s_rad"] = val(st["theta_max_after"][i], has_after)
             if self.filter_mode:
-                err = self.last_x_hat[i] - self.last_truth[i]
-                m["position_estimate_error_max_m"] = val(self.est_max[i])
-                m["position_estimate_error_final_m"] = val(self.est_final_sum[i] / n_final, complete)
+                err = st["last_x_hat"][i] - st["last_truth"][i]
+                m["position_estimate_error_max_m"] = val(st["est_max"][i])
+                m["position_estimate_error_final_m"] = val(st["est_final_sum"][i] / n_final, complete)
                 # A parameter the filter does not estimate has neither (None).
                 names = self.layout.model_params
                 at = {n: self.layout.index(n) for n in names if self.layout.estimated(n)}
                 m["param_error_final"] = {n: val(err[at[n]]) if n in at else None for n in names}
                 m["param_std_final"] = {
-                    n: val(math.sqrt(self.last_P_diag[i, at[n]])) if n in at else None for n in names
+                    n: val(math.sqrt(st["last_P_diag"][i, at[n]])) if n in at else None for n in names
                 }
-                m["within_3sigma_fraction"] = val(self.inside_count[i] / self.n_records, complete)
-                m["nees_mean"] = val(self.nees_sum[i] / self.nees_count[i] if self.nees_count[i] else math.nan)
+                m["within_3sigma_fraction"] = val(st["inside_count"][i] / self.n_records, complete)
+                m["nees_mean"] = val(st["nees_sum"][i] / st["nees_count"][i] if st["nees_count"][i] else math.nan)
             m["status"] = status[i]
             out.append(m)
         return out
@@ -271,9 +347,10 @@ class MetricsAccumulator:
         """Metrics of the whole batch (NEES band for the number of trials); None where nothing was counted."""
         if not self.filter_mode:
             return {}
-        count = self.nees_count.sum()
+        st = self.state
+        count = st["nees_count"].sum()
         return {
-            "nees_mean": float(self.nees_sum.sum() / count) if count else None,
+            "nees_mean": float(st["nees_sum"].sum() / count) if count else None,
             "nees_band_95": list(self.band),
             "nees_in_band_fraction": self.nees_avg_in_band / self.nees_avg_steps if self.nees_avg_steps else None,
         }

@@ -16,6 +16,7 @@ Nothing here imports JAX.
 
 from __future__ import annotations
 
+import bisect
 import contextlib
 import dataclasses
 import hashlib
@@ -38,6 +39,7 @@ __all__ = [
     "measured",
     "model_key",
     "padded_trials",
+    "per_device",
     "predict",
     "program_key",
     "read",
@@ -48,8 +50,14 @@ RECORD_NAME = "robustrack_backend_costs.json"
 #: The record's name for a program JAX loaded from its cache whose file the record never saw written (a cache
 #: filled by an earlier robustrack).
 LOADED = "loaded"
-#: Trials per device per block on an XLA CPU (robustrack.sim.backend_jax pads to these shapes).
-BLOCK_PER_DEVICE = 512
+#: Trials per device per block on an XLA CPU (robustrack.sim.backend_jax pads to these shapes). Blocks from 448
+#: to 2064 per device ran at the same speed per trial-step (docs/performance.md); smaller blocks waste less on
+#: the last one's padding, and 500 divides the round trial counts users ask for.
+BLOCK_PER_DEVICE = 500
+#: Trials per device whose rows of float64 are a multiple of 4 KB: they alias in the CPU's L1 cache.
+ALIASING = 512
+#: The compiled shapes per device: a decimal series (1, 1.2, 1.5, 2, 2.5, 3, 4, 5, 6, 8 x 10^k).
+SHAPES = tuple(sorted({math.ceil(m * 10**k) for k in range(7) for m in (1, 1.2, 1.5, 2, 2.5, 3, 4, 5, 6, 8)}))
 #: Measurements kept per model and backend (the newest); a few trial counts are enough to scale from.
 KEEP = 8
 
@@ -87,15 +95,30 @@ class Measured:
     jax_load_s: float | None = None
 
 
-def block_size(trials: int, devices: int, per_device: int = BLOCK_PER_DEVICE) -> int:
-    """Trials per block on JAX: per device rounded up to a power of two (a new trial count seldom means a new
-    compiled shape), at most ``per_device`` per device, times the devices."""
-    return min(1 << (-(-trials // devices) - 1).bit_length(), per_device) * devices
+def per_device(n: int) -> int:
+    """``n`` trials per device rounded up to a compiled shape of :data:`SHAPES`.
+
+    Few shapes (ten per decade), so a new trial count seldom means a new compilation; at most 25 %
+    padding; and the round counts users run (10, 100, 1000 trials on two devices) fit exactly. No shape
+    is a multiple of 512 (one would be moved up by 16): with the trials last, each component of the state
+    is a row of ``n`` float64, and rows 4 KB apart map to the same sets of the L1 cache; 512 and 1024 trials
+    per device ran 30 % slower per trial-step than 500 or 528 (docs/performance.md).
+    """
+    i = bisect.bisect_left(SHAPES, n)
+    size = SHAPES[i] if i < len(SHAPES) else -(-n // 10**6) * 10**6
+    return size + 16 if size % ALIASING == 0 else size
 
 
-def padded_trials(trials: int, devices: int, per_device: int = BLOCK_PER_DEVICE) -> int:
+def block_size(trials: int, devices: int, cap: int = BLOCK_PER_DEVICE) -> int:
+    """Trials per block on JAX: per device :func:`per_device` of its share of the fewest blocks of at most ``cap``
+    per device, at most ``cap``, times the devices (1500 trials on 2 devices: 2 blocks of 800, not of 1000)."""
+    blocks = -(-trials // (cap * devices))
+    return min(per_device(-(-trials // (blocks * devices))), cap) * devices
+
+
+def padded_trials(trials: int, devices: int, cap: int = BLOCK_PER_DEVICE) -> int:
     """Trials JAX computes for ``trials``: whole blocks of :func:`block_size` (padding trials are dropped)."""
-    B = block_size(trials, devices, per_device)
+    B = block_size(trials, devices, cap)
     return -(-trials // B) * B
 
 

@@ -39,13 +39,13 @@ import numpy as np
 from robustrack.core import primitives
 from robustrack.core.trials_last import TrialsLast, unwrap
 from robustrack.estimation import ukf
-from robustrack.loop import closed_loop
+from robustrack.loop import closed_loop, metrics
 from robustrack.model import reference
 from robustrack.sim import backend_costs, driver
 
 __all__ = ["device_description", "run_jax", "setup"]
 
-BLOCK_PER_DEVICE = 512
+BLOCK_PER_DEVICE = backend_costs.BLOCK_PER_DEVICE
 log = logging.getLogger(__name__)
 
 
@@ -226,11 +226,16 @@ def run_jax(
     jax = setup()  # the first call imports JAX: a one-off start-up cost
     _warm_up(jax)
     startup_s = time.perf_counter() - t_start
-    run = _JaxRun(jax, params, n_steps, trial, noise_chunks, chunk_steps, corrupt_at)
+    # The metrics fold on the device, every step; records leave it only for the other sinks (a log).
+    acc = next((s for s in sinks if isinstance(s, metrics.MetricsAccumulator)), None)
+    others = [s for s in sinks if s is not acc]
+    run = _JaxRun(jax, params, n_steps, trial, noise_chunks, chunk_steps, corrupt_at, acc, bool(others))
     # The devices run the next chunk while the host hands this one to the sinks (robustrack.sim.driver).
     chunks = driver.Chunks(run.launch, lambda pending: pending, run.all_failed, run.records, run.finish)
-    records_run = driver.drive(chunks, run.N + 1, run.S, params.dt, sinks, progress)
+    records_run = driver.drive(chunks, run.N + 1, run.S, params.dt, others, progress)
     failure, failure_step = run.finish()
+    if acc is not None:
+        acc.absorb(run.metrics_state())
     # compile_s: JAX's one-off costs, kept out of the per-step figure: runtime start-up and compilation.
     return (
         failure,
@@ -244,6 +249,8 @@ def run_jax(
             "program_cache_file": run.program["cache_file"],
             "device": device_description(),
             "records_run": records_run,
+            # What left the devices every step: the records a sink other than the metrics wanted (a log).
+            "records_to_host": sorted(run.sent),
             "xla_flags_skipped": list(FLAG_REPORT["skipped"]),
             "primitives": primitives.forms()[primitives.platform(run.jnp)],
         },
@@ -263,29 +270,35 @@ class _JaxRun:
         noise_chunks: Callable[[int], dict[str, np.ndarray]],
         chunk_steps: int,
         corrupt_at: dict[int, np.ndarray],
+        acc: metrics.MetricsAccumulator | None = None,
+        want_records: bool = True,
     ) -> None:
+        """``acc``: the metrics to fold on the device (None: none); ``want_records``: whether any sink needs the
+        records on the host (else none is kept)."""
         import jax.numpy as jnp
         from jax.sharding import Mesh
 
         self.jax, self.jnp, self.noise_chunks, self.corrupt_at = jax, jnp, noise_chunks, corrupt_at
         self.T, self.N, self.params = trial.trials, n_steps, params
         self.devs = jax.devices()
-        # Trials run in blocks of at most BLOCK_PER_DEVICE per device: per trial-step the fastest block
-        # size measured on this 2-core VM (docs/performance.md); blocks also keep one compiled shape
-        # for any trial count.
+        # Trials run in blocks of at most BLOCK_PER_DEVICE per device (docs/performance.md); blocks also keep
+        # one compiled shape for any larger trial count.
         per_device = BLOCK_PER_DEVICE if self.devs[0].platform == "cpu" else 1 << 20  # a GPU takes them all at once
-        # Trials per device rounded up to a power of two: a new trial count seldom means a new shape,
-        # so the persistent cache serves it instead of a fresh compilation (several seconds).
+        # Trials per device rounded up to few shapes, none a multiple of 512 (backend_costs.per_device): a new
+        # trial count seldom means a new shape, so the persistent cache serves it instead of a compilation.
         self.B = backend_costs.block_size(self.T, len(self.devs), per_device)
         self.n_blocks = -(-self.T // self.B)
         self.Tp = self.n_blocks * self.B
         self.mesh = Mesh(np.asarray(self.devs), ("t",))
+        self.acc, self.want_records = acc, want_records
         self._blocks(trial)
         self.per_trial_inputs = ("corrupt", *(closed_loop.noise_key(s.name) for s in self.params.sensors))
         # Few trials: longer chunks, since each chunk costs the host a fixed few ms (records, sinks).
         # S does not depend on the run's length (the loop runs only the real steps): no recompilation.
         self.S = max(chunk_steps, min(10 * chunk_steps, (chunk_steps * 1024) // self.Tp))
         self.compiled: Any = None
+        self._next: tuple[tuple[int, int], list[dict[str, Any]]] | None = None
+        self.sent: set[str] = set()
         self.compile_s = 0.0
         # Where the program came from: compiled (a new file in the persistent cache), the cache, or this process.
         self.program: dict[str, Any] = {"source": "process", "cache_file": None}
@@ -305,6 +318,18 @@ class _JaxRun:
             for blk in blocks
         ]
         self.trial_blocks = [blk.map(lambda a: self.shard(np.moveaxis(a, 0, -1)), self.replicate) for blk in blocks]
+        real = np.arange(Tp) < T
+        self.real = [self.shard(real[i * B : (i + 1) * B]) for i in range(self.n_blocks)]
+        self.metrics: list[Any] = [{} for _ in blocks]
+        self.trial_sums: list[tuple[np.ndarray, np.ndarray]] = []
+        if self.acc is not None:
+            a, p = self.acc, self.params
+            state = metrics.initial_state(B, p.layout.n_state, a.pose, a.filter_mode)
+            # Trials last, as every carry: the last record's vectors (n_state, B).
+            phys = {k: np.moveaxis(v, 0, -1) for k, v in state.items()}
+            self.metrics = [{k: self.shard(v) for k, v in phys.items()} for _ in blocks]
+            # Run-time numbers, not constants of the program: a new duration needs no new compilation.
+            self.consts = {"after": self.replicate(a.after_start), "final": self.replicate(a.final_start)}
 
     def shard(self, a: np.ndarray) -> Any:
         """Put ``a`` (..., trials) on the devices, split along its last (trial) axis."""
@@ -320,16 +345,40 @@ class _JaxRun:
 
         return self.jax.device_put(np.asarray(a), NamedSharding(self.mesh, Spec()))
 
-    def step_once(self, p: closed_loop.LoopParams, trial_b: Any, c: Any, x: Any) -> tuple[Any, Any]:
-        """One step of a block, its carry and inputs trials-last; the records trials-last but the shared ones."""
+    def step_once(
+        self, p: closed_loop.LoopParams, trial_b: Any, c: Any, x: Any, m: Any, consts: Any, real: Any
+    ) -> tuple[Any, Any, Any, Any]:
+        """One step of a block, its carry, metrics and inputs trials-last; return (carry, metrics, records
+        trials-last but the shared ones ({} when no sink wants them), the NEES summed per device)."""
         B, jnp = self.B, self.jnp
         inp = {k: TrialsLast(v) if k in self.per_trial_inputs else v for k, v in x.items()}
-        new, rec = closed_loop.step(p, trial_b.map(TrialsLast), {k: TrialsLast(v) for k, v in c.items()}, inp)
+        wrapped = trial_b.map(TrialsLast)
+        new, rec = closed_loop.step(p, wrapped, {k: TrialsLast(v) for k, v in c.items()}, inp)
         new = {k: unwrap(v, B, jnp) for k, v in new.items()}
+        sums: Any = ()
+        if self.acc is not None:
+            m, sums = self._fold(p, wrapped.truth, rec, m, x["k"], consts, real)
+        if not self.want_records:
+            rec = {}
         rec = {k: v if k in closed_loop.SHARED_RECORDS else unwrap(v, B, jnp) for k, v in rec.items()}
-        return new, rec
+        return new, m, rec, sums
 
-    def run_chunk(self, p: closed_loop.LoopParams, c: Any, trial_b: Any, xs: Any, n: Any) -> tuple[Any, Any]:
+    def _fold(self, p: Any, truth: Any, rec: Any, m: Any, k: Any, consts: Any, real: Any) -> tuple[Any, Any]:
+        """The step's records folded into the block's metrics (:func:`robustrack.loop.metrics.fold`, S = 1), and
+        the NEES summed over each device's trials (n_devices,) for the batch's in-band count."""
+        B, jnp, acc = self.B, self.jnp, self.acc
+        v = metrics.record_values(rec, truth, p.layout, acc.pose, acc.filter_mode)
+        v = {name: unwrap(val, B, jnp)[None] for name, val in v.items()}
+        m = metrics.fold(m, v, k[None], consts["after"], consts["final"])
+        if not acc.filter_mode:
+            return m, ()
+        # Per device (its own trials): a sum over the whole block would synchronise the devices every step.
+        per_dev = (len(self.devs), B // len(self.devs))
+        return m, metrics.trial_sums(jnp.reshape(v["nees"][0], per_dev), jnp.reshape(real, per_dev))
+
+    def run_chunk(
+        self, p: closed_loop.LoopParams, c: Any, m: Any, trial_b: Any, xs: Any, consts: Any, real: Any, n: Any
+    ) -> tuple[Any, Any, Any, Any]:
         """Run the first ``n`` of the chunk's S steps; records fill buffers of length S (jitted by :meth:`launch`).
 
         ``n`` is traced, so one compiled program serves every chunk (the
@@ -341,7 +390,7 @@ class _JaxRun:
 
         jax, jnp, S = self.jax, self.jnp, self.S
         x0 = jax.tree.map(lambda a: a[0], xs)
-        shapes = jax.eval_shape(self.step_once, p, trial_b, c, x0)[1]
+        _, _, rec_shapes, sum_shapes = jax.eval_shape(self.step_once, p, trial_b, c, x0, m, consts, real)
 
         def buffer(name: str, v: Any) -> Any:
             buf = jnp.zeros((S, *v.shape), v.dtype)
@@ -349,15 +398,18 @@ class _JaxRun:
                 return buf
             return jax.lax.with_sharding_constraint(buf, NamedSharding(self.mesh, Spec(*([None] * v.ndim), "t")))
 
-        def loop(state: tuple[Any, Any, Any]) -> tuple[Any, Any, Any]:
-            i, cc, bufs = state
+        def loop(state: tuple[Any, ...]) -> tuple[Any, ...]:
+            i, cc, mm, bufs, sums = state
             x = jax.tree.map(lambda a: jax.lax.dynamic_index_in_dim(a, i, keepdims=False), xs)
-            new, rec = self.step_once(p, trial_b, cc, x)
-            return i + 1, new, {k: jax.lax.dynamic_update_index_in_dim(bufs[k], rec[k], i, 0) for k in bufs}
+            new, mm, rec, s = self.step_once(p, trial_b, cc, x, mm, consts, real)
+            bufs = {k: jax.lax.dynamic_update_index_in_dim(bufs[k], rec[k], i, 0) for k in bufs}
+            sums = tuple(jax.lax.dynamic_update_index_in_dim(b, v, i, 0) for b, v in zip(sums, s, strict=True))
+            return i + 1, new, mm, bufs, sums
 
-        state = (jnp.asarray(0), c, {k: buffer(k, v) for k, v in shapes.items()})
-        _, c, bufs = jax.lax.while_loop(lambda st: st[0] < n, loop, state)
-        return c, bufs
+        bufs = {k: buffer(k, v) for k, v in rec_shapes.items()}
+        sums = tuple(buffer("sums", v) for v in sum_shapes)
+        _, c, m, bufs, sums = jax.lax.while_loop(lambda st: st[0] < n, loop, (jnp.asarray(0), c, m, bufs, sums))
+        return c, m, bufs, sums
 
     def _inputs(self, c0: int, S_real: int) -> list[dict[str, Any]]:
         """Each block's inputs of the chunk from record c0: the schedule, its sensors' noise and corruptions."""
@@ -371,6 +423,8 @@ class _JaxRun:
         for j in range(S_real):
             if c0 + j in self.corrupt_at:
                 corrupt[j, :T] = self.corrupt_at[c0 + j]
+        # Only a run with injected faults has the input (and its program the branch: closed_loop._predict).
+        faults = {"corrupt": corrupt} if self.corrupt_at else {}
         shared_xs = {
             "k": jnp.asarray(k),
             **{name: jnp.asarray(v) for name, v in closed_loop.schedule(k, self.N).items()},
@@ -379,8 +433,7 @@ class _JaxRun:
         return [
             {
                 **shared_xs,
-                **{name: self.shard(v[..., i * B : (i + 1) * B]) for name, v in noise.items()},
-                "corrupt": self.shard(corrupt[:, i * B : (i + 1) * B]),
+                **{name: self.shard(v[..., i * B : (i + 1) * B]) for name, v in {**noise, **faults}.items()},
             }
             for i in range(self.n_blocks)
         ]
@@ -410,12 +463,19 @@ class _JaxRun:
     def launch(self, c0: int, S_real: int) -> tuple[int, list[Any]]:
         """Start every block's loop over the chunk of ``S_real`` records from c0; JAX returns before they finish."""
         n_steps = self.jnp.asarray(S_real)
+        consts = getattr(self, "consts", {})
+        inputs = self._next if self._next is not None and self._next[0] == (c0, S_real) else None
         parts = []
-        for i, xs in enumerate(self._inputs(c0, S_real)):
+        for i, xs in enumerate(inputs[1] if inputs is not None else self._inputs(c0, S_real)):
+            args = (self.params, self.carries[i], self.metrics[i], self.trial_blocks[i], xs, consts, self.real[i])
             if self.compiled is None:
-                self.compiled = self._compile((self.params, self.carries[i], self.trial_blocks[i], xs, n_steps))
-            self.carries[i], recs = self.compiled(self.params, self.carries[i], self.trial_blocks[i], xs, n_steps)
-            parts.append(recs)
+                self.compiled = self._compile((*args, n_steps))
+            self.carries[i], self.metrics[i], recs, sums = self.compiled(*args, n_steps)
+            parts.append((recs, sums))
+        # The next chunk's noise is drawn and sent while the devices run this one (the draws are sequential,
+        # so drawing them now changes nothing); a run that stops after this chunk leaves them unused.
+        nxt, left = c0 + S_real, self.N + 1 - c0 - S_real
+        self._next = ((nxt, min(self.S, left)), self._inputs(nxt, min(self.S, left))) if left > 0 else None
         return S_real, parts
 
     def all_failed(self) -> bool:
@@ -426,14 +486,28 @@ class _JaxRun:
     def records(self, done: tuple[int, list[Any]]) -> dict[str, np.ndarray]:
         """The chunk's records from every block, trials first again, padding dropped."""
         S_real, parts = done
+        if self.acc is not None and self.acc.filter_mode:
+            # (S, devices) per block: summed over devices and blocks, the batch's (S,).
+            nees_sum, good = (sum(np.asarray(p[1][j])[:S_real].sum(axis=-1) for p in parts) for j in (0, 1))
+            self.acc.add_trial_sums(nees_sum, good)
         chunk = {}
-        for name in parts[0]:
+        recs = [p[0] for p in parts]
+        self.sent.update(recs[0])
+        for name in recs[0]:
             if name in closed_loop.SHARED_RECORDS:
-                chunk[name] = np.asarray(parts[0][name])[:S_real]
+                chunk[name] = np.asarray(recs[0][name])[:S_real]
             else:
-                arr = np.concatenate([np.asarray(p[name]) for p in parts], axis=-1)[:S_real, ..., : self.T]
+                arr = np.concatenate([np.asarray(p[name]) for p in recs], axis=-1)[:S_real, ..., : self.T]
                 chunk[name] = np.moveaxis(arr, -1, 1)
         return chunk
+
+    def metrics_state(self) -> dict[str, np.ndarray]:
+        """The metrics folded on the device, on the host with the trials first, padding dropped."""
+        state = {}
+        for k in self.metrics[0]:
+            arr = np.concatenate([np.asarray(m[k]) for m in self.metrics], axis=-1)[..., : self.T]
+            state[k] = np.moveaxis(arr, -1, 0)
+        return state
 
     def finish(self) -> tuple[np.ndarray, np.ndarray]:
         carry = {

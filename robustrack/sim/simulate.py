@@ -319,7 +319,7 @@ def _advance(
             "k": k,
             **{closed_loop.noise_key(n): v[j] for n, v in noise.items()},
             **closed_loop.schedule(k, N),
-            "corrupt": corrupt_at.get(k, no_corrupt),
+            **({"corrupt": corrupt_at.get(k, no_corrupt)} if corrupt_at else {}),
         }
         carry, rec = closed_loop.step(params, trial, carry, inp)
         for name, value in rec.items():
