@@ -111,3 +111,26 @@ def test_jax_metrics_folded_on_the_device_equal_numpys(monkeypatch: pytest.Monke
     assert_same_metrics(ours, theirs)
     assert run_theirs["nees_in_band_fraction"] == run_ours["nees_in_band_fraction"]
     assert run_theirs["nees_mean"] == pytest.approx(run_ours["nees_mean"], rel=1e-10)
+
+
+class _Strided(Collect):
+    """A sink that reads every 7th record (as a log at ``log_every: 7``)."""
+
+    stride = 7
+
+
+@pytest.mark.component
+def test_a_jax_log_at_a_stride_gets_only_its_records_and_numpys_values() -> None:
+    """With every sink at stride 7, JAX sends the multiples of 7 only, across chunk boundaries (chunks of 200
+    records, not multiples of 7), named by their index; their values are numpy's at those records."""
+    pytest.importorskip("jax")
+    sc = Scenario().with_overrides(simulation={"duration_s": 3.0, "trials": 3})
+    ref, strided = Collect(), _Strided()
+    simulate.run(sc, [ref], chunk_steps=20)
+    res = simulate.run(sc, [strided], backend="jax", chunk_steps=20)
+    k = strided["k"]
+    np.testing.assert_array_equal(k, np.arange(0, 301, 7))
+    np.testing.assert_allclose(strided["t"], k * 0.01, rtol=1e-12)
+    assert len(strided.chunks) == 2 and "x_hat" in res.extras["records_to_host"]
+    for name in ("x_hat", "u", "z_ref", "nees"):
+        np.testing.assert_allclose(strided[name], ref[name][k], rtol=1e-9, atol=1e-12, err_msg=name)

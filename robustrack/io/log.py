@@ -187,13 +187,19 @@ class LogWriter:
         ds.attrs["axes"] = "record, trial, ..." if rec.per_trial else "record, ..."
         return ds
 
+    @property
+    def stride(self) -> int:
+        """The sink reads only the records whose index is a multiple of this (:class:`robustrack.sim.driver.Sink`)."""
+        return self.log_every
+
     def __call__(self, start: int, chunk: dict[str, np.ndarray]) -> None:
-        idx = np.arange(start, start + chunk["t"].shape[0])
+        # A strided chunk names its records (k); a full one runs from start.
+        idx = chunk["k"] if "k" in chunk else np.arange(start, start + chunk["t"].shape[0])
         keep = idx % self.log_every == 0
         if not keep.any():
             return
         lo = int(idx[keep][0]) // self.log_every
-        values = {name: v[keep].astype(self.dtype, copy=False) for name, v in chunk.items() if name != "t"}
+        values = {name: v[keep].astype(self.dtype, copy=False) for name, v in chunk.items() if name not in ("t", "k")}
         nbytes = sum(v.nbytes for v in values.values())
         self._guard(lambda: self._write(lo, values), nbytes)
 

@@ -230,6 +230,7 @@ def run_jax(
     acc = next((s for s in sinks if isinstance(s, metrics.MetricsAccumulator)), None)
     others = [s for s in sinks if s is not acc]
     run = _JaxRun(jax, params, n_steps, trial, noise_chunks, chunk_steps, corrupt_at, acc, bool(others))
+    run.stride = driver.stride(others)  # a log at stride 10: only every 10th record leaves the devices
     # The devices run the next chunk while the host hands this one to the sinks (robustrack.sim.driver).
     chunks = driver.Chunks(run.launch, lambda pending: pending, run.all_failed, run.records, run.finish)
     records_run = driver.drive(chunks, run.N + 1, run.S, params.dt, others, progress)
@@ -291,6 +292,8 @@ class _JaxRun:
         self.Tp = self.n_blocks * self.B
         self.mesh = Mesh(np.asarray(self.devs), ("t",))
         self.acc, self.want_records = acc, want_records
+        #: Records leave the devices at the multiples of this only (set before the first launch).
+        self.stride = 1
         self._blocks(trial)
         self.per_trial_inputs = ("corrupt", *(closed_loop.noise_key(s.name) for s in self.params.sensors))
         # Few trials: longer chunks, since each chunk costs the host a fixed few ms (records, sinks).
@@ -392,8 +395,8 @@ class _JaxRun:
         x0 = jax.tree.map(lambda a: a[0], xs)
         _, _, rec_shapes, sum_shapes = jax.eval_shape(self.step_once, p, trial_b, c, x0, m, consts, real)
 
-        def buffer(name: str, v: Any) -> Any:
-            buf = jnp.zeros((S, *v.shape), v.dtype)
+        def buffer(name: str, v: Any, rows: int = S) -> Any:
+            buf = jnp.zeros((rows, *v.shape), v.dtype)
             if name in closed_loop.SHARED_RECORDS:
                 return buf
             return jax.lax.with_sharding_constraint(buf, NamedSharding(self.mesh, Spec(*([None] * v.ndim), "t")))
@@ -402,14 +405,34 @@ class _JaxRun:
             i, cc, mm, bufs, sums = state
             x = jax.tree.map(lambda a: jax.lax.dynamic_index_in_dim(a, i, keepdims=False), xs)
             new, mm, rec, s = self.step_once(p, trial_b, cc, x, mm, consts, real)
-            bufs = {k: jax.lax.dynamic_update_index_in_dim(bufs[k], rec[k], i, 0) for k in bufs}
+            # The chunk's first record row: record k0 (stride 1), or the first multiple of the stride.
+            k0 = xs["k"][0]
+            bufs = self._keep(bufs, rec, x["k"], k0 if self.stride == 1 else -(-k0 // self.stride))
             sums = tuple(jax.lax.dynamic_update_index_in_dim(b, v, i, 0) for b, v in zip(sums, s, strict=True))
             return i + 1, new, mm, bufs, sums
 
-        bufs = {k: buffer(k, v) for k, v in rec_shapes.items()}
+        bufs = {k: buffer(k, v, self.rows) for k, v in rec_shapes.items()}
         sums = tuple(buffer("sums", v) for v in sum_shapes)
         _, c, m, bufs, sums = jax.lax.while_loop(lambda st: st[0] < n, loop, (jnp.asarray(0), c, m, bufs, sums))
         return c, m, bufs, sums
+
+    @property
+    def rows(self) -> int:
+        """Record rows a chunk of S steps keeps: S, or at a stride the most multiples of it S steps hold."""
+        return self.S if self.stride == 1 else -(-self.S // self.stride)
+
+    def _keep(self, bufs: Any, rec: Any, k: Any, first: Any) -> Any:
+        """``bufs`` with the step's records ``rec`` (record ``k``) in their row: every one, or at a stride only
+        the multiples of it, in row k / stride - first (a branch taken at run time: nothing is copied on the
+        other steps)."""
+        jax, st = self.jax, self.stride
+        if st == 1:
+            return {name: jax.lax.dynamic_update_index_in_dim(bufs[name], rec[name], k - first, 0) for name in bufs}
+
+        def write(b: Any) -> Any:
+            return {name: jax.lax.dynamic_update_index_in_dim(b[name], rec[name], k // st - first, 0) for name in b}
+
+        return jax.lax.cond(k % st == 0, write, lambda b: b, bufs)
 
     def _inputs(self, c0: int, S_real: int) -> list[dict[str, Any]]:
         """Each block's inputs of the chunk from record c0: the schedule, its sensors' noise and corruptions."""
@@ -445,6 +468,7 @@ class _JaxRun:
         key = (
             self.S,
             self.B,
+            self.stride,
             tuple(str(d) for d in self.devs),
             jax.tree.structure(args),
             _avals(jax, args),
@@ -460,7 +484,7 @@ class _JaxRun:
         self.compile_s = time.perf_counter() - t0
         return compiled
 
-    def launch(self, c0: int, S_real: int) -> tuple[int, list[Any]]:
+    def launch(self, c0: int, S_real: int) -> tuple[int, int, list[Any]]:
         """Start every block's loop over the chunk of ``S_real`` records from c0; JAX returns before they finish."""
         n_steps = self.jnp.asarray(S_real)
         consts = getattr(self, "consts", {})
@@ -476,28 +500,32 @@ class _JaxRun:
         # so drawing them now changes nothing); a run that stops after this chunk leaves them unused.
         nxt, left = c0 + S_real, self.N + 1 - c0 - S_real
         self._next = ((nxt, min(self.S, left)), self._inputs(nxt, min(self.S, left))) if left > 0 else None
-        return S_real, parts
+        return c0, S_real, parts
 
     def all_failed(self) -> bool:
         # Waits for the chunk (as its records would): the next one cannot start before it anyway.
         failed = np.concatenate([np.asarray(c["failure"]) for c in self.carries])[: self.T] != 0  # padding excluded
         return bool(np.all(failed))
 
-    def records(self, done: tuple[int, list[Any]]) -> dict[str, np.ndarray]:
+    def records(self, done: tuple[int, int, list[Any]]) -> dict[str, np.ndarray]:
         """The chunk's records from every block, trials first again, padding dropped."""
-        S_real, parts = done
+        c0, S_real, parts = done
         if self.acc is not None and self.acc.filter_mode:
             # (S, devices) per block: summed over devices and blocks, the batch's (S,).
             nees_sum, good = (sum(np.asarray(p[1][j])[:S_real].sum(axis=-1) for p in parts) for j in (0, 1))
             self.acc.add_trial_sums(nees_sum, good)
-        chunk = {}
         recs = [p[0] for p in parts]
         self.sent.update(recs[0])
+        chunk: dict[str, np.ndarray] = {}
+        rows = S_real
+        if self.stride > 1:  # the multiples of the stride among records c0 .. c0 + S_real - 1, named
+            chunk["k"] = np.arange(-(-c0 // self.stride) * self.stride, c0 + S_real, self.stride)
+            rows = len(chunk["k"])
         for name in recs[0]:
             if name in closed_loop.SHARED_RECORDS:
-                chunk[name] = np.asarray(recs[0][name])[:S_real]
+                chunk[name] = np.asarray(recs[0][name])[:rows]
             else:
-                arr = np.concatenate([np.asarray(p[name]) for p in recs], axis=-1)[:S_real, ..., : self.T]
+                arr = np.concatenate([np.asarray(p[name]) for p in recs], axis=-1)[:rows, ..., : self.T]
                 chunk[name] = np.moveaxis(arr, -1, 1)
         return chunk
 

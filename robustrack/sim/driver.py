@@ -12,6 +12,7 @@ the last trial failed, and is interruptible at every chunk
 
 from __future__ import annotations
 
+import math
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from typing import Any, Protocol
@@ -20,13 +21,24 @@ import numpy as np
 
 from robustrack.core import interrupt
 
-__all__ = ["Backend", "Chunks", "Sink", "drive"]
+__all__ = ["Backend", "Chunks", "Sink", "drive", "stride"]
 
 
 class Sink(Protocol):
-    """Receives the records ``start .. start + len(chunk['t'])`` of a run."""
+    """Receives the records ``start .. start + len(chunk['t'])`` of a run.
+
+    A sink with a ``stride`` attribute (int) reads only the records whose index is a multiple of it
+    (a log's ``log_every``); when every sink has one, a backend may send only those records
+    (the JAX driver does): the chunk then names them, ``k`` (S',) [record index], with ``t`` their times.
+    """
 
     def __call__(self, start: int, chunk: dict[str, np.ndarray]) -> None: ...
+
+
+def stride(sinks: Sequence[Sink]) -> int:
+    """The records every sink of ``sinks`` is served by: multiples of this (1: all; no sinks: 1)."""
+    strides = [getattr(s, "stride", 1) for s in sinks]
+    return math.gcd(*strides) if strides else 1
 
 
 class Backend(Protocol):
@@ -89,7 +101,7 @@ def drive(
         if nxt < n_records and not stop:  # the next chunk computes while this one goes to the sinks
             pending = backend.launch(nxt, min(chunk_steps, n_records - nxt))
         chunk = backend.records(done)
-        chunk["t"] = np.arange(c0, c0 + S) * dt
+        chunk["t"] = (chunk["k"] if "k" in chunk else np.arange(c0, c0 + S)) * dt
         for sink in sinks:
             sink(c0, chunk)
         if progress is not None:

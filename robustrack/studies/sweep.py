@@ -568,10 +568,16 @@ class _BlockLog:
     def __init__(self, writer: Any, trials: slice) -> None:
         self.writer, self.trials = writer, trials
 
+    @property
+    def stride(self) -> int:
+        """The records it reads: every ``log_every``-th (:class:`robustrack.sim.driver.Sink`)."""
+        return int(self.writer.stride)
+
     def __call__(self, start: int, chunk: dict[str, np.ndarray]) -> None:
         from robustrack.loop.closed_loop import SHARED_RECORDS
 
-        self.writer(start, {k: v if k in ("t", *SHARED_RECORDS) else v[:, self.trials] for k, v in chunk.items()})
+        keep = ("t", "k", *SHARED_RECORDS)
+        self.writer(start, {k: v if k in keep else v[:, self.trials] for k, v in chunk.items()})
 
     def finish(self, res: Any, sc: Scenario) -> None:
         status = [
