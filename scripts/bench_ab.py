@@ -2,6 +2,7 @@
 
     python scripts/bench_ab.py --base HEAD~1 --trials 1000 --duration 20 --rounds 3
     python scripts/bench_ab.py --base main --backends numpy --trials 1,1000
+    python scripts/bench_ab.py --base main --backends jax --log-every 10   # with an HDF5 log at stride 10
 
 The base commit is checked out into a temporary git worktree; each round runs
 ``scripts/bench.py --one BACKEND TRIALS DURATION`` of the base and of this
@@ -25,11 +26,11 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parents[1]
 
 
-def one(checkout: Path, backend: str, trials: int, duration: float) -> float:
-    """us per trial-step of one fresh run of ``checkout``'s code."""
+def one(checkout: Path, backend: str, trials: int, duration: float, log_every: int = 0) -> float:
+    """us per trial-step of one fresh run of ``checkout``'s code (with a log at ``log_every``; 0: none)."""
     env = {**os.environ, "PYTHONPATH": str(checkout)}
     out = subprocess.run(
-        [sys.executable, str(ROOT / "scripts" / "bench.py"), "--one", backend, str(trials), str(duration)],
+        [sys.executable, str(ROOT / "scripts" / "bench.py"), "--one", backend, str(trials), str(duration), "--log-every", str(log_every)],
         env=env,
         cwd=checkout,  # worker processes put the working directory first on their path
         capture_output=True,
@@ -46,6 +47,7 @@ def main() -> None:
     ap.add_argument("--trials", default="1000", help="comma-separated trial counts")
     ap.add_argument("--duration", type=float, default=20.0)
     ap.add_argument("--rounds", type=int, default=3)
+    ap.add_argument("--log-every", type=int, default=0, help="an HDF5 log at this stride (0: none)")
     args = ap.parse_args()
     tmp = Path(tempfile.mkdtemp()) / "base"
     subprocess.run(
@@ -61,7 +63,7 @@ def main() -> None:
                 for r in range(args.rounds):
                     pair = [(tmp, base), (ROOT, this)]
                     for checkout, into in pair if r % 2 == 0 else reversed(pair):
-                        into.append(one(checkout, backend, trials, args.duration))
+                        into.append(one(checkout, backend, trials, args.duration, args.log_every))
                 b, t = statistics.median(base), statistics.median(this)
                 print(
                     f"{backend:7s} {trials:6d} {' '.join(f'{v:7.2f}' for v in base):>24s} "
