@@ -30,7 +30,16 @@ def one(checkout: Path, backend: str, trials: int, duration: float, log_every: i
     """us per trial-step of one fresh run of ``checkout``'s code (with a log at ``log_every``; 0: none)."""
     env = {**os.environ, "PYTHONPATH": str(checkout)}
     out = subprocess.run(
-        [sys.executable, str(ROOT / "scripts" / "bench.py"), "--one", backend, str(trials), str(duration), "--log-every", str(log_every)],
+        [
+            sys.executable,
+            str(ROOT / "scripts" / "bench.py"),
+            "--one",
+            backend,
+            str(trials),
+            str(duration),
+            "--log-every",
+            str(log_every),
+        ],
         env=env,
         cwd=checkout,  # worker processes put the working directory first on their path
         capture_output=True,
