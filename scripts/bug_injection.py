@@ -703,6 +703,18 @@ BUGS = [
         "real = np.arange(Tp) <= T",
         "a JAX padding trial counted in the batch's NEES: no record has every trial's, the in-band fraction lost",
     ),
+    Bug(
+        "robustrack/sim/backend_jax.py",
+        "return jax.lax.cond(k % st == 0, write, lambda b: b, bufs)",
+        "return jax.lax.cond(k % st == 1, write, lambda b: b, bufs)",
+        "JAX at a log's stride keeps the records after its multiples: the log one record late",
+    ),
+    Bug(
+        "robustrack/io/log.py",
+        'idx = chunk["k"] if "k" in chunk else np.arange(start, start + chunk["t"].shape[0])',
+        'idx = np.arange(start, start + chunk["t"].shape[0])',
+        "the log reads a strided chunk as consecutive records: a JAX log keeps every 7th of the 7th records",
+    ),
 ]
 
 

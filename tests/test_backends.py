@@ -120,17 +120,27 @@ class _Strided(Collect):
 
 
 @pytest.mark.component
-def test_a_jax_log_at_a_stride_gets_only_its_records_and_numpys_values() -> None:
+def test_a_jax_log_at_a_stride_gets_only_its_records_and_numpys_values(tmp_path: Path) -> None:
     """With every sink at stride 7, JAX sends the multiples of 7 only, across chunk boundaries (chunks of 200
-    records, not multiples of 7), named by their index; their values are numpy's at those records."""
+    records, not multiples of 7), named by their index; their values are numpy's at those records, and an
+    HDF5 log at that stride (the same compiled program) holds numpy's log."""
     pytest.importorskip("jax")
-    sc = Scenario().with_overrides(simulation={"duration_s": 3.0, "trials": 3})
+    import h5py
+
+    from robustrack.sim import runner
+
+    sc = Scenario().with_overrides(simulation={"duration_s": 3.0, "trials": 3, "log_every": 7})
     ref, strided = Collect(), _Strided()
     simulate.run(sc, [ref], chunk_steps=20)
-    res = simulate.run(sc, [strided], backend="jax", chunk_steps=20)
+    _, _, res = metrics_of(sc, "jax", (strided,), chunk_steps=20)
     k = strided["k"]
     np.testing.assert_array_equal(k, np.arange(0, 301, 7))
     np.testing.assert_allclose(strided["t"], k * 0.01, rtol=1e-12)
     assert len(strided.chunks) == 2 and "x_hat" in res.extras["records_to_host"]
     for name in ("x_hat", "u", "z_ref", "nees"):
         np.testing.assert_allclose(strided[name], ref[name][k], rtol=1e-9, atol=1e-12, err_msg=name)
+    for backend in ("numpy", "jax"):
+        runner.execute(sc, tmp_path / f"{backend}.h5", backend=backend, chunk_steps=20)
+    with h5py.File(tmp_path / "numpy.h5") as a, h5py.File(tmp_path / "jax.h5") as b:
+        for path in ("estimate/x", "control/u", "truth/q", "time"):
+            np.testing.assert_allclose(b[path][()], a[path][()], rtol=1e-9, atol=1e-12, err_msg=path)
