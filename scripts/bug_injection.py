@@ -705,8 +705,8 @@ BUGS = [
     ),
     Bug(
         "robustrack/sim/backend_jax.py",
-        "return jax.lax.cond(k % st == 0, write, lambda b: b, bufs)",
-        "return jax.lax.cond(k % st == 1, write, lambda b: b, bufs)",
+        "return write(bufs) if st == 1 else jax.lax.cond(k % st == 0, write, lambda b: b, bufs)",
+        "return write(bufs) if st == 1 else jax.lax.cond(k % st == 1, write, lambda b: b, bufs)",
         "JAX at a log's stride keeps the records after its multiples: the log one record late",
     ),
     Bug(

@@ -138,8 +138,6 @@ def run(sc: Scenario, chunk: int = 250) -> dict[str, Any]:
 
 def check(sc: Scenario, state: dict[str, np.ndarray]) -> float:
     """Largest relative difference of the plain loop's metrics from robustrack's JAX run of ``sc``."""
-    from robustrack.sim import runner
-
     sysm = system.compose([sc])
     p = sysm.params
     acc = metrics.MetricsAccumulator(sysm.n_records, sysm.trials, p.dt, p.filter, layout=p.layout, pose=sysm.pose)
@@ -150,7 +148,6 @@ def check(sc: Scenario, state: dict[str, np.ndarray]) -> float:
         ok = np.isfinite(v) & np.isfinite(state[k])
         d = np.abs(v[ok] - state[k][ok]) / np.maximum(1.0, np.abs(v[ok]))
         worst = max(worst, float(d.max()) if d.size else 0.0)
-    del runner
     return worst
 
 

@@ -324,7 +324,7 @@ class _JaxRun:
         real = np.arange(Tp) < T
         self.real = [self.shard(real[i * B : (i + 1) * B]) for i in range(self.n_blocks)]
         self.metrics: list[Any] = [{} for _ in blocks]
-        self.trial_sums: list[tuple[np.ndarray, np.ndarray]] = []
+        self.consts: dict[str, Any] = {}
         if self.acc is not None:
             a, p = self.acc, self.params
             state = metrics.initial_state(B, p.layout.n_state, a.pose, a.filter_mode)
@@ -405,9 +405,7 @@ class _JaxRun:
             i, cc, mm, bufs, sums = state
             x = jax.tree.map(lambda a: jax.lax.dynamic_index_in_dim(a, i, keepdims=False), xs)
             new, mm, rec, s = self.step_once(p, trial_b, cc, x, mm, consts, real)
-            # The chunk's first record row: record k0 (stride 1), or the first multiple of the stride.
-            k0 = xs["k"][0]
-            bufs = self._keep(bufs, rec, x["k"], k0 if self.stride == 1 else -(-k0 // self.stride))
+            bufs = self._keep(bufs, rec, x["k"], xs["k"][0])
             sums = tuple(jax.lax.dynamic_update_index_in_dim(b, v, i, 0) for b, v in zip(sums, s, strict=True))
             return i + 1, new, mm, bufs, sums
 
@@ -418,21 +416,20 @@ class _JaxRun:
 
     @property
     def rows(self) -> int:
-        """Record rows a chunk of S steps keeps: S, or at a stride the most multiples of it S steps hold."""
-        return self.S if self.stride == 1 else -(-self.S // self.stride)
+        """Record rows a chunk of S steps keeps: the most multiples of the stride S steps hold (stride 1: S)."""
+        return -(-self.S // self.stride)
 
-    def _keep(self, bufs: Any, rec: Any, k: Any, first: Any) -> Any:
-        """``bufs`` with the step's records ``rec`` (record ``k``) in their row: every one, or at a stride only
-        the multiples of it, in row k / stride - first (a branch taken at run time: nothing is copied on the
-        other steps)."""
+    def _keep(self, bufs: Any, rec: Any, k: Any, k0: Any) -> Any:
+        """``bufs`` with the step's records ``rec`` (record ``k`` of a chunk from record ``k0``) in their row,
+        k / stride less the chunk's first multiple of the stride; at a stride, only on its multiples (a branch
+        taken at run time: nothing is copied on the other steps)."""
         jax, st = self.jax, self.stride
-        if st == 1:
-            return {name: jax.lax.dynamic_update_index_in_dim(bufs[name], rec[name], k - first, 0) for name in bufs}
 
         def write(b: Any) -> Any:
-            return {name: jax.lax.dynamic_update_index_in_dim(b[name], rec[name], k // st - first, 0) for name in b}
+            row = k // st - (-(-k0 // st))
+            return {name: jax.lax.dynamic_update_index_in_dim(b[name], rec[name], row, 0) for name in b}
 
-        return jax.lax.cond(k % st == 0, write, lambda b: b, bufs)
+        return write(bufs) if st == 1 else jax.lax.cond(k % st == 0, write, lambda b: b, bufs)
 
     def _inputs(self, c0: int, S_real: int) -> list[dict[str, Any]]:
         """Each block's inputs of the chunk from record c0: the schedule, its sensors' noise and corruptions."""
@@ -487,11 +484,10 @@ class _JaxRun:
     def launch(self, c0: int, S_real: int) -> tuple[int, int, list[Any]]:
         """Start every block's loop over the chunk of ``S_real`` records from c0; JAX returns before they finish."""
         n_steps = self.jnp.asarray(S_real)
-        consts = getattr(self, "consts", {})
         inputs = self._next if self._next is not None and self._next[0] == (c0, S_real) else None
         parts = []
         for i, xs in enumerate(inputs[1] if inputs is not None else self._inputs(c0, S_real)):
-            args = (self.params, self.carries[i], self.metrics[i], self.trial_blocks[i], xs, consts, self.real[i])
+            args = (self.params, self.carries[i], self.metrics[i], self.trial_blocks[i], xs, self.consts, self.real[i])
             if self.compiled is None:
                 self.compiled = self._compile((*args, n_steps))
             self.carries[i], self.metrics[i], recs, sums = self.compiled(*args, n_steps)
