@@ -209,8 +209,8 @@ BUGS = [
     # The one driver loop and the record registry (issue 13 item 5).
     Bug(
         "robustrack/sim/driver.py",
-        "if nxt < n_records and not stop:",
-        "if nxt < n_records:",
+        "if n + ahead < len(starts) and not stop:",
+        "if n + ahead < len(starts):",
         "the next chunk launched also after every trial has failed",
     ),
     Bug(
@@ -714,6 +714,18 @@ BUGS = [
         'idx = chunk["k"] if "k" in chunk else np.arange(start, start + chunk["t"].shape[0])',
         'idx = np.arange(start, start + chunk["t"].shape[0])',
         "the log reads a strided chunk as consecutive records: a JAX log keeps every 7th of the 7th records",
+    ),
+    Bug(
+        "robustrack/sim/backend_jax.py",
+        "real = slice(i * B, min((i + 1) * B, self.T))",
+        "real = slice(0, min(B, self.T))",
+        "every JAX block drawn block 0's trials' noise: blocks after the first see other measurements than numpy",
+    ),
+    Bug(
+        "robustrack/sim/backend_jax.py",
+        'failed = np.concatenate([np.asarray(c["failure"]) for c in self.last.carries])[: self.T] != 0',
+        'failed = np.concatenate([np.asarray(c["failure"]) for c in self.carries])[: self.T] != 0',
+        "JAX reads the failures of the chunk in flight, one ahead: the run stops a chunk early, its last failures lost",
     ),
 ]
 

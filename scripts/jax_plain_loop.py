@@ -50,6 +50,10 @@ class PlainLoop:
         self.jnp, self.S = jnp, chunk
         sysm = system.compose([sc])
         p, trial, N = sysm.params, sysm.trial, sysm.n_steps
+        self.rngs = simulate.sensor_rngs(sysm.seeds, [s.name for s in p.sensors])
+        # As robustrack's run is timed: from after JAX's start-up and the system's composition (runner's work)
+        # to the end, less the compilation; the carries, the trials' transfer and the first noise are counted.
+        t_run = time.perf_counter()
         devs = jax.devices()
         T = self.T = trial.trials
         self.N = N
@@ -81,13 +85,12 @@ class PlainLoop:
         def chunk_loop(c: Any, m: Any, tr: Any, noise: Any, c0: Any, steps: Any) -> Any:
             return jax.lax.fori_loop(0, steps, lambda j, st: body(j, st, c0, noise, tr), (c, m))
 
-        self.rngs = simulate.sensor_rngs(sysm.seeds, [s.name for s in p.sensors])
         self.dims = {s.name: s.dim for s in p.sensors}
         self.noise = self.noise_at(min(chunk, N + 1))
         t1 = time.perf_counter()
         args = (self.carry, self.m, self.trial, self.noise, jnp.asarray(0), jnp.asarray(chunk))
         self.compiled = jax.jit(chunk_loop).lower(*args).compile()
-        self.compile_s, self.startup_s = time.perf_counter() - t1, t1 - t0
+        self.compile_s, self.startup_s = time.perf_counter() - t1, t_run - t0
         self.c0 = 0
 
     def noise_at(self, steps: int) -> dict[str, Any]:

@@ -47,7 +47,7 @@ def main() -> None:
     rngs = simulate.sensor_rngs(sysm.seeds, [s.name for s in p.sensors])
     dims = {s.name: s.dim for s in p.sensors}
     run = backend_jax._JaxRun(
-        jax, p, sysm.n_steps, sysm.trial, lambda S: simulate._draw_noise(rngs, dims, S), 250, {}, acc, False
+        jax, p, sysm.n_steps, sysm.trial, lambda S, sl: simulate._draw_noise(rngs, dims, S, sl), 250, {}, acc, False
     )
     xs = run._inputs(0, run.S)
     args = (run.params, run.carries[0], run.metrics[0], run.trial_blocks[0], xs[0], run.consts, run.real[0])

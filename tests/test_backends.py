@@ -144,3 +144,20 @@ def test_a_jax_log_at_a_stride_gets_only_its_records_and_numpys_values(tmp_path:
     with h5py.File(tmp_path / "numpy.h5") as a, h5py.File(tmp_path / "jax.h5") as b:
         for path in ("estimate/x", "control/u", "truth/q", "time"):
             np.testing.assert_allclose(b[path][()], a[path][()], rtol=1e-9, atol=1e-12, err_msg=path)
+
+
+@pytest.mark.component
+def test_a_jax_run_whose_every_trial_fails_stops_like_numpys() -> None:
+    """Two chunks in flight on JAX: the run stops after the chunk in which the last trial failed (here the second
+    of JAX's chunks of 2500 records, not the first), with numpy's failures, steps and metrics; the chunk launched
+    after it is dropped (its records reach no sink)."""
+    pytest.importorskip("jax")
+    sc = Scenario().with_overrides(simulation={"duration_s": 100.0, "trials": 3})
+    fail = {0: 2800, 1: 3000, 2: 2600}
+    ours, run_ours, a = metrics_of(sc, "numpy", force_covariance_failure=fail)
+    theirs, run_theirs, b = metrics_of(sc, "jax", force_covariance_failure=fail)
+    np.testing.assert_array_equal(b.failure, a.failure)
+    np.testing.assert_array_equal(b.failure_step, [2800, 3000, 2600])
+    assert np.all(b.failure != 0) and 3000 < b.records_run < b.n_records
+    assert_same_metrics(ours, theirs)
+    assert run_theirs["nees_mean"] == pytest.approx(run_ours["nees_mean"], rel=1e-10)

@@ -93,3 +93,30 @@ def test_a_signal_stops_the_loop_at_the_next_chunk() -> None:
     finally:
         interrupt.clear()
     assert [e for e in b.events if e[0] == "sink"] == [("sink", 0)]
+
+
+class Ahead(Scripted):
+    """A backend that queues chunks (as JAX does): two in flight."""
+
+    ahead = 2
+
+
+def test_two_chunks_in_flight_the_next_is_queued_before_this_one_is_waited_for() -> None:
+    b = Ahead()
+    run, seen, done = _run(b, 14, 4)
+    assert run == 14 and done == [4, 8, 12, 14] and [s for s, _ in seen] == [0, 4, 8, 12]
+    ev = b.events
+    for c0 in (0, 4, 8):
+        # chunk c0 + 4 is already running when chunk c0 is waited for; c0 + 8 is queued before c0's records
+        assert ev.index(("launch", c0 + 4)) < ev.index(("wait", c0))
+        if c0 + 8 < 14:
+            assert ev.index(("wait", c0)) < ev.index(("launch", c0 + 8)) < ev.index(("records", c0))
+    assert [e[1] for e in ev if e[0] == "launch"] == [0, 4, 8, 12]  # each chunk launched once
+
+
+def test_two_in_flight_a_run_that_stops_discards_the_chunk_after_and_hands_on_none_of_it() -> None:
+    b = Ahead(fail_at=5)  # all failed by the end of the chunk 4 .. 7
+    run, seen, done = _run(b, 20, 4)
+    assert run == 8 and done == [4, 8] and [s for s, _ in seen] == [0, 4]
+    assert ("launch", 8) in b.events and ("launch", 12) not in b.events  # one chunk ahead, no more
+    assert ("wait", 8) not in b.events and ("records", 8) not in b.events

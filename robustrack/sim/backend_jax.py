@@ -9,9 +9,9 @@ The maths is :func:`robustrack.loop.closed_loop.step`, unchanged. This driver:
   ones: ``robustrack.core.primitives.PLATFORM_FORMS``);
 * runs it in a ``lax.while_loop`` over a chunk of steps inside one ``jit``
   (the step count is traced: one compiled program for every chunk and every
-  run length); :func:`robustrack.sim.driver.drive` launches the next chunk
-  before handing the current one's records to the sinks, so the devices
-  keep computing while the host accumulates metrics and writes the log;
+  run length); :func:`robustrack.sim.driver.drive` keeps two chunks in
+  flight, so the devices run chunk n + 1 while the host reads chunk n's
+  failures, draws chunk n + 2's noise and writes the log;
 * splits the trials over every device: on a CPU, over one XLA host device per
   core (``--xla_force_host_platform_device_count``, set before JAX starts);
   on a GPU, over the GPUs, with no code change;
@@ -213,7 +213,7 @@ def run_jax(
     params: closed_loop.LoopParams,
     n_steps: int,
     trial: closed_loop.TrialParams,
-    noise_chunks: Callable[[int], dict[str, np.ndarray]],
+    noise_chunks: Callable[[int, slice], dict[str, np.ndarray]],
     sinks: Sequence[driver.Sink],
     progress: Callable[[int], None] | None,
     chunk_steps: int,
@@ -232,7 +232,8 @@ def run_jax(
     run = _JaxRun(jax, params, n_steps, trial, noise_chunks, chunk_steps, corrupt_at, acc, bool(others))
     run.stride = driver.stride(others)  # a log at stride 10: only every 10th record leaves the devices
     # The devices run the next chunk while the host hands this one to the sinks (robustrack.sim.driver).
-    chunks = driver.Chunks(run.launch, lambda pending: pending, run.all_failed, run.records, run.finish)
+    # Two chunks in flight: the devices run chunk n + 1 while the host reads chunk n's failures (driver.Backend).
+    chunks = driver.Chunks(run.launch, run.wait, run.all_failed, run.records, run.finish, ahead=2)
     records_run = driver.drive(chunks, run.N + 1, run.S, params.dt, others, progress)
     failure, failure_step = run.finish()
     if acc is not None:
@@ -258,6 +259,18 @@ def run_jax(
     )
 
 
+@dataclasses.dataclass(frozen=True)
+class _Chunk:
+    """A launched chunk: records ``c0 .. c0 + steps - 1``, each block's (records, NEES sums), and the blocks'
+    carries and metrics after it (JAX arrays, computed or not yet)."""
+
+    c0: int
+    steps: int
+    parts: list[tuple[Any, Any]]
+    carries: list[dict[str, Any]]
+    metrics: list[Any]
+
+
 class _JaxRun:
     """One run's trials on the devices: blocks of ``B`` trials (padded to ``Tp``), their carries, and the
     driver's launch / all_failed / records / finish (:class:`robustrack.sim.driver.Chunks`)."""
@@ -268,7 +281,7 @@ class _JaxRun:
         params: closed_loop.LoopParams,
         n_steps: int,
         trial: closed_loop.TrialParams,
-        noise_chunks: Callable[[int], dict[str, np.ndarray]],
+        noise_chunks: Callable[[int, slice], dict[str, np.ndarray]],
         chunk_steps: int,
         corrupt_at: dict[int, np.ndarray],
         acc: metrics.MetricsAccumulator | None = None,
@@ -300,7 +313,8 @@ class _JaxRun:
         # S does not depend on the run's length (the loop runs only the real steps): no recompilation.
         self.S = max(chunk_steps, min(10 * chunk_steps, (chunk_steps * 1024) // self.Tp))
         self.compiled: Any = None
-        self._next: tuple[tuple[int, int], list[dict[str, Any]]] | None = None
+        #: The chunk last waited for (:meth:`wait`): its failures and metrics are the run's if it stops there.
+        self.last: _Chunk | None = None
         self.sent: set[str] = set()
         self.compile_s = 0.0
         # Where the program came from: compiled (a new file in the persistent cache), the cache, or this process.
@@ -432,31 +446,36 @@ class _JaxRun:
         return write(bufs) if st == 1 else jax.lax.cond(k % st == 0, write, lambda b: b, bufs)
 
     def _inputs(self, c0: int, S_real: int) -> list[dict[str, Any]]:
-        """Each block's inputs of the chunk from record c0: the schedule, its sensors' noise and corruptions."""
-        S, T, Tp, B, jnp = self.S, self.T, self.Tp, self.B, self.jnp
-        k = np.arange(c0, c0 + S)
-        noise = {}
-        for name, v in self.noise_chunks(S_real).items():  # per sensor (S_real, T, dim)
-            noise[closed_loop.noise_key(name)] = np.zeros((S, v.shape[-1], Tp))
-            noise[closed_loop.noise_key(name)][:S_real, :, :T] = np.moveaxis(v, 1, -1)
-        corrupt = np.zeros((S, Tp), dtype=bool)
-        for j in range(S_real):
-            if c0 + j in self.corrupt_at:
-                corrupt[j, :T] = self.corrupt_at[c0 + j]
-        # Only a run with injected faults has the input (and its program the branch: closed_loop._predict).
-        faults = {"corrupt": corrupt} if self.corrupt_at else {}
-        shared_xs = {
-            "k": jnp.asarray(k),
-            **{name: jnp.asarray(v) for name, v in closed_loop.schedule(k, self.N).items()},
+        """Each block's inputs of the chunk from record c0: the schedule, its sensors' noise and corruptions.
+
+        The noise is drawn block by block (each trial has its own generator), so the host holds one
+        block's at a time; the devices hold a chunk's for every trial (S x trials x dim floats per chunk).
+        """
+        k = np.arange(c0, c0 + self.S)
+        shared = {
+            "k": self.jnp.asarray(k),
+            **{name: self.jnp.asarray(v) for name, v in closed_loop.schedule(k, self.N).items()},
         }
         # All transfers first: a transfer queued behind a running block would wait for it.
-        return [
-            {
-                **shared_xs,
-                **{name: self.shard(v[..., i * B : (i + 1) * B]) for name, v in {**noise, **faults}.items()},
-            }
-            for i in range(self.n_blocks)
-        ]
+        return [{**shared, **self._block_inputs(i, c0, S_real)} for i in range(self.n_blocks)]
+
+    def _block_inputs(self, i: int, c0: int, S_real: int) -> dict[str, Any]:
+        """Block ``i``'s noise (S, dim, B) per sensor, padding zero, and its corruptions (S, B), on the devices."""
+        S, B = self.S, self.B
+        real = slice(i * B, min((i + 1) * B, self.T))
+        n_real = real.stop - real.start
+        out = {}
+        for name, v in self.noise_chunks(S_real, real).items():  # (S_real, n_real, dim)
+            buf = np.zeros((S, v.shape[-1], B))
+            buf[:S_real, :, :n_real] = np.moveaxis(v, 1, -1)
+            out[closed_loop.noise_key(name)] = self.shard(buf)
+        if self.corrupt_at:  # only a run with injected faults has the input (and its program the branch)
+            corrupt = np.zeros((S, B), dtype=bool)
+            for j in range(S_real):
+                if c0 + j in self.corrupt_at:
+                    corrupt[j, :n_real] = self.corrupt_at[c0 + j][real]
+            out["corrupt"] = self.shard(corrupt)
+        return out
 
     def _compile(self, args: tuple[Any, ...]) -> Any:
         """The chunk's program for ``args``: from this process's table, else compiled (or the cache's)."""
@@ -481,31 +500,34 @@ class _JaxRun:
         self.compile_s = time.perf_counter() - t0
         return compiled
 
-    def launch(self, c0: int, S_real: int) -> tuple[int, int, list[Any]]:
-        """Start every block's loop over the chunk of ``S_real`` records from c0; JAX returns before they finish."""
+    def launch(self, c0: int, S_real: int) -> _Chunk:
+        """Start every block's loop over the chunk of ``S_real`` records from c0; JAX returns before they finish
+        (its inputs are drawn and sent while the devices run the chunk before)."""
         n_steps = self.jnp.asarray(S_real)
-        inputs = self._next if self._next is not None and self._next[0] == (c0, S_real) else None
         parts = []
-        for i, xs in enumerate(inputs[1] if inputs is not None else self._inputs(c0, S_real)):
+        for i, xs in enumerate(self._inputs(c0, S_real)):
             args = (self.params, self.carries[i], self.metrics[i], self.trial_blocks[i], xs, self.consts, self.real[i])
             if self.compiled is None:
                 self.compiled = self._compile((*args, n_steps))
             self.carries[i], self.metrics[i], recs, sums = self.compiled(*args, n_steps)
             parts.append((recs, sums))
-        # The next chunk's noise is drawn and sent while the devices run this one (the draws are sequential,
-        # so drawing them now changes nothing); a run that stops after this chunk leaves them unused.
-        nxt, left = c0 + S_real, self.N + 1 - c0 - S_real
-        self._next = ((nxt, min(self.S, left)), self._inputs(nxt, min(self.S, left))) if left > 0 else None
-        return c0, S_real, parts
+        # The carries and metrics after this chunk (immutable arrays: a later chunk does not change them).
+        return _Chunk(c0, S_real, parts, list(self.carries), list(self.metrics))
+
+    def wait(self, pending: _Chunk) -> _Chunk:
+        """Nothing to wait for yet (:meth:`all_failed` and :meth:`records` block on what they read)."""
+        self.last = pending
+        return pending
 
     def all_failed(self) -> bool:
-        # Waits for the chunk (as its records would): the next one cannot start before it anyway.
-        failed = np.concatenate([np.asarray(c["failure"]) for c in self.carries])[: self.T] != 0  # padding excluded
+        """Whether every real trial has failed by the end of the chunk last waited for (waits for its failures)."""
+        assert self.last is not None
+        failed = np.concatenate([np.asarray(c["failure"]) for c in self.last.carries])[: self.T] != 0
         return bool(np.all(failed))
 
-    def records(self, done: tuple[int, int, list[Any]]) -> dict[str, np.ndarray]:
+    def records(self, done: _Chunk) -> dict[str, np.ndarray]:
         """The chunk's records from every block, trials first again, padding dropped."""
-        c0, S_real, parts = done
+        c0, S_real, parts = done.c0, done.steps, done.parts
         if self.acc is not None and self.acc.filter_mode:
             # (S, devices) per block: summed over devices and blocks, the batch's (S,).
             nees_sum, good = (sum(np.asarray(p[1][j])[:S_real].sum(axis=-1) for p in parts) for j in (0, 1))
@@ -526,15 +548,20 @@ class _JaxRun:
         return chunk
 
     def metrics_state(self) -> dict[str, np.ndarray]:
-        """The metrics folded on the device, on the host with the trials first, padding dropped."""
+        """The metrics folded on the device up to the chunk last waited for, on the host with the trials first,
+        padding dropped."""
+        assert self.last is not None
         state = {}
-        for k in self.metrics[0]:
-            arr = np.concatenate([np.asarray(m[k]) for m in self.metrics], axis=-1)[..., : self.T]
+        for k in self.last.metrics[0]:
+            arr = np.concatenate([np.asarray(m[k]) for m in self.last.metrics], axis=-1)[..., : self.T]
             state[k] = np.moveaxis(arr, -1, 0)
         return state
 
     def finish(self) -> tuple[np.ndarray, np.ndarray]:
+        """Each trial's failure code and step (T,) after the chunk last waited for."""
+        assert self.last is not None
         carry = {
-            k: np.concatenate([np.asarray(c[k]) for c in self.carries], axis=-1) for k in ("failure", "failure_step")
+            k: np.concatenate([np.asarray(c[k]) for c in self.last.carries], axis=-1)
+            for k in ("failure", "failure_step")
         }
         return np.asarray(carry["failure"])[: self.T], np.asarray(carry["failure_step"])[: self.T]

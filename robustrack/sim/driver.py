@@ -5,14 +5,17 @@ A backend (the numpy one of :mod:`robustrack.sim.simulate`, the JAX one of
 to advance them by one chunk (:class:`Backend`); :func:`drive` runs the
 chunks: it launches chunk n + 1 before it hands chunk n to the sinks, so the
 workers or devices compute while this process accumulates metrics and writes
-the log, calls ``progress`` after every chunk, stops after the chunk in which
-the last trial failed, and is interruptible at every chunk
+the log (a backend that can queue chunks, JAX's, keeps ``ahead`` = 2 in
+flight, so that its devices never wait for this process), calls
+``progress`` after every chunk, stops after the chunk in which the last
+trial failed, and is interruptible at every chunk
 (:func:`robustrack.core.interrupt.checkpoint`).
 """
 
 from __future__ import annotations
 
 import math
+from collections import deque
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from typing import Any, Protocol
@@ -42,7 +45,14 @@ def stride(sinks: Sequence[Sink]) -> int:
 
 
 class Backend(Protocol):
-    """What a backend supplies to :func:`drive`: its trials' carries advanced one chunk at a time."""
+    """What a backend supplies to :func:`drive`: its trials' carries advanced one chunk at a time.
+
+    A backend with an ``ahead`` attribute (int, default 1) keeps that many
+    chunks in flight: with 2, chunk n + 1 is already launched when chunk n is
+    waited for (so the launch cannot need chunk n's carries on the host), and
+    a run that stops after chunk n discards chunk n + 1: its ``all_failed``,
+    ``finish`` and results are those of the chunk last waited for.
+    """
 
     def launch(self, c0: int, steps: int) -> Any:
         """Start the records ``c0 .. c0 + steps - 1``; may return before they are computed (a handle)."""
@@ -61,7 +71,7 @@ class Backend(Protocol):
         ...
 
     def finish(self) -> tuple[np.ndarray, np.ndarray]:
-        """Each trial's failure code and failure step (T,) after the last chunk run."""
+        """Each trial's failure code and failure step (T,) after the chunk last waited for."""
         ...
 
 
@@ -74,6 +84,7 @@ class Chunks:
     all_failed: Callable[[], bool]
     records: Callable[[Any], dict[str, np.ndarray]]
     finish: Callable[[], tuple[np.ndarray, np.ndarray]]
+    ahead: int = 1
 
 
 def drive(
@@ -91,15 +102,17 @@ def drive(
     the chunk in which the last trial failed (the rest would only be NaN), so
     fewer than ``n_records`` may be run.
     """
-    pending = backend.launch(0, min(chunk_steps, n_records))
-    for c0 in range(0, n_records, chunk_steps):
+    starts = range(0, n_records, chunk_steps)
+    ahead = max(1, getattr(backend, "ahead", 1))
+    queue = deque(backend.launch(c, min(chunk_steps, n_records - c)) for c in starts[:ahead])
+    for n, c0 in enumerate(starts):
         interrupt.checkpoint()
         S = min(chunk_steps, n_records - c0)
-        done = backend.wait(pending)
+        done = backend.wait(queue.popleft())
         stop = backend.all_failed()
-        nxt = c0 + chunk_steps
-        if nxt < n_records and not stop:  # the next chunk computes while this one goes to the sinks
-            pending = backend.launch(nxt, min(chunk_steps, n_records - nxt))
+        if n + ahead < len(starts) and not stop:  # it computes while this one goes to the sinks
+            nxt = starts[n + ahead]
+            queue.append(backend.launch(nxt, min(chunk_steps, n_records - nxt)))
         chunk = backend.records(done)
         chunk["t"] = (chunk["k"] if "k" in chunk else np.arange(c0, c0 + S)) * dt
         for sink in sinks:

@@ -107,9 +107,24 @@ def sensor_rngs(seeds: Sequence[int], names: Sequence[str]) -> dict[str, list[np
     return {n: [np.random.default_rng(sensors.noise_seed(s, n)) for s in seeds] for n in names}
 
 
-def _draw_noise(rngs: dict[str, list[np.random.Generator]], dims: dict[str, int], steps: int) -> dict[str, np.ndarray]:
-    """Standard normals (steps, T, dim) of each sensor, from its own streams, drawn every step."""
-    return {n: np.stack([rng.standard_normal((steps, dims[n])) for rng in rs], axis=1) for n, rs in rngs.items()}
+#: A chunk's noise for the trials ``trials`` (a slice of the batch): (steps, T_slice, dim) per sensor.
+NoiseDraw = Callable[[int, slice], dict[str, np.ndarray]]
+
+
+def _draw_noise(
+    rngs: dict[str, list[np.random.Generator]], dims: dict[str, int], steps: int, trials: slice = slice(None)
+) -> dict[str, np.ndarray]:
+    """Standard normals (steps, T_slice, dim) of each sensor for the trials ``trials``, from their own streams.
+
+    Each trial has its own generator, so a slice of trials is drawn alone
+    (a block at a time: the host never holds a chunk's noise for every trial)
+    and gives the numbers a draw of all would give them.
+    """
+    out = {}
+    for n, rs in rngs.items():
+        draws = [rng.standard_normal((steps, dims[n])) for rng in rs[trials]]
+        out[n] = np.stack(draws, axis=1) if draws else np.zeros((steps, 0, dims[n]))
+    return out
 
 
 def _slice_noise(noise: dict[str, np.ndarray], sl: slice) -> dict[str, np.ndarray]:
@@ -205,8 +220,8 @@ def run_system(
     for index, at in (force_covariance_failure or {}).items():
         corrupt_at.setdefault(at, np.zeros(trial.trials, dtype=bool))[index] = True
 
-    def noise(S: int) -> dict[str, np.ndarray]:
-        return _draw_noise(noise_rngs, dims, S)
+    def noise(S: int, trials: slice = slice(None)) -> dict[str, np.ndarray]:
+        return _draw_noise(noise_rngs, dims, S, trials)
 
     if backend == "jax":
         return _run_jax(params, n_steps, trial, noise, sinks, progress, chunk_steps, corrupt_at)
@@ -219,7 +234,7 @@ def _run_jax(
     params: closed_loop.LoopParams,
     n_steps: int,
     trial: closed_loop.TrialParams,
-    noise: Callable[[int], dict[str, np.ndarray]],
+    noise: NoiseDraw,
     sinks: Sequence[Sink],
     progress: Callable[[int], None] | None,
     chunk_steps: int,
@@ -246,7 +261,7 @@ def _run_numpy(
     params: closed_loop.LoopParams,
     n_steps: int,
     trial: closed_loop.TrialParams,
-    noise: Callable[[int], dict[str, np.ndarray]],
+    noise: NoiseDraw,
     sinks: Sequence[Sink],
     progress: Callable[[int], None] | None,
     chunk_steps: int,
@@ -409,19 +424,22 @@ class _Chunks:
     """The numpy backend of :func:`robustrack.sim.driver.drive`: slices of trials (one per worker) advanced chunk by
     chunk, each with its slice of every chunk's noise."""
 
+    #: A chunk is launched with the carries after the one before it, which the workers hand back when waited for.
+    ahead = 1
+
     def __init__(
         self,
         groups: list[_Trials],
         slices: list[slice],
         pool: Executor | None,
-        draw_noise: Callable[[int], dict[str, np.ndarray]],
+        draw_noise: NoiseDraw,
     ) -> None:
         self.groups, self.slices, self.pool, self.draw_noise = groups, slices, pool, draw_noise
 
     def launch(self, c0: int, steps: int) -> list[Any]:
-        noise = self.draw_noise(steps)  # (steps, T, dim) per sensor, drawn chunk after chunk
+        # Each slice's noise (steps, T_slice, dim) per sensor, drawn chunk after chunk.
         pairs = zip(self.groups, self.slices, strict=True)
-        return [g.submit(self.pool, c0, _slice_noise(noise, sl), steps) for g, sl in pairs]
+        return [g.submit(self.pool, c0, self.draw_noise(steps, sl), steps) for g, sl in pairs]
 
     def wait(self, pending: list[Any]) -> list[dict[str, np.ndarray]]:
         return [g.collect(p) for g, p in zip(self.groups, pending, strict=True)]
