@@ -4,6 +4,7 @@
     python scripts/bench.py --trials 1,1000 --duration 100 --log-every 10 --json
     python scripts/bench.py --arms paper                   # the paper's 2-link arm only
     python scripts/bench.py --vs-plain --trials 100,1000,10000 --repeats 2   # JAX beside the plain JAX loop
+    python scripts/bench.py --arms paper --ref-trials 0 --trials 1,10,100 --markdown   # scaling-table rows
 
 Arms: ``paper`` (Scenario(), 9 states) and ``three_link`` (configs/three_link.yaml: 14 states, the
 pose task); the targets and the filterpy loop are the paper's.
@@ -219,6 +220,18 @@ def main_vs_plain(args: argparse.Namespace) -> None:
         print(f"{r['trials']:7d}  {ours:>24s}  {plain:>24s}  {r['ratio']:24.2f}")
 
 
+def print_markdown(rows: list[dict], log_every: int) -> None:
+    """The runs as Markdown table rows (docs/performance.md's scaling table)."""
+    log = f"every {log_every}" if log_every else "none"
+    print("| arm | backend | trials | simulated [s] | log | wall [s] | compile [s] | us/trial-step | peak RSS [MB] |")
+    print("| --- | --- | ---: | ---: | --- | ---: | ---: | ---: | ---: |")
+    for r in rows:
+        print(
+            f"| {r['arm']} | {r['backend']} | {r['trials']:,} | {r['duration_s']:g} | {log} | {r['wall_s']:.1f} | "
+            f"{r['compile_s']:.1f} | {r['us_per_trial_step']:.2f} | {r['peak_rss_mb']:.0f} |"
+        )
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--trials", default="1,10,100,1000", help="comma-separated trial counts")
@@ -229,6 +242,7 @@ def main() -> None:
     ap.add_argument("--ref-duration", type=float, default=None, help="its simulated time [s] (default --duration)")
     ap.add_argument("--arms", default="paper,three_link", help="comma-separated: paper, three_link")
     ap.add_argument("--json", action="store_true", help="print JSON instead of a table")
+    ap.add_argument("--markdown", action="store_true", help="print the runs as the rows of a Markdown table")
     ap.add_argument("--vs-plain", action="store_true", help="JAX beside the plain JAX loop (see above)")
     ap.add_argument("--repeats", type=int, default=2, help="--vs-plain: alternated runs of each")
     ap.add_argument("--vs-plain-one", nargs=3, metavar=("TRIALS", "DURATION", "REPEATS"), help=argparse.SUPPRESS)
@@ -281,7 +295,7 @@ def main() -> None:
                     f"  {arm:10s} {backend:5s} N={n:5d}: {r['us_per_trial_step']:8.2f} us/trial-step", file=sys.stderr
                 )
     ref = None
-    if args.ref_trials > 0:
+    if args.ref_trials > 0 and not args.markdown:  # the Markdown rows have no column for it
         import importlib.util
 
         if importlib.util.find_spec("filterpy") is None:
@@ -302,6 +316,9 @@ def main() -> None:
         result["targets"] = targets(rows, ref)
     if args.json:
         print(json.dumps(result, indent=2))
+        return
+    if args.markdown:
+        print_markdown(rows, args.log_every)
         return
     print(
         f"machine: {machine['machine']}, {machine['cpus']} CPUs, Python {machine['python']}, numpy {machine['numpy']}"

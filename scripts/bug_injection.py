@@ -727,6 +727,24 @@ BUGS = [
         'failed = np.concatenate([np.asarray(c["failure"]) for c in self.carries])[: self.T] != 0',
         "JAX reads the failures of the chunk in flight, one ahead: the run stops a chunk early, its last failures lost",
     ),
+    Bug(
+        "robustrack/sim/backend_jax.py",
+        "corrupt[j, :n_real] = self.corrupt_at[c0 + j][real]",
+        "corrupt[j, :n_real] = self.corrupt_at[c0 + j][:n_real]",
+        "every JAX block given block 0's injected faults: a fault in a later block lands on another trial",
+    ),
+    Bug(
+        "robustrack/config/scenario.py",
+        "return max(1, min(chunk_steps, CHUNK_TRIAL_STEPS // max(trials, 1)))",
+        "return chunk_steps",
+        "numpy's chunks as long for 100,000 trials as for 1000: a chunk's records grow with the trials",
+    ),
+    Bug(
+        "robustrack/config/scenario.py",
+        "records = 8 * 3 * per_record * chunk_steps_for(sim.trials) * sim.trials",
+        "records = 8 * 3 * per_record * CHUNK_STEPS * sim.trials",
+        "the memory estimate counts a full chunk of records per trial for numpy: 100,000 trials refused",
+    ),
 ]
 
 

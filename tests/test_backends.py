@@ -95,7 +95,7 @@ def test_filterpy_loop_equals_robustrack_on_identical_measurements(case: str) ->
 @pytest.mark.component
 def test_jax_metrics_folded_on_the_device_equal_numpys(monkeypatch: pytest.MonkeyPatch) -> None:
     """Without a log no record leaves the devices, and the metrics folded there equal numpy's from the records:
-    across blocks and padding trials (5 trials in blocks of 2 per device), with a failed trial, past 10 s
+    across blocks and padding trials (5 trials in blocks of 2 per device), with a failed trial in each block, past 10 s
     (the after-10-s maxima) and in the final window; the in-band count needs every device's NEES sums."""
     pytest.importorskip("jax")
     from robustrack.sim import backend_jax
@@ -103,10 +103,13 @@ def test_jax_metrics_folded_on_the_device_equal_numpys(monkeypatch: pytest.Monke
     monkeypatch.setattr(backend_jax, "BLOCK_PER_DEVICE", 2)
     rates = {name: {"rate_hz": 20.0} for name in ("joint", "position")}
     sc = Scenario().with_overrides(simulation={"duration_s": 10.5, "dt_s": 0.05, "trials": 5}, sensors=rates)
-    ours, run_ours, _ = metrics_of(sc, "numpy", force_covariance_failure={1: 40})
-    theirs, run_theirs, res = metrics_of(sc, "jax", force_covariance_failure={1: 40})
+    # Trial 4 is in the second block (with three padding trials): its corruption is that block's to slice.
+    fail = {1: 40, 4: 60}
+    ours, run_ours, _ = metrics_of(sc, "numpy", force_covariance_failure=fail)
+    theirs, run_theirs, res = metrics_of(sc, "jax", force_covariance_failure=fail)
     assert res.extras["records_to_host"] == [] and res.trials == 5
     assert ours[1]["status"] == theirs[1]["status"] != "ok" and ours[1]["nees_mean"] is None
+    assert ours[4]["status"] == theirs[4]["status"] != "ok"
     assert ours[0]["tracking_error_max_after_10s_m"] is not None
     assert_same_metrics(ours, theirs)
     assert run_theirs["nees_in_band_fraction"] == run_ours["nees_in_band_fraction"]
@@ -155,9 +158,12 @@ def test_a_jax_run_whose_every_trial_fails_stops_like_numpys() -> None:
     sc = Scenario().with_overrides(simulation={"duration_s": 100.0, "trials": 3})
     fail = {0: 2800, 1: 3000, 2: 2600}
     ours, run_ours, a = metrics_of(sc, "numpy", force_covariance_failure=fail)
-    theirs, run_theirs, b = metrics_of(sc, "jax", force_covariance_failure=fail)
+    seen = Collect()
+    theirs, run_theirs, b = metrics_of(sc, "jax", (seen,), force_covariance_failure=fail)
     np.testing.assert_array_equal(b.failure, a.failure)
     np.testing.assert_array_equal(b.failure_step, [2800, 3000, 2600])
-    assert np.all(b.failure != 0) and 3000 < b.records_run < b.n_records
+    # JAX's chunks for 3 trials are 2500 records: the run ends with the second, the third is dropped unseen.
+    assert np.all(b.failure != 0) and b.records_run == 5000 < b.n_records
+    np.testing.assert_array_equal(np.round(seen["t"] / 0.01), np.arange(5000))
     assert_same_metrics(ours, theirs)
     assert run_theirs["nees_mean"] == pytest.approx(run_ours["nees_mean"], rel=1e-10)

@@ -271,3 +271,31 @@ def test_scenarios_that_differ_in_shared_numbers_cannot_share_a_batch(short_filt
     assert system.batch_key(_members(short_filter)[2]) == system.batch_key(short_filter)
     with pytest.raises(ValueError, match="batch_key"):
         simulate.run_batch([short_filter, other])
+
+
+def test_numpy_chunks_shorten_for_many_trials_and_change_no_record(monkeypatch: pytest.MonkeyPatch) -> None:
+    """numpy's chunks hold at most CHUNK_TRIAL_STEPS trial-steps (its memory bound for any trial count): with
+    the bound at 20, 5 trials run in chunks of 4 steps, and every record equals the run in one chunk."""
+    from robustrack.config import scenario as scenario_mod
+
+    sc = Scenario().with_overrides(simulation={"duration_s": 0.5, "trials": 5})
+    whole = Collect()
+    simulate.run(sc, [whole])
+    monkeypatch.setattr(scenario_mod, "CHUNK_TRIAL_STEPS", 20)
+    short = Collect()
+    simulate.run(sc, [short])
+    assert [len(c["t"]) for c in whole.chunks] == [51] and {len(c["t"]) for c in short.chunks[:-1]} == {4}
+    for name in whole.chunks[0]:
+        np.testing.assert_array_equal(short[name], whole[name], err_msg=name)
+
+
+@pytest.mark.unit
+def test_the_memory_estimate_is_bounded_by_the_chunks_and_knows_jax_without_a_log() -> None:
+    """Past 1000 trials numpy's records per chunk stop growing: its estimate grows by the carries only
+    (about 7 KB a trial for the paper's 9 states), not by a chunk of records (about 210 KB a trial);
+    JAX without a log holds no records, with a full log a chunk of them for every trial."""
+    a, b = (Scenario().with_overrides(simulation={"trials": t}) for t in (10_000, 100_000))
+    per_trial = (b.memory_estimate_bytes() - a.memory_estimate_bytes()) / 90_000
+    assert 5_000 < per_trial < 10_000
+    no_log, log = (b.memory_estimate_bytes("jax", 1, flag) for flag in (False, True))
+    assert no_log < 8 * 2**30 and log > 30 * 2**30  # 100,000 trials: about 5 GiB without, 33 GiB with

@@ -100,6 +100,9 @@ MAX_STEPS = 10**9
 MAX_TRIALS = 10**7
 #: Steps per chunk of records (robustrack.sim.simulate) and the process's own memory, for the memory estimate.
 CHUNK_STEPS = 250
+#: Trial-steps of one numpy chunk at most: chunks of CHUNK_STEPS up to 1000 trials, shorter beyond, so that a
+#: chunk's records (about 35 numbers a trial-step, held about three times) stay near 200 MB for any trial count.
+CHUNK_TRIAL_STEPS = CHUNK_STEPS * 1000
 BASE_MEMORY = 150 << 20
 JAX_MEMORY_FACTOR = 1.4
 WORKER_MEMORY = 80 << 20
@@ -858,6 +861,12 @@ class PaperForm:
 PAPER_FORM = PaperForm()
 
 
+def chunk_steps_for(trials: int, chunk_steps: int = CHUNK_STEPS) -> int:
+    """Steps per numpy chunk for ``trials``: ``chunk_steps``, shortened so that a chunk holds at most
+    CHUNK_TRIAL_STEPS trial-steps (at least one step)."""
+    return max(1, min(chunk_steps, CHUNK_TRIAL_STEPS // max(trials, 1)))
+
+
 class Simulation(_Model):
     """Time grid, trials and logging."""
 
@@ -982,29 +991,34 @@ class Scenario(_Model):
                 )
         return out
 
-    def memory_estimate_bytes(self, backend: str = "numpy", workers: int = 1) -> int:
+    def memory_estimate_bytes(self, backend: str = "numpy", workers: int = 1, log: bool = True) -> int:
         """Peak memory [bytes] of one run, estimated before any allocation.
 
-        Per trial: the records of a chunk of CHUNK_STEPS steps (each record is
-        held about three times: the step's arrays, the stacked chunk, the
-        copies the sinks make), the filter's carry (state, covariance, sigma
-        points) and the metrics' running reductions. JAX holds about 1.4 times
-        as much (device buffers beside the host's copies); each numpy worker
-        process adds its interpreter. Calibrated against measured peak RSS.
+        Per trial: the filter's carry (state, covariance, sigma points) and
+        the metrics' running reductions. Per chunk: its records, held about
+        three times (the step's arrays, the stacked chunk, the sinks' copies).
+        numpy's chunks hold at most CHUNK_TRIAL_STEPS trial-steps (shorter
+        chunks for more trials: :func:`chunk_steps_for`), so its records are
+        bounded for any trial count. JAX's chunks are CHUNK_STEPS steps of
+        every trial; it keeps two in flight, each with its noise, and sends
+        records to the host only for a ``log`` (every ``log_every``-th), so
+        without one its memory is the carries and the noise. JAX holds about
+        1.4 times as much (device buffers beside the host's copies); each
+        numpy worker process adds its interpreter. Calibrated against measured
+        peak RSS (docs/performance.md, the scaling table).
         """
-        base = self._memory_numpy()
-        per_trial = base - BASE_MEMORY
-        factor = JAX_MEMORY_FACTOR if backend == "jax" else 1.0
-        return int(factor * per_trial + BASE_MEMORY + max(0, workers - 1) * WORKER_MEMORY)
-
-    def _memory_numpy(self) -> int:
         from robustrack.config import build  # build sees Scenario only as a type
 
-        n = build.layout(self).n_state
-        per_record = 10 + (2 * n + 7 + (n * n if self.simulation.log_full_covariance else 0)) * (self.mode == "filter")
+        sim, n = self.simulation, build.layout(self).n_state
+        per_record = 10 + (2 * n + 7 + (n * n if sim.log_full_covariance else 0)) * (self.mode == "filter")
         carry = 4 + n + n * n + (2 * n + 1) * n + 8
-        per_trial = 8 * (3 * CHUNK_STEPS * per_record + 3 * carry + 64)
-        return int(per_trial * self.simulation.trials + BASE_MEMORY)
+        fixed = 8 * (3 * carry + 64) * sim.trials  # carries, metrics, per-trial results
+        if backend != "jax":
+            records = 8 * 3 * per_record * chunk_steps_for(sim.trials) * sim.trials
+            return int(fixed + records + BASE_MEMORY + max(0, workers - 1) * WORKER_MEMORY)
+        noise = 8 * 2 * CHUNK_STEPS * 8 * sim.trials  # two chunks of every sensor's noise (at most 8 numbers)
+        records = 8 * 3 * per_record * -(-CHUNK_STEPS // sim.log_every) * sim.trials if log else 0
+        return int(JAX_MEMORY_FACTOR * (fixed + noise + records) + BASE_MEMORY)
 
     def _check_grid(self) -> list[str]:
         sim = self.simulation

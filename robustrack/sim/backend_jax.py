@@ -213,7 +213,7 @@ def run_jax(
     params: closed_loop.LoopParams,
     n_steps: int,
     trial: closed_loop.TrialParams,
-    noise_chunks: Callable[[int, slice], dict[str, np.ndarray]],
+    noise_chunks: driver.NoiseDraw,
     sinks: Sequence[driver.Sink],
     progress: Callable[[int], None] | None,
     chunk_steps: int,
@@ -229,9 +229,9 @@ def run_jax(
     # The metrics fold on the device, every step; records leave it only for the other sinks (a log).
     acc = next((s for s in sinks if isinstance(s, metrics.MetricsAccumulator)), None)
     others = [s for s in sinks if s is not acc]
-    run = _JaxRun(jax, params, n_steps, trial, noise_chunks, chunk_steps, corrupt_at, acc, bool(others))
-    run.stride = driver.stride(others)  # a log at stride 10: only every 10th record leaves the devices
-    # The devices run the next chunk while the host hands this one to the sinks (robustrack.sim.driver).
+    # A log at stride 10: only every 10th record leaves the devices.
+    stride = driver.stride(others)
+    run = _JaxRun(jax, params, n_steps, trial, noise_chunks, chunk_steps, corrupt_at, acc, bool(others), stride)
     # Two chunks in flight: the devices run chunk n + 1 while the host reads chunk n's failures (driver.Backend).
     chunks = driver.Chunks(run.launch, run.wait, run.all_failed, run.records, run.finish, ahead=2)
     records_run = driver.drive(chunks, run.N + 1, run.S, params.dt, others, progress)
@@ -281,14 +281,15 @@ class _JaxRun:
         params: closed_loop.LoopParams,
         n_steps: int,
         trial: closed_loop.TrialParams,
-        noise_chunks: Callable[[int, slice], dict[str, np.ndarray]],
+        noise_chunks: driver.NoiseDraw,
         chunk_steps: int,
         corrupt_at: dict[int, np.ndarray],
         acc: metrics.MetricsAccumulator | None = None,
         want_records: bool = True,
+        stride: int = 1,
     ) -> None:
         """``acc``: the metrics to fold on the device (None: none); ``want_records``: whether any sink needs the
-        records on the host (else none is kept)."""
+        records on the host (else none is kept); ``stride``: records leave the devices at its multiples only."""
         import jax.numpy as jnp
         from jax.sharding import Mesh
 
@@ -305,8 +306,7 @@ class _JaxRun:
         self.Tp = self.n_blocks * self.B
         self.mesh = Mesh(np.asarray(self.devs), ("t",))
         self.acc, self.want_records = acc, want_records
-        #: Records leave the devices at the multiples of this only (set before the first launch).
-        self.stride = 1
+        self.stride = stride
         self._blocks(trial)
         self.per_trial_inputs = ("corrupt", *(closed_loop.noise_key(s.name) for s in self.params.sensors))
         # Few trials: longer chunks, since each chunk costs the host a fixed few ms (records, sinks).

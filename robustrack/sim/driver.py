@@ -24,7 +24,10 @@ import numpy as np
 
 from robustrack.core import interrupt
 
-__all__ = ["Backend", "Chunks", "Sink", "drive", "stride"]
+__all__ = ["Backend", "Chunks", "NoiseDraw", "Sink", "drive", "stride"]
+
+#: A chunk's noise for the trials ``trials`` (a slice of the batch): (steps, T_slice, dim) per sensor name.
+NoiseDraw = Callable[[int, slice], dict[str, np.ndarray]]
 
 
 class Sink(Protocol):
@@ -59,7 +62,8 @@ class Backend(Protocol):
         ...
 
     def wait(self, pending: Any) -> Any:
-        """Block until the chunk of ``pending`` is computed and the carries are those after it."""
+        """Make ``pending`` the chunk last waited for; may block until it is computed (numpy: the carries are
+        then those after it; JAX, with a chunk ahead, blocks only where its results are read)."""
         ...
 
     def all_failed(self) -> bool:

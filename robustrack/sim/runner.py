@@ -226,11 +226,13 @@ def _check_disk(scenario: Scenario, out: Path) -> None:
         )
 
 
-def _check_memory(scenario: Scenario, backend: str, workers: int | None, source: str) -> None:
-    """The scenario's own check (numpy, one process) made for the backend and the worker processes chosen."""
+def _check_memory(scenario: Scenario, backend: str, workers: int | None, source: str, log: bool = True) -> None:
+    """The scenario's own check (numpy, one process) made for the backend, the worker processes chosen and
+    whether a log is written."""
     sim = scenario.simulation
     n = workers if workers is not None else simulate.auto_workers(sim.trials, sim.n_steps + 1)
-    need, have = scenario.memory_estimate_bytes(backend, n if backend == "numpy" else 1), available_memory_bytes()
+    need = scenario.memory_estimate_bytes(backend, n if backend == "numpy" else 1, log)
+    have = available_memory_bytes()
     if have is not None and need > have:
         raise ScenarioError(
             source,
@@ -265,7 +267,7 @@ def execute(
     """
     composed = system.compose([scenario])  # the one build of the run's system
     backend, why = choose_backend(scenario, backend, run_options.get("workers"), composed.params)
-    _check_memory(scenario, backend, run_options.get("workers"), scenario_source)
+    _check_memory(scenario, backend, run_options.get("workers"), scenario_source, out is not None)
     sim, layout = scenario.simulation, composed.layout
     acc = MetricsAccumulator(
         composed.n_records, composed.trials, sim.dt_s, composed.params.filter, layout=layout, pose=composed.pose

@@ -42,7 +42,7 @@ from typing import Any
 
 import numpy as np
 
-from robustrack.config.scenario import CHUNK_STEPS, Scenario
+from robustrack.config.scenario import CHUNK_STEPS, Scenario, chunk_steps_for
 from robustrack.core import interrupt, primitives
 from robustrack.core.seeds import seed_rngs, trial_rngs
 from robustrack.loop import closed_loop
@@ -107,18 +107,14 @@ def sensor_rngs(seeds: Sequence[int], names: Sequence[str]) -> dict[str, list[np
     return {n: [np.random.default_rng(sensors.noise_seed(s, n)) for s in seeds] for n in names}
 
 
-#: A chunk's noise for the trials ``trials`` (a slice of the batch): (steps, T_slice, dim) per sensor.
-NoiseDraw = Callable[[int, slice], dict[str, np.ndarray]]
-
-
 def _draw_noise(
     rngs: dict[str, list[np.random.Generator]], dims: dict[str, int], steps: int, trials: slice = slice(None)
 ) -> dict[str, np.ndarray]:
     """Standard normals (steps, T_slice, dim) of each sensor for the trials ``trials``, from their own streams.
 
     Each trial has its own generator, so a slice of trials is drawn alone
-    (a block at a time: the host never holds a chunk's noise for every trial)
-    and gives the numbers a draw of all would give them.
+    and gives the numbers a draw of all would give them: the JAX driver
+    draws a block at a time, the numpy one a worker's slice at a time.
     """
     out = {}
     for n, rs in rngs.items():
@@ -234,7 +230,7 @@ def _run_jax(
     params: closed_loop.LoopParams,
     n_steps: int,
     trial: closed_loop.TrialParams,
-    noise: NoiseDraw,
+    noise: driver.NoiseDraw,
     sinks: Sequence[Sink],
     progress: Callable[[int], None] | None,
     chunk_steps: int,
@@ -261,7 +257,7 @@ def _run_numpy(
     params: closed_loop.LoopParams,
     n_steps: int,
     trial: closed_loop.TrialParams,
-    noise: NoiseDraw,
+    noise: driver.NoiseDraw,
     sinks: Sequence[Sink],
     progress: Callable[[int], None] | None,
     chunk_steps: int,
@@ -281,7 +277,9 @@ def _run_numpy(
     with contextlib.ExitStack() as stack:
         pool = stack.enter_context(executor.process_pool(workers)) if workers > 1 else None
         chunks = _Chunks(groups, slices, pool, noise)
-        records_run = driver.drive(chunks, n_records, chunk_steps, params.dt, sinks, progress)
+        # Shorter chunks for many trials: a chunk's records stay bounded (config.scenario.CHUNK_TRIAL_STEPS).
+        steps = chunk_steps_for(T, chunk_steps)
+        records_run = driver.drive(chunks, n_records, steps, params.dt, sinks, progress)
     failure, failure_step = chunks.finish()
     return RunResult(
         n_records=n_records,
@@ -432,7 +430,7 @@ class _Chunks:
         groups: list[_Trials],
         slices: list[slice],
         pool: Executor | None,
-        draw_noise: NoiseDraw,
+        draw_noise: driver.NoiseDraw,
     ) -> None:
         self.groups, self.slices, self.pool, self.draw_noise = groups, slices, pool, draw_noise
 
