@@ -735,7 +735,7 @@ BUGS = [
     ),
     Bug(
         "robustrack/config/scenario.py",
-        "return max(1, min(chunk_steps, CHUNK_TRIAL_STEPS // max(trials, 1)))",
+        "return min(chunk_steps, max(MIN_CHUNK_STEPS, CHUNK_TRIAL_STEPS // max(trials, 1)))",
         "return chunk_steps",
         "numpy's chunks as long for 100,000 trials as for 1000: a chunk's records grow with the trials",
     ),
@@ -744,6 +744,12 @@ BUGS = [
         "records = 8 * 3 * per_record * chunk_steps_for(sim.trials) * sim.trials",
         "records = 8 * 3 * per_record * CHUNK_STEPS * sim.trials",
         "the memory estimate counts a full chunk of records per trial for numpy: 100,000 trials refused",
+    ),
+    Bug(
+        "robustrack/config/scenario.py",
+        "noise = 8 * 2 * steps * noise_dims * sim.trials  # two chunks of every sensor's noise",
+        "noise = 8 * steps * noise_dims * sim.trials  # two chunks of every sensor's noise",
+        "JAX's memory estimate counts one chunk of noise, not the two in flight: below the peak at 100,000 trials",
     ),
 ]
 

@@ -619,7 +619,7 @@ HOSTILE_FILES = {
     "duration 1e9": ("simulation: {duration_s: 1e9}\n", "simulation.duration_s", "less than or equal"),
     "dt 1e-9": ("simulation: {dt_s: 1e-9}\n", "simulation.dt_s", "greater than or equal"),
     "trials 1e9": ("simulation: {trials: 1000000000}\n", "simulation.trials", "less than or equal"),
-    "trials over memory": ("simulation: {trials: 5000000}\n", "simulation.trials", "GiB of memory"),
+    "trials over memory": ("simulation: {trials: 10000000}\n", "simulation.trials", "GiB of memory"),
     "std 1e300": ("sensors: {position: {std_m: 1e300}}\n", "sensors.position.std_m", "less than or equal"),
     "seed 2^64": ("simulation: {seed: 18446744073709551616}\n", "simulation.seed", "2^63"),
     "nan estimate": ("prior: {a: {estimate: .nan, std: 0.06}}\n", "prior.a.estimate", "finite"),

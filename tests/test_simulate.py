@@ -274,28 +274,50 @@ def test_scenarios_that_differ_in_shared_numbers_cannot_share_a_batch(short_filt
 
 
 def test_numpy_chunks_shorten_for_many_trials_and_change_no_record(monkeypatch: pytest.MonkeyPatch) -> None:
-    """numpy's chunks hold at most CHUNK_TRIAL_STEPS trial-steps (its memory bound for any trial count): with
-    the bound at 20, 5 trials run in chunks of 4 steps, and every record equals the run in one chunk."""
+    """numpy's chunks hold at most CHUNK_TRIAL_STEPS trial-steps (its memory bound for many trials), but no
+    fewer than MIN_CHUNK_STEPS steps: with the bound at 100, 5 trials run in chunks of 20 steps; at 20, of 10
+    (the floor); every record equals the run's in one chunk."""
     from robustrack.config import scenario as scenario_mod
 
     sc = Scenario().with_overrides(simulation={"duration_s": 0.5, "trials": 5})
     whole = Collect()
     simulate.run(sc, [whole])
-    monkeypatch.setattr(scenario_mod, "CHUNK_TRIAL_STEPS", 20)
-    short = Collect()
-    simulate.run(sc, [short])
-    assert [len(c["t"]) for c in whole.chunks] == [51] and {len(c["t"]) for c in short.chunks[:-1]} == {4}
-    for name in whole.chunks[0]:
-        np.testing.assert_array_equal(short[name], whole[name], err_msg=name)
+    assert [len(c["t"]) for c in whole.chunks] == [51]
+    for bound, lengths in ((100, [20, 20, 11]), (20, [10] * 5 + [1])):
+        monkeypatch.setattr(scenario_mod, "CHUNK_TRIAL_STEPS", bound)
+        short = Collect()
+        simulate.run(sc, [short])
+        assert [len(c["t"]) for c in short.chunks] == lengths
+        for name in whole.chunks[0]:
+            np.testing.assert_array_equal(short[name], whole[name], err_msg=name)
+
+
+#: Peak RSS [MiB] of JAX runs of the paper's case, 20 s, measured by scripts/bench.py (docs/performance.md, the
+#: scaling table): (trials, log every 10 steps) -> MiB.
+JAX_PEAKS_MIB = {
+    (1, False): 665, (10, False): 679, (100, False): 417, (1000, False): 457, (10_000, False): 724,
+    (100_000, False): 3184, (1, True): 681, (10, True): 697, (100, True): 696, (1000, True): 802, (10_000, True): 1397,
+}  # fmt: skip
+
+
+@pytest.mark.unit
+def test_the_jax_memory_estimate_is_above_every_measured_peak() -> None:
+    """The estimate the run checks before it starts is a bound for JAX: above each peak the scaling table measured
+    (no log and a log every 10 steps, 1 to 100,000 trials), and not above it by more than 1 GiB or 2x."""
+    for (trials, log), peak in JAX_PEAKS_MIB.items():
+        sc = Scenario().with_overrides(simulation={"trials": trials, "log_every": 10})
+        est = sc.memory_estimate_bytes("jax", 1, log) / 2**20
+        assert peak <= est < max(2 * peak, peak + 1024), (trials, log, peak, est)
 
 
 @pytest.mark.unit
 def test_the_memory_estimate_is_bounded_by_the_chunks_and_knows_jax_without_a_log() -> None:
-    """Past 1000 trials numpy's records per chunk stop growing: its estimate grows by the carries only
-    (about 7 KB a trial for the paper's 9 states), not by a chunk of records (about 210 KB a trial);
-    JAX without a log holds no records, with a full log a chunk of them for every trial."""
-    a, b = (Scenario().with_overrides(simulation={"trials": t}) for t in (10_000, 100_000))
-    per_trial = (b.memory_estimate_bytes() - a.memory_estimate_bytes()) / 90_000
+    """From 1000 to 25,000 trials numpy's records per chunk stay the same (shorter chunks): its estimate grows by
+    the carries only (about 7 KB a trial for the paper's 9 states), not by a chunk of records (about 210 KB a
+    trial); JAX without a log holds no records, with a full log a chunk of them for every trial."""
+    a, b = (Scenario().with_overrides(simulation={"trials": t}) for t in (10_000, 25_000))
+    per_trial = (b.memory_estimate_bytes() - a.memory_estimate_bytes()) / 15_000
     assert 5_000 < per_trial < 10_000
+    b = Scenario().with_overrides(simulation={"trials": 100_000})
     no_log, log = (b.memory_estimate_bytes("jax", 1, flag) for flag in (False, True))
     assert no_log < 8 * 2**30 and log > 30 * 2**30  # 100,000 trials: about 5 GiB without, 33 GiB with

@@ -100,9 +100,19 @@ MAX_STEPS = 10**9
 MAX_TRIALS = 10**7
 #: Steps per chunk of records (robustrack.sim.simulate) and the process's own memory, for the memory estimate.
 CHUNK_STEPS = 250
-#: Trial-steps of one numpy chunk at most: chunks of CHUNK_STEPS up to 1000 trials, shorter beyond, so that a
-#: chunk's records (about 35 numbers a trial-step, held about three times) stay near 200 MB for any trial count.
+#: Trial-steps of one numpy chunk at most: chunks of CHUNK_STEPS up to 1000 trials, shorter beyond (down to
+#: MIN_CHUNK_STEPS), so that a chunk's records (about 35 numbers a trial-step, held about three times) stay near
+#: 200 MB up to 25,000 trials and grow by 10 steps' worth a trial beyond.
 CHUNK_TRIAL_STEPS = CHUNK_STEPS * 1000
+#: Each chunk costs numpy work in proportion to the trials whatever its length (a generator call per trial and
+#: sensor, the carries to the workers and back): chunks no shorter than this.
+MIN_CHUNK_STEPS = 10
+#: The JAX process's own memory (XLA's runtime beside the interpreter, and a compilation's peak), measured: 665 MB
+#: for one trial compiled afresh, 430 MB with the program from the cache.
+JAX_BASE_MEMORY = 750 << 20
+#: Copies of a logged record JAX's run holds (the device's buffer, the host's, the chunk, the log's pending
+#: rows and its HDF5 chunk cache): 67 KB a trial at 10,000 trials with a log every 10 steps (the scaling table).
+JAX_LOG_COPIES = 8
 BASE_MEMORY = 150 << 20
 JAX_MEMORY_FACTOR = 1.4
 WORKER_MEMORY = 80 << 20
@@ -863,8 +873,8 @@ PAPER_FORM = PaperForm()
 
 def chunk_steps_for(trials: int, chunk_steps: int = CHUNK_STEPS) -> int:
     """Steps per numpy chunk for ``trials``: ``chunk_steps``, shortened so that a chunk holds at most
-    CHUNK_TRIAL_STEPS trial-steps (at least one step)."""
-    return max(1, min(chunk_steps, CHUNK_TRIAL_STEPS // max(trials, 1)))
+    CHUNK_TRIAL_STEPS trial-steps, but not below MIN_CHUNK_STEPS (nor above ``chunk_steps``)."""
+    return min(chunk_steps, max(MIN_CHUNK_STEPS, CHUNK_TRIAL_STEPS // max(trials, 1)))
 
 
 class Simulation(_Model):
@@ -997,15 +1007,16 @@ class Scenario(_Model):
         Per trial: the filter's carry (state, covariance, sigma points) and
         the metrics' running reductions. Per chunk: its records, held about
         three times (the step's arrays, the stacked chunk, the sinks' copies).
-        numpy's chunks hold at most CHUNK_TRIAL_STEPS trial-steps (shorter
-        chunks for more trials: :func:`chunk_steps_for`), so its records are
-        bounded for any trial count. JAX's chunks are CHUNK_STEPS steps of
-        every trial; it keeps two in flight, each with its noise, and sends
-        records to the host only for a ``log`` (every ``log_every``-th), so
-        without one its memory is the carries and the noise. JAX holds about
-        1.4 times as much (device buffers beside the host's copies); each
-        numpy worker process adds its interpreter. Calibrated against measured
-        peak RSS (docs/performance.md, the scaling table).
+        numpy's chunks are shorter for many trials (:func:`chunk_steps_for`),
+        so its records stop growing with the trials up to 25,000. JAX keeps two
+        chunks in flight (CHUNK_STEPS steps, longer for few trials: the
+        backend's rule), each with every sensor's noise, and sends records to
+        the host only for a ``log`` (every ``log_every``-th), so without one
+        its memory is the carries and the noise. JAX holds about 1.4 times as
+        much (device buffers beside the host's copies) over its own base; each
+        numpy worker process adds its interpreter. Checked against measured
+        peak RSS (docs/performance.md, the scaling table: JAX's estimate is
+        above each of its measurements there).
         """
         from robustrack.config import build  # build sees Scenario only as a type
 
@@ -1016,9 +1027,12 @@ class Scenario(_Model):
         if backend != "jax":
             records = 8 * 3 * per_record * chunk_steps_for(sim.trials) * sim.trials
             return int(fixed + records + BASE_MEMORY + max(0, workers - 1) * WORKER_MEMORY)
-        noise = 8 * 2 * CHUNK_STEPS * 8 * sim.trials  # two chunks of every sensor's noise (at most 8 numbers)
-        records = 8 * 3 * per_record * -(-CHUNK_STEPS // sim.log_every) * sim.trials if log else 0
-        return int(JAX_MEMORY_FACTOR * (fixed + noise + records) + BASE_MEMORY)
+        # The JAX driver's chunk (backend_jax._JaxRun.S, with the trials for their padded count: no shorter).
+        steps = max(CHUNK_STEPS, min(10 * CHUNK_STEPS, (CHUNK_STEPS * 1024) // max(sim.trials, 1)))
+        noise_dims = sum(s.dim for s in build.sensors(self))
+        noise = 8 * 2 * steps * noise_dims * sim.trials  # two chunks of every sensor's noise
+        records = 8 * JAX_LOG_COPIES * per_record * -(-steps // sim.log_every) * sim.trials if log else 0
+        return int(JAX_MEMORY_FACTOR * (fixed + noise + records) + JAX_BASE_MEMORY)
 
     def _check_grid(self) -> list[str]:
         sim = self.simulation
