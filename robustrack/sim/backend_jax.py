@@ -448,8 +448,9 @@ class _JaxRun:
     def _inputs(self, c0: int, S_real: int) -> list[dict[str, Any]]:
         """Each block's inputs of the chunk from record c0: the schedule, its sensors' noise and corruptions.
 
-        The noise is drawn block by block (each trial has its own generator), so the host holds one
-        block's at a time; the devices hold a chunk's for every trial (S x trials x dim floats per chunk).
+        The noise is drawn block by block (each trial has its own generator): the host's transient copies
+        are one block's. Every block's device buffers (host memory on a CPU) are built before the chunk is
+        launched: S x trials x dim floats per chunk, two chunks in flight.
         """
         k = np.arange(c0, c0 + self.S)
         shared = {
