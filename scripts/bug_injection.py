@@ -751,6 +751,12 @@ BUGS = [
         "noise = 8 * steps * noise_dims * sim.trials  # two chunks of every sensor's noise",
         "JAX's memory estimate counts one chunk of noise, not the two in flight: below the peak at 100,000 trials",
     ),
+    Bug(
+        "robustrack/sim/backend_jax.py",
+        "            self.want_records,\n",
+        "",
+        "the process's table of JAX programs keyed without whether records leave the devices: a log gets none",
+    ),
 ]
 
 

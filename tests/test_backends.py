@@ -96,7 +96,8 @@ def test_filterpy_loop_equals_robustrack_on_identical_measurements(case: str) ->
 def test_jax_metrics_folded_on_the_device_equal_numpys(monkeypatch: pytest.MonkeyPatch) -> None:
     """Without a log no record leaves the devices, and the metrics folded there equal numpy's from the records:
     across blocks and padding trials (5 trials in blocks of 2 per device), with a failed trial in each block, past 10 s
-    (the after-10-s maxima) and in the final window; the in-band count needs every device's NEES sums."""
+    (the after-10-s maxima) and in the final window; the in-band count needs every device's NEES sums. Then the
+    same shapes with a log's sink: its records, not the program without them (one process's table of programs)."""
     pytest.importorskip("jax")
     from robustrack.sim import backend_jax
 
@@ -114,6 +115,12 @@ def test_jax_metrics_folded_on_the_device_equal_numpys(monkeypatch: pytest.Monke
     assert_same_metrics(ours, theirs)
     assert run_theirs["nees_in_band_fraction"] == run_ours["nees_in_band_fraction"]
     assert run_theirs["nees_mean"] == pytest.approx(run_ours["nees_mean"], rel=1e-10)
+    # The same shapes with a sink that wants the records: not the program compiled above (it returns none).
+    ref, got = Collect(), Collect()
+    metrics_of(sc, "numpy", (ref,), force_covariance_failure=fail)
+    _, _, res = metrics_of(sc, "jax", (got,), force_covariance_failure=fail)
+    assert "x_hat" in res.extras["records_to_host"]
+    np.testing.assert_allclose(got["x_hat"][:, 0], ref["x_hat"][:, 0], rtol=0, atol=1e-10)
 
 
 class _Strided(Collect):

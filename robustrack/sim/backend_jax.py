@@ -481,11 +481,15 @@ class _JaxRun:
     def _compile(self, args: tuple[Any, ...]) -> Any:
         """The chunk's program for ``args``: from this process's table, else compiled (or the cache's)."""
         jax = self.jax
-        # Everything the program depends on: chunk length, block size, devices, argument structure.
+        # Everything the program depends on: chunk length, block size, which records it returns (none, or
+        # those at the stride), the metrics it folds, devices, argument structure.
+        acc = self.acc
         key = (
             self.S,
             self.B,
             self.stride,
+            self.want_records,
+            None if acc is None else (acc.pose, acc.filter_mode),
             tuple(str(d) for d in self.devs),
             jax.tree.structure(args),
             _avals(jax, args),
