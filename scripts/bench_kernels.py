@@ -61,6 +61,11 @@ def main() -> None:
             times.append(time.perf_counter() - t0)
         return min(times)
 
+    def compile_s(f: Callable[[Any], Any], x: Any) -> float:
+        t0 = time.perf_counter()
+        jax.jit(f).lower(x).compile()
+        return time.perf_counter() - t0
+
     def looped(f: Callable[[Any], Any]) -> Callable[[Any], Any]:
         return lambda c: jax.lax.fori_loop(0, S, lambda i, cc: f(cc), c)
 
@@ -92,8 +97,8 @@ def main() -> None:
             "us per trial",
         ),
         (
-            "Cholesky, primitives.cholesky_unrolled",
-            best_of(looped(lambda p: p + 1e-3 * primitives.cholesky_unrolled(TrialsLast(p)).data), P) * per_trial,
+            "Cholesky, primitives.cholesky_columns",
+            best_of(looped(lambda p: p + 1e-3 * primitives.cholesky_columns(TrialsLast(p)).data), P) * per_trial,
             "us per trial",
         ),
         (
@@ -109,6 +114,16 @@ def main() -> None:
             "us per trial",
         ),
     ]
+
+    # The factor's two elementwise forms at the 2-link filter's 7 states and the 3-link's 14: compilation and run.
+    for n in (7, 14):
+        G = rng.normal(size=(n, n)) * 0.1
+        Pn = shard(np.repeat((G @ G.T + np.eye(n))[..., None], B, axis=-1))
+        for name, factor in [("written entry by entry", cholesky_entries), ("primitives.cholesky_columns", None)]:
+            f = factor or primitives.cholesky_columns
+            g = looped(lambda p, f=f: p + 1e-3 * f(TrialsLast(p)).data)
+            rows.append((f"Cholesky {n}x{n}, {name}: compilation", compile_s(g, Pn), "s"))
+            rows.append((f"Cholesky {n}x{n}, {name}", best_of(g, Pn) * per_trial, "us per trial"))
 
     # The products of the measurement update, K (9x2) times K^T (2x9), per trial.
     K = shard(rng.normal(size=(9, 2, B)))
@@ -167,6 +182,29 @@ def main() -> None:
     print(f"primitives on {primitives.platform(jnp)}: {primitives.forms()[primitives.platform(jnp)]}")
     for name, value, unit in rows:
         print(f"  {name:58s} {value:8.3f} {unit}")
+
+
+def cholesky_entries(P: Any) -> Any:
+    """The Cholesky factor written out entry by entry (robustrack's elementwise form until 2026-12-24): n^3 / 6
+    scalar operations, each an array over the batch, against the n column steps of ``primitives.cholesky_columns``."""
+    from robustrack.core.primitives import stack
+    from robustrack.core.xp import namespace
+
+    n = P.shape[-1]
+    L: list[list[Any]] = [[None] * n for _ in range(n)]
+    for j in range(n):
+        s = P[..., j, j]
+        for k in range(j):
+            s = s - L[j][k] * L[j][k]
+        L[j][j] = namespace(P).sqrt(s)
+        inv = 1.0 / L[j][j]
+        for i in range(j + 1, n):
+            s = P[..., i, j]
+            for k in range(j):
+                s = s - L[i][k] * L[j][k]
+            L[i][j] = s * inv
+    zero = 0.0 * P[..., 0, 0]
+    return stack([stack([L[i][j] if j <= i else zero for j in range(n)], axis=-1) for i in range(n)], axis=-2)
 
 
 if __name__ == "__main__":

@@ -757,6 +757,12 @@ BUGS = [
         "",
         "the process's table of JAX programs keyed without whether records leave the devices: a log gets none",
     ),
+    Bug(
+        "robustrack/core/primitives.py",
+        "v = v - xp.sum(below * below[..., :1, :], axis=-1)",
+        "v = v + xp.sum(below * below[..., :1, :], axis=-1)",
+        "the column-by-column Cholesky adds the earlier columns' products instead of subtracting them",
+    ),
 ]
 
 

@@ -210,7 +210,7 @@ def _steps() -> dict[str, np.ndarray]:
 def test_dispatch_follows_the_table(restore_forms: None, monkeypatch: pytest.MonkeyPatch) -> None:
     """On numpy the library forms run by default, the elementwise ones when the override asks, with equal results."""
     calls: Counter[str] = Counter()
-    for name in ("sincos_poly", "cholesky_unrolled", "matmul_unrolled", "weighted_cov_unrolled"):
+    for name in ("sincos_poly", "cholesky_columns", "matmul_unrolled", "weighted_cov_unrolled"):
         original = getattr(primitives, name)
         monkeypatch.setattr(primitives, name, lambda *a, _f=original, _n=name: calls.update([_n]) or _f(*a))
     primitives.configure("")
@@ -218,7 +218,7 @@ def test_dispatch_follows_the_table(restore_forms: None, monkeypatch: pytest.Mon
     assert not calls
     primitives.configure("numpy:elementwise")
     got = _steps()
-    assert set(calls) == {"sincos_poly", "cholesky_unrolled", "matmul_unrolled", "weighted_cov_unrolled"}
+    assert set(calls) == {"sincos_poly", "cholesky_columns", "matmul_unrolled", "weighted_cov_unrolled"}
     for k in ref:
         np.testing.assert_allclose(got[k], ref[k], rtol=1e-9, atol=1e-12, err_msg=k)
     calls.clear()

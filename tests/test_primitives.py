@@ -55,26 +55,30 @@ def _spd(rng: np.random.Generator, batch: tuple[int, ...], n: int, decades: floa
     return G @ (D[:, None] * np.swapaxes(G, -1, -2)) + 1e-10 * np.eye(n)
 
 
-def test_cholesky_unrolled_equals_lapack() -> None:
+@pytest.mark.parametrize("n", [1, 7, 9, 14])  # 7 and 14: the 2- and 3-link arms' filter states
+def test_cholesky_columns_equals_lapack(n: int) -> None:
     rng = np.random.default_rng(2)
     # Backward stable: L L^T reproduces P to rounding even when P is ill-conditioned ...
-    P = _spd(rng, (50,), 9)
-    L = primitives.cholesky_unrolled(P)
+    P = _spd(rng, (50,), n)
+    L = primitives.cholesky_columns(P)
     assert np.all(np.triu(L, 1) == 0.0)
     scale = np.abs(P).max(axis=(-2, -1), keepdims=True)
     assert np.max(np.abs(L @ np.swapaxes(L, -1, -2) - P) / scale) < 1e-14
-    # ... and equals LAPACK's factor where P is well conditioned.
-    P = _spd(rng, (50,), 9, decades=3.0)
-    np.testing.assert_allclose(primitives.cholesky_unrolled(P), np.linalg.cholesky(P), rtol=1e-10, atol=1e-14)
+    # ... and equals LAPACK's factor where P is well conditioned (condition number 1e3: eigenvalues 1e-3 .. 1
+    # on random orthogonal axes; a random G's own conditioning would make it 1e7-1e9, where the two summation
+    # orders may differ by cond x eps in the small entries).
+    Q = np.linalg.qr(rng.normal(size=(50, n, n)))[0]
+    P = Q @ (np.geomspace(1e-3, 1.0, n)[:, None] * np.swapaxes(Q, -1, -2))
+    np.testing.assert_allclose(primitives.cholesky_columns(P), np.linalg.cholesky(P), rtol=1e-10, atol=1e-14)
 
 
 @pytest.mark.filterwarnings("ignore:invalid value encountered in sqrt")  # the point of the test
-def test_cholesky_unrolled_flags_indefinite_rows_with_nan() -> None:
+def test_cholesky_columns_flags_indefinite_rows_with_nan() -> None:
     rng = np.random.default_rng(3)
     P = _spd(rng, (4,), 9)
     P[1] = -np.eye(9)
     P[2, 5, 5] = -1.0  # indefinite only from row 5 on
-    L = primitives.cholesky_unrolled(P)
+    L = primitives.cholesky_columns(P)
     ok = np.all(np.isfinite(L), axis=(-2, -1))
     np.testing.assert_array_equal(ok, [True, False, False, True])
 

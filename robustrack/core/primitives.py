@@ -7,8 +7,9 @@ two forms:
 
 * **library**: the namespace's own routine (``sin``/``cos``, ``matmul``,
   ``linalg.cholesky``): few calls, each on a whole batch;
-* **elementwise**: a polynomial ``sincos`` (:func:`sincos_poly`), unrolled
-  Cholesky and matrix products, written in plain array arithmetic. With the
+* **elementwise**: a polynomial ``sincos`` (:func:`sincos_poly`), a
+  column-by-column Cholesky, unrolled matrix products, written in plain
+  array arithmetic. With the
   trial axis stored last (``robustrack.sim.backend_jax``), each is one
   vectorised loop across trials.
 
@@ -38,8 +39,8 @@ __all__ = [
     "FORMS",
     "PLATFORM_FORMS",
     "PRIMITIVES",
+    "cholesky_columns",
     "cholesky_lower",
-    "cholesky_unrolled",
     "configure",
     "forms",
     "matmul",
@@ -262,39 +263,36 @@ def cholesky_lower(P: Array) -> Array:
     """Lower Cholesky factor of ``P`` (..., n, n); NaN where ``P`` is not positive definite.
 
     ``xp.linalg.cholesky`` (numpy's batched LAPACK raises instead: callers
-    catch it) or :func:`cholesky_unrolled`.
+    catch it) or :func:`cholesky_columns`.
     """
     xp = namespace(P)
     if _elementwise("cholesky", xp):
-        return cholesky_unrolled(P)
+        return cholesky_columns(P)
     return xp.linalg.cholesky(P)
 
 
-def cholesky_unrolled(P: Array) -> Array:
-    """Cholesky-Banachiewicz written out entry by entry, each entry an array over the batch axes.
+def cholesky_columns(P: Array) -> Array:
+    """Cholesky factor column by column (left-looking), each column one array over its rows and the batch.
 
-    Only the lower triangle of ``P`` is read. A non-positive pivot gives NaN
-    (square root of a negative number), which propagates to every later
-    entry, so a finiteness check on the result detects it.
+    Column j of ``L`` is ``v / sqrt(v_0)`` with ``v = P[j:, j] - L[j:, :j] L[j, :j]``:
+    n vector steps, not the n^3 / 6 scalar entries of a Cholesky written out
+    entry by entry, which XLA compiled 2.4 times longer at 14 x 14 and ran
+    slower (``python scripts/bench_kernels.py``, docs/performance.md). Only the lower triangle
+    of ``P`` is read. A non-positive pivot gives NaN (square root of a
+    negative number), which propagates to every later column, so a
+    finiteness check on the result detects it.
     """
     xp = namespace(P)
     n = P.shape[-1]
-    L: list[list[Array]] = [[None] * n for _ in range(n)]
+    cols: list[Array] = []  # column j: rows j .. n-1
     for j in range(n):
-        s = P[..., j, j]
-        for k in range(j):
-            s = s - L[j][k] * L[j][k]
-        d = xp.sqrt(s)
-        L[j][j] = d
-        inv = 1.0 / d
-        for i in range(j + 1, n):
-            s = P[..., i, j]
-            for k in range(j):
-                s = s - L[i][k] * L[j][k]
-            L[i][j] = s * inv
-    zero = 0.0 * P[..., 0, 0]
-    rows = [stack([L[i][j] if j <= i else zero for j in range(n)], axis=-1) for i in range(n)]
-    return stack(rows, axis=-2)
+        v = P[..., j:, j]
+        if j:
+            below = stack([c[..., j - k :] for k, c in enumerate(cols)], axis=-1)  # L[j:, :j]
+            v = v - xp.sum(below * below[..., :1, :], axis=-1)
+        cols.append(v * (1.0 / xp.sqrt(v[..., 0]))[..., None])
+    zero = 0.0 * P[..., :, 0]  # the rows above each column's diagonal
+    return stack([xp.concat([zero[..., :j], c], axis=-1) if j else c for j, c in enumerate(cols)], axis=-1)
 
 
 def solve_lower(L: Array, b: Array) -> Array:
