@@ -9,9 +9,8 @@ two forms:
   ``linalg.cholesky``): few calls, each on a whole batch;
 * **elementwise**: a polynomial ``sincos`` (:func:`sincos_poly`), a
   column-by-column Cholesky, unrolled matrix products, written in plain
-  array arithmetic. With the
-  trial axis stored last (``robustrack.sim.backend_jax``), each is one
-  vectorised loop across trials.
+  array arithmetic. With the trial axis stored last
+  (``robustrack.sim.backend_jax``), each is one vectorised loop across trials.
 
 Which form runs is chosen per platform (numpy, XLA CPU, XLA GPU, other) by
 :data:`PLATFORM_FORMS`, from the measurements cited there, and can be
@@ -277,10 +276,10 @@ def cholesky_columns(P: Array) -> Array:
     Column j of ``L`` is ``v / sqrt(v_0)`` with ``v = P[j:, j] - L[j:, :j] L[j, :j]``:
     n vector steps, not the n^3 / 6 scalar entries of a Cholesky written out
     entry by entry, which XLA compiled 2.4 times longer at 14 x 14 and ran
-    slower (``python scripts/bench_kernels.py``, docs/performance.md). Only the lower triangle
-    of ``P`` is read. A non-positive pivot gives NaN (square root of a
-    negative number), which propagates to every later column, so a
-    finiteness check on the result detects it.
+    slower (``python scripts/bench_kernels.py``, docs/performance.md). Only
+    the lower triangle of ``P`` is read. A non-positive pivot gives NaN
+    (square root of a negative number), which propagates to every later
+    column, so a finiteness check on the result detects it.
     """
     xp = namespace(P)
     n = P.shape[-1]
