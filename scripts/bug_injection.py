@@ -763,6 +763,12 @@ BUGS = [
         "v = v + xp.sum(below * below[..., :1, :], axis=-1)",
         "the column-by-column Cholesky adds the earlier columns' products instead of subtracting them",
     ),
+    Bug(
+        "robustrack/sim/backend_jax.py",
+        'jax.config.update("jax_persistent_cache_enable_xla_caches", "none")',
+        "pass",
+        "JAX's default XLA caches: the cache folder's path in every program's key, a moved cache never hit",
+    ),
 ]
 
 

@@ -7,6 +7,7 @@ from __future__ import annotations
 
 import json
 import os
+import shutil
 import subprocess
 import sys
 from pathlib import Path
@@ -187,13 +188,16 @@ def _run_json(cache: Path, *args: str) -> dict:
 @pytest.mark.e2e
 def test_a_real_cache_is_told_cold_from_warm_and_recorded(tmp_path: Path) -> None:
     """Two JAX runs on an empty persistent cache: the first compiles (a new file), the second loads it; auto then
-    knows the program is cached and uses the two times measured. In subprocesses: JAX's cache folder is set once
-    per process."""
+    knows the program is cached and uses the two times measured. A copy of the cache at another path serves it too
+    (no key holds the folder's path). In subprocesses: JAX's cache folder is set once per process."""
     pytest.importorskip("jax")
     cache = tmp_path / "cache"
     args = ("--trials", "1", "--duration", "0.5", "--backend", "jax")
     first, second = _run_json(cache, *args), _run_json(cache, *args)
     assert first["jax_program"] == "compiled" and second["jax_program"] == "cache", (first, second)
+    moved = tmp_path / "elsewhere"
+    shutil.copytree(cache, moved)
+    assert _run_json(moved, *args)["jax_program"] == "cache"
     data = bc.read(cache)
     (model,) = data["models"].values()
     assert model["jax_compile_s"] == pytest.approx(first["jax_program_s"])

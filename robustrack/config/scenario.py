@@ -55,9 +55,11 @@ __all__ = [
     "UncertainParam",
     "Uncertainty",
     "bare_type",
+    "chunk_steps_for",
     "closest",
     "did_you_mean",
     "file_kind",
+    "jax_chunk_steps",
     "known_fields",
     "load_gain_file",
     "load_scenario",
@@ -877,6 +879,12 @@ def chunk_steps_for(trials: int, chunk_steps: int = CHUNK_STEPS) -> int:
     return min(chunk_steps, max(MIN_CHUNK_STEPS, CHUNK_TRIAL_STEPS // max(trials, 1)))
 
 
+def jax_chunk_steps(trials: int, chunk_steps: int = CHUNK_STEPS) -> int:
+    """Steps per JAX chunk for ``trials`` (padded to whole blocks by the driver): ``chunk_steps``, up to ten
+    times longer for few trials, since each chunk costs the host a fixed few ms (records, sinks)."""
+    return max(chunk_steps, min(10 * chunk_steps, (chunk_steps * 1024) // max(trials, 1)))
+
+
 class Simulation(_Model):
     """Time grid, trials and logging."""
 
@@ -1027,8 +1035,8 @@ class Scenario(_Model):
         if backend != "jax":
             records = 8 * 3 * per_record * chunk_steps_for(sim.trials) * sim.trials
             return int(fixed + records + BASE_MEMORY + max(0, workers - 1) * WORKER_MEMORY)
-        # The JAX driver's chunk (backend_jax._JaxRun.S, with the trials for their padded count: no shorter).
-        steps = max(CHUNK_STEPS, min(10 * CHUNK_STEPS, (CHUNK_STEPS * 1024) // max(sim.trials, 1)))
+        # The JAX driver's chunk, for the trials rather than their padded count: no shorter.
+        steps = jax_chunk_steps(sim.trials)
         noise_dims = sum(s.dim for s in build.sensors(self))
         noise = 8 * 2 * steps * noise_dims * sim.trials  # two chunks of every sensor's noise
         records = 8 * JAX_LOG_COPIES * per_record * -(-steps // sim.log_every) * sim.trials if log else 0

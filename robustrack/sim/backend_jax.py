@@ -36,6 +36,7 @@ from typing import Any
 
 import numpy as np
 
+from robustrack.config.scenario import jax_chunk_steps
 from robustrack.core import primitives
 from robustrack.core.trials_last import TrialsLast, unwrap
 from robustrack.estimation import ukf
@@ -139,6 +140,10 @@ def setup() -> Any:
     jax.config.update("jax_enable_x64", True)
     jax.config.update("jax_compilation_cache_dir", str(cache_dir()))
     jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.0)
+    if hasattr(jax.config, "jax_persistent_cache_enable_xla_caches"):
+        # By default JAX points XLA's GPU autotuning cache into the cache folder and so hashes the folder's path
+        # into every program's key: a cache copied or moved (CI, a cluster's node) then never hit. No CPU use.
+        jax.config.update("jax_persistent_cache_enable_xla_caches", "none")
     _register_parameters(jax)
     _configured = True
     return jax
@@ -309,9 +314,9 @@ class _JaxRun:
         self.stride = stride
         self._blocks(trial)
         self.per_trial_inputs = ("corrupt", *(closed_loop.noise_key(s.name) for s in self.params.sensors))
-        # Few trials: longer chunks, since each chunk costs the host a fixed few ms (records, sinks).
-        # S does not depend on the run's length (the loop runs only the real steps): no recompilation.
-        self.S = max(chunk_steps, min(10 * chunk_steps, (chunk_steps * 1024) // self.Tp))
+        # Few trials: longer chunks (the memory estimate uses the same rule). S does not depend on the run's
+        # length (the loop runs only the real steps): no recompilation.
+        self.S = jax_chunk_steps(self.Tp, chunk_steps)
         self.compiled: Any = None
         #: The chunk last waited for (:meth:`wait`): its failures and metrics are the run's if it stops there.
         self.last: _Chunk | None = None
