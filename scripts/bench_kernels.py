@@ -119,8 +119,10 @@ def main() -> None:
     for n in (7, 14):
         G = rng.normal(size=(n, n)) * 0.1
         Pn = shard(np.repeat((G @ G.T + np.eye(n))[..., None], B, axis=-1))
-        for name, factor in [("written entry by entry", cholesky_entries), ("primitives.cholesky_columns", None)]:
-            f = factor or primitives.cholesky_columns
+        for name, f in [
+            ("written entry by entry", cholesky_entries),
+            ("primitives.cholesky_columns", primitives.cholesky_columns),
+        ]:
             g = looped(lambda p, f=f: p + 1e-3 * f(TrialsLast(p)).data)
             rows.append((f"Cholesky {n}x{n}, {name}: compilation", compile_s(g, Pn), "s"))
             rows.append((f"Cholesky {n}x{n}, {name}", best_of(g, Pn) * per_trial, "us per trial"))

@@ -106,7 +106,8 @@ def test_jax_metrics_folded_on_the_device_equal_numpys(monkeypatch: pytest.Monke
     sc = Scenario().with_overrides(simulation={"duration_s": 10.5, "dt_s": 0.05, "trials": 5}, sensors=rates)
     # Trial 4 is in the second block (with three padding trials): its corruption is that block's to slice.
     fail = {1: 40, 4: 60}
-    ours, run_ours, _ = metrics_of(sc, "numpy", force_covariance_failure=fail)
+    ref = Collect()  # numpy's records, for the run with a log's sink below
+    ours, run_ours, _ = metrics_of(sc, "numpy", (ref,), force_covariance_failure=fail)
     theirs, run_theirs, res = metrics_of(sc, "jax", force_covariance_failure=fail)
     assert res.extras["records_to_host"] == [] and res.trials == 5
     assert ours[1]["status"] == theirs[1]["status"] != "ok" and ours[1]["nees_mean"] is None
@@ -116,8 +117,7 @@ def test_jax_metrics_folded_on_the_device_equal_numpys(monkeypatch: pytest.Monke
     assert run_theirs["nees_in_band_fraction"] == run_ours["nees_in_band_fraction"]
     assert run_theirs["nees_mean"] == pytest.approx(run_ours["nees_mean"], rel=1e-10)
     # The same shapes with a sink that wants the records: not the program compiled above (it returns none).
-    ref, got = Collect(), Collect()
-    metrics_of(sc, "numpy", (ref,), force_covariance_failure=fail)
+    got = Collect()
     _, _, res = metrics_of(sc, "jax", (got,), force_covariance_failure=fail)
     assert "x_hat" in res.extras["records_to_host"]
     np.testing.assert_allclose(got["x_hat"][:, 0], ref["x_hat"][:, 0], rtol=0, atol=1e-10)
