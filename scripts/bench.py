@@ -26,7 +26,9 @@ case, no log) beside the plain JAX loop of the same maths
 ``--repeats`` times in one process per trial count (the machine's speed
 moves within minutes; alternation puts both under the same load): each
 one's microseconds per trial-step and robustrack's speed as a fraction of
-the plain loop's (>= 1: robustrack is as fast or faster).
+the plain loop's (>= 1: robustrack is as fast or faster); then XLA's own
+count of each compiled program's work per trial-step (flops and bytes
+accessed in its loop body: the same on any machine, at any load).
 """
 
 from __future__ import annotations
@@ -174,12 +176,20 @@ def vs_plain(trials: int, duration: float, repeats: int) -> dict:
     sys.path.insert(0, str(HERE))
     import jax_plain_loop
 
-    from robustrack.sim import runner
+    from robustrack.sim import backend_costs, backend_jax, runner
 
     sc = _scenario(trials, duration)
     # Compile (or load) both programs first: the alternated runs time the loops only.
     first = runner.execute(sc, None, backend="jax")["run"]
     plain_first = jax_plain_loop.run(sc)
+    # Per trial-step: robustrack's program runs one block of trials, the plain loop's all of them (padded).
+    devices = len(backend_jax.setup().devices())
+    block, padded = backend_costs.block_size(trials, devices), -(-trials // devices) * devices
+    per_trial = lambda cost, n: {k: v / n for k, v in cost.items()}  # noqa: E731
+    xla_cost = {
+        "robustrack": per_trial(backend_jax.program_cost(backend_jax.compiled_programs()[-1]), block),
+        "plain": per_trial(plain_first["xla_cost"], padded),
+    }
     ours, plain = [], []
     for i in range(repeats):
         # Each goes first in every other pair (a run can leave the machine warmer or its memory fuller).
@@ -195,6 +205,8 @@ def vs_plain(trials: int, duration: float, repeats: int) -> dict:
         "plain_us": plain,
         # Per pair (the same minutes of the machine), then the median over pairs.
         "ratio": float(np.median([p / o for o, p in zip(ours, plain, strict=True)])),
+        # XLA's count of each program's work per trial-step (deterministic, unlike the timings).
+        "xla_cost": xla_cost,
         "robustrack_first": {"compile_s": first["compile_s"], "us_per_trial_step": first["us_per_trial_step"]},
         "plain_first": {k: plain_first[k] for k in ("startup_s", "compile_s", "us_per_trial_step")},
     }
@@ -218,6 +230,12 @@ def main_vs_plain(args: argparse.Namespace) -> None:
         ours = ", ".join(f"{v:.2f}" for v in r["robustrack_us"])
         plain = ", ".join(f"{v:.2f}" for v in r["plain_us"])
         print(f"{r['trials']:7d}  {ours:>24s}  {plain:>24s}  {r['ratio']:24.2f}")
+    print("XLA's cost analysis of each program's loop body, per trial-step (padding trials included):")
+    for r in rows:
+        c = r["xla_cost"]
+        for what in ("flops", "bytes accessed"):
+            a, b = c["robustrack"][what], c["plain"][what]
+            print(f"{r['trials']:7d}  {what:>14s}: robustrack {a:.5g}, plain {b:.5g}, robustrack / plain {a / b:.4f}")
 
 
 def print_markdown(rows: list[dict], log_every: int) -> None:

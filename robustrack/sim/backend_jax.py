@@ -188,6 +188,19 @@ def _register_parameters(jax: Any) -> None:
 _COMPILED: dict[Any, Any] = {}
 
 
+def program_cost(compiled: Any) -> dict[str, float]:
+    """XLA's own count of a compiled program's work: flops, transcendentals and bytes accessed (its while loop's
+    body counted once, so a chunk program's figures are per step). Deterministic, unlike a timing."""
+    costs = compiled.cost_analysis()
+    costs = costs[0] if isinstance(costs, list) else costs  # a list of one per program in older jaxlibs
+    return {k: float(costs.get(k, 0.0)) for k in ("flops", "transcendentals", "bytes accessed")}
+
+
+def compiled_programs() -> list[Any]:
+    """The chunk programs this process compiled or loaded, oldest first (for benchmarks: their XLA costs)."""
+    return list(_COMPILED.values())
+
+
 def _avals(jax: Any, args: Any) -> tuple[Any, ...]:
     return tuple((np.shape(a), str(getattr(a, "dtype", type(a).__name__))) for a in jax.tree.leaves(args))
 
@@ -420,11 +433,16 @@ class _JaxRun:
                 return buf
             return jax.lax.with_sharding_constraint(buf, NamedSharding(self.mesh, Spec(*([None] * v.ndim), "t")))
 
+        k0 = xs["k"][0]
+
         def loop(state: tuple[Any, ...]) -> tuple[Any, ...]:
             i, cc, mm, bufs, sums = state
-            x = jax.tree.map(lambda a: jax.lax.dynamic_index_in_dim(a, i, keepdims=False), xs)
+            x = {q: jax.lax.dynamic_index_in_dim(a, i, keepdims=False) for q, a in xs.items() if q != "k"}
+            # The record number from the loop's counter: a slice of xs["k"] would be repeated in every kernel
+            # that reads it (XLA copies cheap slices into their consumers), splitting fusions.
+            x["k"] = k0 + i
             new, mm, rec, s = self.step_once(p, trial_b, cc, x, mm, consts, real)
-            bufs = self._keep(bufs, rec, x["k"], xs["k"][0])
+            bufs = self._keep(bufs, rec, x["k"], k0)
             sums = tuple(jax.lax.dynamic_update_index_in_dim(b, v, i, 0) for b, v in zip(sums, s, strict=True))
             return i + 1, new, mm, bufs, sums
 
