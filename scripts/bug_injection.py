@@ -769,6 +769,18 @@ BUGS = [
         "pass",
         "JAX's default XLA caches: the cache folder's path in every program's key, a moved cache never hit",
     ),
+    Bug(
+        "robustrack/loop/metrics.py",
+        "lo, hi = 2.0 * special.gammaincinv(dof / 2.0,",
+        "lo, hi = 2.0 * special.gammaincinv(dof / 1.0,",
+        "the NEES band's chi-square quantiles with the degrees of freedom not halved in the incomplete gamma",
+    ),
+    Bug(
+        "robustrack/sim/backend_jax.py",
+        'x["k"] = k0 + i',
+        'x["k"] = k0 + i + 1',
+        "the JAX step's record number from the loop's counter one ahead of the chunk's first record",
+    ),
 ]
 
 

@@ -15,7 +15,6 @@ from __future__ import annotations
 from typing import TYPE_CHECKING, Any
 
 import numpy as np
-from scipy import stats
 
 from robustrack.config import build
 from robustrack.core.seeds import trial_rngs
@@ -111,6 +110,8 @@ def varies_noise(sc: Scenario) -> bool:
 
 def from_unit(sc: Scenario, U: np.ndarray) -> np.ndarray:
     """Box points (N, k) from uniform numbers ``U`` (N, k) in [0, 1]: each parameter's inverse CDF."""
+    from scipy import stats  # here, not at import: scipy.stats alone takes about 1 s to import
+
     U = np.atleast_2d(np.asarray(U, dtype=float))
     bounds = sc.uncertain_bounds()
     out = np.empty_like(U)

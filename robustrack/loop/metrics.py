@@ -12,7 +12,7 @@ import math
 from typing import Any
 
 import numpy as np
-from scipy import stats
+from scipy import special
 
 from robustrack.core.xp import namespace
 from robustrack.model.arm import ELBOW, ORIENTATION, POSITION
@@ -102,7 +102,8 @@ def nees_band(n_states: int, trials: int, level: float = 0.95) -> tuple[float, f
     ``trials * mean NEES ~ chi2(n_states * trials)`` for a consistent filter.
     """
     dof = n_states * trials
-    lo, hi = stats.chi2.ppf([(1 - level) / 2, (1 + level) / 2], dof)
+    # chi2(dof)'s quantiles, as scipy.stats.chi2.ppf computes them (without importing scipy.stats: 1 s a process).
+    lo, hi = 2.0 * special.gammaincinv(dof / 2.0, np.asarray([(1 - level) / 2, (1 + level) / 2]))
     return float(lo / trials), float(hi / trials)
 
 
