@@ -781,6 +781,12 @@ BUGS = [
         'x["k"] = k0 + i + 1',
         "the JAX step's record number from the loop's counter one ahead of the chunk's first record",
     ),
+    Bug(
+        "robustrack/control/gain.py",
+        "rows = tuple(int(i) for i in active)",
+        "rows = ()",
+        "the output scaling's compiled LMIs keyed without their active set: a grown set re-solves the first one",
+    ),
 ]
 
 

@@ -591,16 +591,34 @@ def certify(K: np.ndarray, cover: NormBoundedCover, bisect: bool = True) -> dict
     return result
 
 
-def _positive_real_scaling(I_tilde: np.ndarray, delta: float) -> np.ndarray | None:
-    """Q (n, n), I <= Q <= kappa I with kappa least, and ``I~_i Q + Q I~_i^T >= 2 delta Q`` at every sample, or None."""
-    n = I_tilde.shape[-1]
+def _scaling_lmi(V: np.ndarray) -> tuple[cp.Problem, cp.Variable, cp.Parameter]:
+    """Minimise kappa with ``I <= Q <= kappa I`` and ``V_i Q + Q V_i^T >= 2 delta Q`` for every ``V_i`` of ``V``
+    (m, n, n); delta a parameter (DPP: compiled once, re-solved at every delta). The problem, its Q and delta."""
+    n = V.shape[-1]
+    Q = cp.Variable((n, n), symmetric=True, name="Q")
+    kappa = cp.Variable(name="kappa")
+    delta = cp.Parameter(name="delta")
+    cons = [Q >> np.eye(n), Q << kappa * np.eye(n)]
+    cons += [0.5 * ((Vi @ Q + Q @ Vi.T) + (Vi @ Q + Q @ Vi.T).T) >> 2 * delta * Q for Vi in V]
+    return cp.Problem(cp.Minimize(kappa), cons), Q, delta
+
+
+def _positive_real_scaling(
+    I_tilde: np.ndarray, delta: float, lmis: dict[tuple[int, ...], Any] | None = None
+) -> np.ndarray | None:
+    """Q (n, n), I <= Q <= kappa I with kappa least, and ``I~_i Q + Q I~_i^T >= 2 delta Q`` at every sample, or None.
+
+    ``lmis``: the problems of earlier calls on the same samples, by active set (a bisection over delta
+    re-solves them instead of compiling each anew).
+    """
+    lmis = {} if lmis is None else lmis
     active = _initial_active(I_tilde)
     for _ in range(ACTIVE_ROUNDS):
-        Q = cp.Variable((n, n), symmetric=True, name="Q")
-        kappa = cp.Variable(name="kappa")
-        cons = [Q >> np.eye(n), Q << kappa * np.eye(n)]
-        cons += [0.5 * ((V @ Q + Q @ V.T) + (V @ Q + Q @ V.T).T) >> 2 * delta * Q for V in I_tilde[active]]
-        prob = cp.Problem(cp.Minimize(kappa), cons)
+        rows = tuple(int(i) for i in active)
+        if rows not in lmis:
+            lmis[rows] = _scaling_lmi(I_tilde[active])
+        prob, Q, d = lmis[rows]
+        d.value = delta
         try:
             _solve(prob, "the output scaling", accept_inaccurate=True)  # checked at every sample below
         except LMIError:
@@ -636,10 +654,11 @@ def output_similarity(I_tilde: np.ndarray, fraction: float = 0.8, steps: int = 1
     when even delta -> 0 is infeasible (no such T exists).
     """
     lo, hi = 0.0, 1.0
+    lmis: dict[tuple[int, ...], Any] = {}
     for _ in range(steps):
         mid = 0.5 * (lo + hi)
-        lo, hi = (mid, hi) if _positive_real_scaling(I_tilde, mid) is not None else (lo, mid)
-    Q = _positive_real_scaling(I_tilde, fraction * lo) if lo > 0 else None
+        lo, hi = (mid, hi) if _positive_real_scaling(I_tilde, mid, lmis) is not None else (lo, mid)
+    Q = _positive_real_scaling(I_tilde, fraction * lo, lmis) if lo > 0 else None
     if Q is None:
         return np.eye(I_tilde.shape[-1]), 0.0
     return _similarity(Q)[0], fraction * lo
