@@ -787,6 +787,12 @@ BUGS = [
         "rows = ()",
         "the output scaling's compiled LMIs keyed without their active set: a grown set re-solves the first one",
     ),
+    Bug(
+        "robustrack/sim/backend_jax.py",
+        "jax.eval_shape(step, p, trial_b",
+        "jax.eval_shape(self.step_once, p, trial_b",
+        "the JAX chunk's buffer shapes from a trace of its own: the step traced twice for each program",
+    ),
 ]
 
 

@@ -424,8 +424,12 @@ class _JaxRun:
         from jax.sharding import PartitionSpec as Spec
 
         jax, jnp, S = self.jax, self.jnp, self.S
+        # The step traced once: eval_shape traces it for the buffers' shapes, and the loop's body calls the same
+        # jitted function with the same avals, which reuses that trace (inline: no call left in the program).
+        step = jax.jit(self.step_once, inline=True)
         x0 = jax.tree.map(lambda a: a[0], xs)
-        _, _, rec_shapes, sum_shapes = jax.eval_shape(self.step_once, p, trial_b, c, x0, m, consts, real)
+        x0["k"] = xs["k"][0] + jnp.asarray(0)
+        _, _, rec_shapes, sum_shapes = jax.eval_shape(step, p, trial_b, c, x0, m, consts, real)
 
         def buffer(name: str, v: Any, rows: int = S) -> Any:
             buf = jnp.zeros((rows, *v.shape), v.dtype)
@@ -441,7 +445,7 @@ class _JaxRun:
             # The record number from the loop's counter: a slice of xs["k"] would be repeated in every kernel
             # that reads it (XLA copies cheap slices into their consumers), splitting fusions.
             x["k"] = k0 + i
-            new, mm, rec, s = self.step_once(p, trial_b, cc, x, mm, consts, real)
+            new, mm, rec, s = step(p, trial_b, cc, x, mm, consts, real)
             bufs = self._keep(bufs, rec, x["k"], k0)
             sums = tuple(jax.lax.dynamic_update_index_in_dim(b, v, i, 0) for b, v in zip(sums, s, strict=True))
             return i + 1, new, mm, bufs, sums
