@@ -59,6 +59,8 @@ def test_prediction_of_the_papers_arm() -> None:
     numpy_s, cold = bc.predict(2000, 1000, 2, PAPER, cached=False)
     assert numpy_s == pytest.approx(2000 * 1000 * 10e-6) and cold == pytest.approx(10.0 + 2000 * 1000 * 3e-6)
     assert decide(numpy_s, cold) == "jax"
+    # JAX prices the trials it computes: 1500 run as two blocks of 2 x 400 (1000 above fits exactly, 2 x 500).
+    assert bc.predict(2000, 1500, 2, PAPER, cached=False)[1] == pytest.approx(10.0 + 2000 * 1600 * 3e-6)
     # Short runs stay on numpy whatever JAX would take.
     assert decide(4.9, 0.1) == "numpy"
 
