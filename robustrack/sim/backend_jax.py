@@ -428,7 +428,6 @@ class _JaxRun:
         # jitted function with the same avals, which reuses that trace (inline: no call left in the program).
         step = jax.jit(self.step_once, inline=True)
         x0 = jax.tree.map(lambda a: a[0], xs)
-        x0["k"] = xs["k"][0] + jnp.asarray(0)
         _, _, rec_shapes, sum_shapes = jax.eval_shape(step, p, trial_b, c, x0, m, consts, real)
 
         def buffer(name: str, v: Any, rows: int = S) -> Any:
