@@ -62,6 +62,16 @@ class CliResult:
     stdout: str
     stderr: str
 
+    @property
+    def exit_code(self) -> int:
+        """The exit code, by the name Typer's ``CliRunner`` result gives it."""
+        return self.returncode
+
+    @property
+    def output(self) -> str:
+        """stdout then stderr, as ``CliRunner``'s result mixes them (for messages; parse ``stdout``)."""
+        return self.stdout + self.stderr
+
 
 def cli(*args: str, env: dict[str, str] | None = None, cwd: Path | None = None) -> CliResult:
     """Run ``robustrack ARGS`` in this process, as the console script would, and return its code and streams.

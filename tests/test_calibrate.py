@@ -10,9 +10,8 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from typer.testing import CliRunner
+from conftest import cli
 
-from robustrack.cli.app import app
 from robustrack.config.scenario import Scenario, load_scenario
 from robustrack.sim import runner
 from robustrack.studies import calibrate as cal
@@ -20,7 +19,6 @@ from robustrack.studies import calibrate as cal
 pytestmark = pytest.mark.component
 
 ROOT = Path(__file__).resolve().parents[1]
-cli = CliRunner()
 #: 200 trials of the paper's 9 states: the band 8.42..9.60, the stopping rule's tolerance 0.147.
 SC200 = Scenario().with_overrides(simulation={"trials": 200})
 
@@ -72,7 +70,7 @@ def test_a_walk_at_the_end_of_the_range_is_written_with_a_note(monkeypatch: pyte
     """NEES(s) = 9 (4e6 / s)^0.1 crosses 9 beyond 1e6 x the walk: the last decade's run is kept, and said to be."""
     _closed_form(monkeypatch, lambda s: 9.0 * (4e6 / s) ** 0.1)
     out = tmp_path / "c.yaml"
-    res = cli.invoke(app, ["calibrate", "--out", str(out)])  # one trial: the band 2.70..19.0
+    res = cli("calibrate", "--out", str(out))  # one trial: the band 2.70..19.0
     assert res.exit_code == 0, res.output
     assert "1e+06 x the walk is an end of the range searched" in res.output and out.exists()
 
@@ -93,9 +91,9 @@ def test_the_calibrated_file_replays_its_nees_and_the_nees_falls_with_the_walk(t
     rest.write_text("prior:\n  w_rad_s: [0.0, 0.0]\n")
     out = tmp_path / "cal.yaml"
     args = ["calibrate", str(rest), "--trials", "10", "--duration", "2", "--budget", "8", "--out", str(out), "--json"]
-    res = cli.invoke(app, args)
+    res = cli(*args)
     assert res.exit_code == 0, res.output
-    rep = json.loads(res.output)
+    rep = json.loads(res.stdout)
     assert rep["consistent"] and not rep["at_limit"] and rep["calibrated_file"] == str(out)
     lo, hi = rep["nees_band_95"]
     assert lo <= rep["calibrated"]["nees_mean"] <= hi and abs(rep["calibrated"]["nees_mean"] - 9) <= (hi - lo) / 8
@@ -110,7 +108,7 @@ def test_the_calibrated_file_replays_its_nees_and_the_nees_falls_with_the_walk(t
     # A file robustrack did not write is never replaced, and is refused before any run.
     mine = tmp_path / "mine.yaml"
     mine.write_text("mode: filter\n")
-    res = cli.invoke(app, ["calibrate", "--duration", "1", "--budget", "2", "--out", str(mine)])
+    res = cli("calibrate", "--duration", "1", "--budget", "2", "--out", str(mine))
     assert res.exit_code == 2 and "is not a robustrack calibrated scenario" in res.output
     assert mine.read_text() == "mode: filter\n"
 
@@ -120,7 +118,7 @@ def test_an_output_path_that_cannot_be_written_is_refused_before_any_run(tmp_pat
     be made in, is exit 2 with no run (a search of 100 trials x 100 s would take minutes)."""
     (tmp_path / "f").write_text("x")
     for out, message in ((tmp_path, "is a directory"), (tmp_path / "f" / "c.yaml", "is a file, not a directory")):
-        res = cli.invoke(app, ["calibrate", "--trials", "100", "--duration", "100", "--out", str(out)])
+        res = cli("calibrate", "--trials", "100", "--duration", "100", "--out", str(out))
         assert res.exit_code == 2 and message in res.output, res.output
 
 
@@ -138,7 +136,7 @@ def test_calibrate_refuses_bad_input_with_one_line(
     args: list[str], message: str, code: int, tmp_path: Path, monkeypatch: pytest.MonkeyPatch
 ) -> None:
     monkeypatch.chdir(ROOT)
-    res = cli.invoke(app, ["calibrate", *args, "--out", str(tmp_path / "c.yaml")])
+    res = cli("calibrate", *args, "--out", str(tmp_path / "c.yaml"))
     assert res.exit_code == code, res.output
     assert message in res.output and "Traceback" not in res.output
     assert not (tmp_path / "c.yaml").exists()

@@ -8,10 +8,8 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from conftest import Collect
-from typer.testing import CliRunner
+from conftest import Collect, cli
 
-from robustrack.cli.app import app
 from robustrack.config.scenario import Scenario, load_scenario
 from robustrack.sim import simulate
 from robustrack.studies import excite
@@ -20,7 +18,6 @@ from robustrack.studies.identify import identify
 pytestmark = pytest.mark.component
 
 ROOT = Path(__file__).resolve().parents[1]
-cli = CliRunner()
 
 
 @pytest.mark.unit
@@ -77,9 +74,9 @@ def test_the_design_file_replays_the_designed_trajectory(tmp_path: Path) -> None
         str(out),
         "--json",
     ]
-    res = cli.invoke(app, args)
+    res = cli(*args)
     assert res.exit_code == 0, res.output
-    rep = json.loads(res.output)
+    rep = json.loads(res.stdout)
     assert out.read_text().startswith("# robustrack excite: criterion D at T = 1 s")
     design = load_scenario(out)
     assert design.reference.kind == "fourier" and design.simulation.duration_s == Scenario().simulation.duration_s
@@ -94,10 +91,10 @@ def test_the_design_file_replays_the_designed_trajectory(tmp_path: Path) -> None
     np.testing.assert_allclose(got, [rep["design"]["bound_std"]["a"], rep["design"]["bound_std"]["L1"]], rtol=1e-12)
     assert rep["design"]["criterion"] < rep["paper"]["criterion"]
     # A second design at the same --out replaces it; a file robustrack did not write, never.
-    assert cli.invoke(app, args).exit_code == 0
+    assert cli(*args).exit_code == 0
     mine = tmp_path / "mine.yaml"
     mine.write_text("mode: filter\n")
-    res = cli.invoke(app, ["excite", "--duration", "1", "--budget", "1", "--out", str(mine)])
+    res = cli("excite", "--duration", "1", "--budget", "1", "--out", str(mine))
     assert (
         res.exit_code == 2
         and "is not a robustrack excite design" in res.output
@@ -120,7 +117,7 @@ def test_excite_refuses_bad_input_with_one_line(
     args: list[str], message: str, code: int, tmp_path: Path, monkeypatch: pytest.MonkeyPatch
 ) -> None:
     monkeypatch.chdir(ROOT)
-    res = cli.invoke(app, ["excite", *args, "--out", str(tmp_path / "d.yaml")])
+    res = cli("excite", *args, "--out", str(tmp_path / "d.yaml"))
     assert res.exit_code == code, res.output
     assert message in res.output and "Traceback" not in res.output
     assert not (tmp_path / "d.yaml").exists()

@@ -1,8 +1,8 @@
 """Cluster engines: a sweep through a real Slurm (scripts/slurm_local.sh), and engines that cannot be used.
 
 The Slurm tests need the local Slurm running (``scripts/slurm_local.sh start``, as .ci/run does) and are
-skipped elsewhere. The failures of unreachable engines run in-process (Typer's CliRunner), except the
-one about a fresh interpreter's signal handler.
+skipped elsewhere. The failures of unreachable engines run in-process through the CLI's entry point (tests/conftest.py's
+``cli``), except the one about a fresh interpreter's signal handler.
 """
 
 from __future__ import annotations
@@ -22,11 +22,9 @@ from typing import Any
 
 import numpy as np
 import pytest
-from conftest import CLI_DEFAULT_SIGINT
+from conftest import CLI_DEFAULT_SIGINT, cli
 from test_sweep import assert_same_results
-from typer.testing import CliRunner
 
-from robustrack.cli.app import app
 from robustrack.sim import executor
 from robustrack.studies import sweep
 
@@ -123,7 +121,7 @@ def test_a_refused_scheduler_is_one_line_and_exit_2_with_nothing_written(command
         "sensitivity": ["sensitivity", str(STUDY), "--n", "2", "--seeds", "1", "--out", str(out)],
     }[command]
     t0 = time.monotonic()
-    res = CliRunner().invoke(app, [*args, "--scheduler", address])
+    res = cli(*args, "--scheduler", address)
     assert res.exit_code == 2, res.output
     line = _one_error_line(res)
     assert address in line and "connection refused" in line and "dask scheduler" in line, line
@@ -142,10 +140,10 @@ def test_a_listener_that_is_no_scheduler_and_a_malformed_address_are_one_line(
         server.bind(("127.0.0.1", 0))
         server.listen()
         address = f"tcp://127.0.0.1:{server.getsockname()[1]}"
-        res = CliRunner().invoke(app, ["sweep", str(path), "--out", str(tmp_path / "a.zarr"), "--scheduler", address])
+        res = cli("sweep", str(path), "--out", str(tmp_path / "a.zarr"), "--scheduler", address)
     assert res.exit_code == 2, res.output
     assert f"--scheduler {address}: no Dask scheduler (no Dask handshake within 2 s)" in _one_error_line(res)
-    res = CliRunner().invoke(app, ["sweep", str(path), "--out", str(tmp_path / "b.zarr"), "--scheduler", "a:b:c:"])
+    res = cli("sweep", str(path), "--out", str(tmp_path / "b.zarr"), "--scheduler", "a:b:c:")
     assert res.exit_code == 2 and "is not a Dask scheduler address" in _one_error_line(res), res.output
     assert sorted(p.name for p in tmp_path.iterdir()) == ["s.yaml"]
 
@@ -156,7 +154,7 @@ def test_a_missing_submit_command_is_one_line_and_exit_2(
 ) -> None:
     monkeypatch.setenv("PATH", str(tmp_path))  # no sbatch, no qsub
     store = tmp_path / "d.zarr"
-    res = CliRunner().invoke(app, ["sweep", str(_sweep_file(tmp_path)), "--out", str(store), "--cluster", kind])
+    res = cli("sweep", str(_sweep_file(tmp_path)), "--out", str(store), "--cluster", kind)
     assert res.exit_code == 2, res.output
     line = _one_error_line(res)
     assert f"'{command}' is not on PATH" in line and "--cluster" in line, line
@@ -333,7 +331,7 @@ def test_a_queue_that_never_starts_a_worker_is_one_line_and_exit_2(tmp_path: Pat
     store = tmp_path / "d.zarr"
     with dask.config.set({"jobqueue.slurm.queue": "down"}):  # scripts/slurm_local.sh's partition in state DOWN
         args = ["sweep", str(_sweep_file(tmp_path)), "--out", str(store), "--cluster", "slurm"]
-        res = CliRunner().invoke(app, [*args, "--worker-timeout", "2"])
+        res = cli(*args, "--worker-timeout", "2")
     assert res.exit_code == 2, res.output
     lines = res.output.strip().splitlines()
     assert lines[0].startswith("waiting for Slurm to start 1 Dask worker job (at most 2 s)"), lines
@@ -383,7 +381,7 @@ def test_a_job_slurm_refuses_is_one_line_and_exit_2(tmp_path: Path, job_name: st
 
     store = tmp_path / "d.zarr"
     with dask.config.set({"jobqueue.slurm.queue": "no-such-partition"}):
-        res = CliRunner().invoke(app, ["sweep", str(_sweep_file(tmp_path)), "--out", str(store), "--cluster", "slurm"])
+        res = cli("sweep", str(_sweep_file(tmp_path)), "--out", str(store), "--cluster", "slurm")
     assert res.exit_code == 2, res.output
     line = _one_error_line(res)
     assert "Slurm refuses robustrack's worker job (allocation failure: Invalid partition name" in line, line
