@@ -183,12 +183,11 @@ def vs_plain(trials: int, duration: float, repeats: int) -> dict:
     first = runner.execute(sc, None, backend="jax")["run"]
     plain_first = jax_plain_loop.run(sc)
     # Per trial-step: robustrack's program runs one block of trials, the plain loop's all of them (padded).
-    devices = len(backend_jax.setup().devices())
-    block, padded = backend_costs.block_size(trials, devices), -(-trials // devices) * devices
+    block = backend_costs.block_size(trials, len(backend_jax.setup().devices()))
     per_trial = lambda cost, n: {k: v / n for k, v in cost.items()}  # noqa: E731
     xla_cost = {
         "robustrack": per_trial(backend_jax.program_cost(backend_jax.compiled_programs()[-1]), block),
-        "plain": per_trial(plain_first["xla_cost"], padded),
+        "plain": per_trial(plain_first["xla_cost"], plain_first["trials_computed"]),
     }
     ours, plain = [], []
     for i in range(repeats):

@@ -135,6 +135,7 @@ def run(sc: Scenario, chunk: int = 250) -> dict[str, Any]:
         "compile_s": loop.compile_s,
         "wall_s": wall,
         "us_per_trial_step": 1e6 * wall / (loop.T * (loop.N + 1)),
+        "trials_computed": loop.Tp,  # padded to a multiple of the devices
         "xla_cost": backend_jax.program_cost(loop.compiled),  # per step of all trials: its loop body's
         "state": state,
     }
