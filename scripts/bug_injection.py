@@ -793,6 +793,18 @@ BUGS = [
         "jax.eval_shape(self.step_once, p, trial_b",
         "the JAX chunk's buffer shapes from a trace of its own: the step traced twice for each program",
     ),
+    Bug(
+        "robustrack/sim/simulate.py",
+        "rng.standard_normal(out=rows[:steps])",
+        "rng.standard_normal(out=rows[-steps:])",
+        "a chunk shorter than the JAX block's buffer drawn into its last rows, not its first",
+    ),
+    Bug(
+        "robustrack/sim/backend_jax.py",
+        "out[closed_loop.noise_key(name)] = self.shard(np.moveaxis(buf, 0, -1))  # (S, dim, B)",
+        "out[closed_loop.noise_key(name)] = self.shard(np.reshape(buf, (S, -1, B)))  # (S, dim, B)",
+        "the JAX block's noise buffer (B, S, dim) reshaped to (S, dim, B) instead of transposed",
+    ),
 ]
 
 

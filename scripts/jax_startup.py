@@ -46,9 +46,8 @@ def main() -> None:
     acc.set_truth(sysm.trial.truth)
     rngs = simulate.sensor_rngs(sysm.seeds, [s.name for s in p.sensors])
     dims = {s.name: s.dim for s in p.sensors}
-    run = backend_jax._JaxRun(
-        jax, p, sysm.n_steps, sysm.trial, lambda S, sl: simulate._draw_noise(rngs, dims, S, sl), 250, {}, acc, False
-    )
+    noise = lambda S, sl, out=None: simulate._draw_noise(rngs, dims, S, sl, out)  # noqa: E731
+    run = backend_jax._JaxRun(jax, p, sysm.n_steps, sysm.trial, noise, 250, {}, acc, False)
     xs = run._inputs(0, run.S)
     args = (run.params, run.carries[0], run.metrics[0], run.trial_blocks[0], xs[0], run.consts, run.real[0])
     args = (*args, jnp.asarray(run.S))

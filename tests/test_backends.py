@@ -191,7 +191,7 @@ def test_the_jax_chunk_program_traces_the_step_once(monkeypatch: pytest.MonkeyPa
     acc.set_truth(sysm.trial.truth)
     rngs = simulate.sensor_rngs(sysm.seeds, [s.name for s in p.sensors])
     dims = {s.name: s.dim for s in p.sensors}
-    noise = lambda S, sl: simulate._draw_noise(rngs, dims, S, sl)  # noqa: E731
+    noise = lambda S, sl, out=None: simulate._draw_noise(rngs, dims, S, sl, out)  # noqa: E731
     run = backend_jax._JaxRun(jax, p, sysm.n_steps, sysm.trial, noise, 50, {}, acc, False)
     xs = run._inputs(0, run.S)[0]
     args = (run.params, run.carries[0], run.metrics[0], run.trial_blocks[0], xs, run.consts, run.real[0])

@@ -492,10 +492,12 @@ class _JaxRun:
         real = slice(i * B, min((i + 1) * B, self.T))
         n_real = real.stop - real.start
         out = {}
-        for name, v in self.noise_chunks(S_real, real).items():  # (S_real, n_real, dim)
-            buf = np.zeros((S, v.shape[-1], B))
-            buf[:S_real, :, :n_real] = np.moveaxis(v, 1, -1)
-            out[closed_loop.noise_key(name)] = self.shard(buf)
+        # Drawn into (B, S, dim) rows, trial by trial (padding trials and steps zero), then sent trials-last:
+        # device_put makes the one transposing copy a stacked draw would have needed besides its own.
+        bufs = {s.name: np.zeros((B, S, s.dim)) for s in self.params.sensors}
+        self.noise_chunks(S_real, real, out={name: buf[:n_real] for name, buf in bufs.items()})
+        for name, buf in bufs.items():
+            out[closed_loop.noise_key(name)] = self.shard(np.moveaxis(buf, 0, -1))  # (S, dim, B)
         if self.corrupt_at:  # only a run with injected faults has the input (and its program the branch)
             corrupt = np.zeros((S, B), dtype=bool)
             for j in range(S_real):

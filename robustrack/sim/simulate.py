@@ -108,19 +108,33 @@ def sensor_rngs(seeds: Sequence[int], names: Sequence[str]) -> dict[str, list[np
 
 
 def _draw_noise(
-    rngs: dict[str, list[np.random.Generator]], dims: dict[str, int], steps: int, trials: slice = slice(None)
+    rngs: dict[str, list[np.random.Generator]],
+    dims: dict[str, int],
+    steps: int,
+    trials: slice = slice(None),
+    out: dict[str, np.ndarray] | None = None,
 ) -> dict[str, np.ndarray]:
     """Standard normals (steps, T_slice, dim) of each sensor for the trials ``trials``, from their own streams.
 
     Each trial has its own generator, so a slice of trials is drawn alone
     and gives the numbers a draw of all would give them: the JAX driver
     draws a block at a time, the numpy one a worker's slice at a time.
+
+    ``out``: per sensor a C-contiguous buffer (T_slice, S, dim), trials first, ``S >= steps``; each trial's
+    numbers go straight into its rows ``[k, :steps]`` (the same numbers: a generator fills ``out=`` as it
+    fills a new array) and ``out`` is returned. The JAX driver's block buffers take them so, without the
+    stacked copy (host time per trial-step 0.085 -> 0.060 us, docs/performance.md).
     """
-    out = {}
+    if out is not None:
+        for n, rs in rngs.items():
+            for rng, rows in zip(rs[trials], out[n], strict=True):
+                rng.standard_normal(out=rows[:steps])
+        return out
+    drawn = {}
     for n, rs in rngs.items():
         draws = [rng.standard_normal((steps, dims[n])) for rng in rs[trials]]
-        out[n] = np.stack(draws, axis=1) if draws else np.zeros((steps, 0, dims[n]))
-    return out
+        drawn[n] = np.stack(draws, axis=1) if draws else np.zeros((steps, 0, dims[n]))
+    return drawn
 
 
 def _slice_noise(noise: dict[str, np.ndarray], sl: slice) -> dict[str, np.ndarray]:
@@ -216,8 +230,8 @@ def run_system(
     for index, at in (force_covariance_failure or {}).items():
         corrupt_at.setdefault(at, np.zeros(trial.trials, dtype=bool))[index] = True
 
-    def noise(S: int, trials: slice = slice(None)) -> dict[str, np.ndarray]:
-        return _draw_noise(noise_rngs, dims, S, trials)
+    def noise(S: int, trials: slice = slice(None), out: dict[str, np.ndarray] | None = None) -> dict[str, np.ndarray]:
+        return _draw_noise(noise_rngs, dims, S, trials, out)
 
     if backend == "jax":
         return _run_jax(params, n_steps, trial, noise, sinks, progress, chunk_steps, corrupt_at)
