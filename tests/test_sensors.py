@@ -46,7 +46,7 @@ def test_a_sensors_stream_depends_only_on_the_seed_and_its_name() -> None:
 def test_noise_drawn_into_trials_first_buffers_is_the_stacked_draw_and_leaves_the_padding_zero() -> None:
     """The JAX driver's draw (out=: each trial's rows of a (B, S, dim) block buffer) gives the numbers of the
     stacked draw (steps, T, dim), for a slice of the trials and a chunk shorter than the buffer."""
-    dims = {"position": 2, "joint": 2}
+    dims = {"position": 2, "joint": 3}  # dims as the buffers' last axis: a third one for one of them
     fresh = lambda: simulate.sensor_rngs([3, 4, 5, 6, 7], list(dims))  # noqa: E731
     want = simulate._draw_noise(fresh(), dims, 6, slice(1, 4))
     bufs = {n: np.zeros((5, 8, d)) for n, d in dims.items()}  # 3 real trials of 5, 6 real steps of 8
@@ -56,7 +56,11 @@ def test_noise_drawn_into_trials_first_buffers_is_the_stacked_draw_and_leaves_th
         np.testing.assert_array_equal(np.moveaxis(bufs[n][:3, :6], 0, 1), want[n])
         assert not bufs[n][3:].any() and not bufs[n][:, 6:].any()
         # The streams moved on by the same count: the next draw continues them alike.
-        np.testing.assert_array_equal(rngs[n][1].standard_normal(2), fresh()[n][1].standard_normal((7, 2))[6])
+        after = fresh()[n][1].standard_normal((7, dims[n]))[6]
+        np.testing.assert_array_equal(rngs[n][1].standard_normal(dims[n]), after)
+    f_order = {n: np.zeros((3, 8, d), order="F") for n, d in dims.items()}
+    with pytest.raises(ValueError, match="C order: False"):  # filled in memory order: the wrong places
+        simulate._draw_noise(fresh(), dims, 6, slice(1, 4), out=f_order)
 
 
 def test_enabling_the_tachometer_leaves_the_other_sensors_noise_bit_identical() -> None:

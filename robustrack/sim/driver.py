@@ -26,10 +26,15 @@ from robustrack.core import interrupt
 
 __all__ = ["Backend", "Chunks", "NoiseDraw", "Sink", "drive", "stride"]
 
-#: A chunk's noise for the trials ``trials`` (a slice of the batch): (steps, T_slice, dim) per sensor name; with
-#: ``out=`` (per sensor a buffer (T_slice, S >= steps, dim)), drawn into its rows ``[k, :steps]`` instead
-#: (robustrack.sim.simulate._draw_noise).
-NoiseDraw = Callable[..., dict[str, np.ndarray]]
+
+class NoiseDraw(Protocol):
+    """A chunk's noise for the trials ``trials`` (a slice of the batch): (steps, T_slice, dim) per sensor name;
+    with ``out`` (per sensor a C-ordered buffer (T_slice, S >= steps, dim)), drawn into its rows ``[k, :steps]``
+    and ``out`` returned (:func:`robustrack.sim.simulate._draw_noise`)."""
+
+    def __call__(
+        self, steps: int, trials: slice = ..., out: dict[str, np.ndarray] | None = None
+    ) -> dict[str, np.ndarray]: ...
 
 
 class Sink(Protocol):

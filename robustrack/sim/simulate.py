@@ -126,8 +126,14 @@ def _draw_noise(
     stacked copy (host time per trial-step 0.085 -> 0.060 us, docs/performance.md).
     """
     if out is not None:
+        if out.keys() != rngs.keys():
+            raise ValueError(f"noise buffers for {sorted(out)}, sensors {sorted(rngs)}")
         for n, rs in rngs.items():
-            for rng, rows in zip(rs[trials], out[n], strict=True):
+            buf = out[n]
+            # A generator fills an F-ordered out= in memory order: right numbers, wrong places.
+            if not buf.flags.c_contiguous or buf.ndim != 3 or buf.shape[1] < steps or buf.shape[2] != dims[n]:
+                raise ValueError(f"{n}: noise buffer {buf.shape} (C order: {buf.flags.c_contiguous}) for {steps} steps")
+            for rng, rows in zip(rs[trials], buf, strict=True):
                 rng.standard_normal(out=rows[:steps])
         return out
     drawn = {}
