@@ -46,7 +46,7 @@ def test_a_sensors_stream_depends_only_on_the_seed_and_its_name() -> None:
 def test_noise_drawn_into_trials_first_buffers_is_the_stacked_draw_and_leaves_the_padding_zero() -> None:
     """The JAX driver's draw (out=: each trial's rows of a (B, S, dim) block buffer) gives the numbers of the
     stacked draw (steps, T, dim), for a slice of the trials and a chunk shorter than the buffer."""
-    dims = {"position": 2, "joint": 3}  # dims as the buffers' last axis: a third one for one of them
+    dims = {"position": 2, "joint": 3}  # two sizes: each buffer's last axis is its own sensor's
     fresh = lambda: simulate.sensor_rngs([3, 4, 5, 6, 7], list(dims))  # noqa: E731
     want = simulate._draw_noise(fresh(), dims, 6, slice(1, 4))
     bufs = {n: np.zeros((5, 8, d)) for n, d in dims.items()}  # 3 real trials of 5, 6 real steps of 8
