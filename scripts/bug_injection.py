@@ -805,6 +805,18 @@ BUGS = [
         "out[closed_loop.noise_key(name)] = self.shard(np.reshape(buf, (S, -1, B)))  # (S, dim, B)",
         "the JAX block's noise buffer (B, S, dim) reshaped to (S, dim, B) instead of transposed",
     ),
+    Bug(
+        "robustrack/core/primitives.py",
+        'if _elementwise("weighted_cov", xp) and dev.shape[-1] <= COV_ELEMENTWISE_MAX:',
+        'if _elementwise("weighted_cov", xp):',
+        "the covariance elementwise at any size where the table asks for it (the 3-link arm's 14 states unrolled)",
+    ),
+    Bug(
+        "robustrack/core/primitives.py",
+        'if _elementwise("weighted_cov", xp) and dev.shape[-1] <= COV_ELEMENTWISE_MAX:',
+        'if _elementwise("weighted_cov", xp) and dev.shape[-1] < COV_ELEMENTWISE_MAX:',
+        "the covariance's elementwise limit exclusive: a covariance of exactly the limit's size a product",
+    ),
 ]
 
 

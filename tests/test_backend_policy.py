@@ -247,6 +247,27 @@ def test_library_forms_on_jax_equal_numpy(restore_forms: None) -> None:
     assert any(not np.array_equal(library[n], elementwise[n]) for n in ("x_hat", "P_diag", "u"))
 
 
+@pytest.mark.unit
+def test_a_covariance_past_the_elementwise_limit_is_one_product_on_xla_cpu(restore_forms: None) -> None:
+    """Where the table asks for the elementwise covariance (XLA CPU), it is taken up to COV_ELEMENTWISE_MAX states
+    (the paper's arm: 9) and one product above it (the 3-link arm's 14: as fast, compiles 15 % shorter), with the
+    product's numbers; traced, not compiled."""
+    pytest.importorskip("jax")
+    from robustrack.sim import backend_jax
+
+    jax = backend_jax.setup()
+    primitives.configure("")
+    w = jax.numpy.asarray(np.linspace(0.1, 1.0, 29))
+    for m, product in ((9, False), (primitives.COV_ELEMENTWISE_MAX, False), (14, True)):
+        dev = np.random.default_rng(m).normal(size=(3, 29, m))
+        jaxpr = str(jax.make_jaxpr(primitives.weighted_cov)(jax.numpy.asarray(dev), w))
+        assert ("dot_general" in jaxpr) == product, m
+        want = np.einsum("n,tna,tnb->tab", np.asarray(w), dev, dev)
+        got = np.asarray(primitives.weighted_cov(jax.numpy.asarray(dev), w))
+        np.testing.assert_allclose(got, want, rtol=1e-13, atol=1e-14)
+        np.testing.assert_array_equal(got, np.swapaxes(got, -1, -2))
+
+
 def _records(sc: Scenario, backend: str) -> tuple[Collect, dict[str, object]]:
     sink = Collect()
     result = simulate.run(sc, [sink], backend=backend)

@@ -92,7 +92,7 @@ PLATFORM_FORMS: dict[str, dict[str, str]] = {
     # sin + cos 16.7 ns an element (XLA's are scalar) against 3.3 for the polynomial; Cholesky 0.35 us a 9x9
     # matrix (one LAPACK call per trial) against 0.10 unrolled; covariance of 19 sigma points 0.67 us against
     # 0.055; a (9x2)(2x9) product 0.062 against 0.008; the whole step 5.9 us a trial in the library forms
-    # against 3.0.
+    # against 3.0. The covariance only up to COV_ELEMENTWISE_MAX states (below).
     "xla-cpu": dict.fromkeys(PRIMITIVES, "elementwise"),
     # XLA GPU: not measured (no GPU here). The library forms, because what makes the elementwise forms win on
     # the CPU does not hold there: GPU sin/cos are vectorised, and cuSOLVER/cuBLAS factor and multiply whole
@@ -240,10 +240,20 @@ def matmul_unrolled(a: Array, b: Array) -> Array:
     return xp.sum(a[..., :, :, None] * b[..., None, :, :], axis=-2)
 
 
+#: The largest ``m`` whose covariance takes the elementwise form where the platform's table asks for it: the
+#: unrolled form is m (m + 1) / 2 sums, which XLA compiles one by one. On XLA CPU in the JAX driver (trials
+#: last), 9 states: the unrolled form's step 13 % faster than one product; 14 (the 3-link arm): the product
+#: as fast and its compilation 15 % shorter (docs/performance.md, "Where a cold compilation goes").
+COV_ELEMENTWISE_MAX = 12
+
+
 def weighted_cov(dev: Array, w: Array) -> Array:
-    """``sum_i w_i dev_i dev_i^T`` (..., m, m), exactly symmetric; deviations ``dev`` (..., N, m), weights (N,)."""
+    """``sum_i w_i dev_i dev_i^T`` (..., m, m), exactly symmetric; deviations ``dev`` (..., N, m), weights (N,).
+
+    The elementwise form only up to ``m = COV_ELEMENTWISE_MAX``; a larger one always the product.
+    """
     xp = namespace(dev)
-    if _elementwise("weighted_cov", xp):
+    if _elementwise("weighted_cov", xp) and dev.shape[-1] <= COV_ELEMENTWISE_MAX:
         return weighted_cov_unrolled(dev, w)
     cov = xp.matmul(xp.matrix_transpose(dev * w[:, None]), dev)
     return 0.5 * (cov + xp.matrix_transpose(cov))
