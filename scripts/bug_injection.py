@@ -817,6 +817,12 @@ BUGS = [
         'if _elementwise("weighted_cov", xp) and dev.shape[-1] < COV_ELEMENTWISE_MAX:',
         "the covariance's elementwise limit exclusive: a covariance of exactly the limit's size a product",
     ),
+    Bug(
+        "robustrack/sim/system.py",
+        "acc.set_truth(self.trial.truth)",
+        "pass",
+        "a system's metrics made without its trials' truth (no tracking or estimation errors against it)",
+    ),
 ]
 
 

@@ -50,7 +50,8 @@ class PlainLoop:
         self.jnp, self.S = jnp, chunk
         sysm = system.compose([sc])
         p, trial, N = sysm.params, sysm.trial, sysm.n_steps
-        self.rngs = simulate.sensor_rngs(sysm.seeds, [s.name for s in p.sensors])
+        # The per-trial generators and the metrics' constants: made before the clock starts.
+        self.draw, acc = simulate.noise_draw(sysm), sysm.accumulator()
         # As robustrack's run is timed: from after JAX's start-up and the system's composition (runner's work)
         # to the end, less the compilation; the carries, the trials' transfer and the first noise are counted.
         t_run = time.perf_counter()
@@ -65,7 +66,6 @@ class PlainLoop:
         self.carry = {k: self.shard(np.moveaxis(v, 0, -1)) for k, v in closed_loop.init_carry(p, pad).items()}
         self.trial = pad.map(lambda a: self.shard(np.moveaxis(a, 0, -1)), rep)
         n, pose, filt = p.layout.n_state, sysm.pose, p.filter
-        acc = metrics.MetricsAccumulator(N + 1, T, p.dt, filt, layout=p.layout, pose=pose)
         init = metrics.initial_state(Tp, n, pose, filt)
         self.m = {k: self.shard(np.moveaxis(v, 0, -1)) for k, v in init.items()}
         consts = (rep(acc.after_start), rep(acc.final_start))
@@ -85,7 +85,6 @@ class PlainLoop:
         def chunk_loop(c: Any, m: Any, tr: Any, noise: Any, c0: Any, steps: Any) -> Any:
             return jax.lax.fori_loop(0, steps, lambda j, st: body(j, st, c0, noise, tr), (c, m))
 
-        self.dims = {s.name: s.dim for s in p.sensors}
         self.noise = self.noise_at(min(chunk, N + 1))
         t1 = time.perf_counter()
         args = (self.carry, self.m, self.trial, self.noise, jnp.asarray(0), jnp.asarray(chunk))
@@ -96,8 +95,8 @@ class PlainLoop:
     def noise_at(self, steps: int) -> dict[str, Any]:
         """The next ``steps`` steps' standard normals of every sensor, on the devices (chunk, dim, Tp)."""
         out = {}
-        for name, v in simulate._draw_noise(self.rngs, self.dims, steps).items():  # (steps, T, dim)
-            buf = np.zeros((self.S, self.dims[name], self.Tp))
+        for name, v in self.draw(steps).items():  # (steps, T, dim): the stacked draw
+            buf = np.zeros((self.S, v.shape[-1], self.Tp))
             buf[:steps, :, : self.T] = np.moveaxis(v, 1, -1)
             out[closed_loop.noise_key(name)] = self.shard(buf)
         return out
@@ -144,9 +143,7 @@ def run(sc: Scenario, chunk: int = 250) -> dict[str, Any]:
 def check(sc: Scenario, state: dict[str, np.ndarray]) -> float:
     """Largest relative difference of the plain loop's metrics from robustrack's JAX run of ``sc``."""
     sysm = system.compose([sc])
-    p = sysm.params
-    acc = metrics.MetricsAccumulator(sysm.n_records, sysm.trials, p.dt, p.filter, layout=p.layout, pose=sysm.pose)
-    acc.set_truth(sysm.trial.truth)
+    acc = sysm.accumulator()
     simulate.run_system(sysm, [acc], backend="jax")
     worst = 0.0
     for k, v in acc.state.items():

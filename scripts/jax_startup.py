@@ -19,7 +19,6 @@ T0 = time.perf_counter()
 import sys  # noqa: E402
 
 from robustrack.config.scenario import Scenario, load_scenario  # noqa: E402
-from robustrack.loop import metrics  # noqa: E402
 from robustrack.sim import backend_jax, simulate, system  # noqa: E402
 
 
@@ -41,16 +40,9 @@ def main() -> None:
     base = Scenario() if len(sys.argv) < 2 else load_scenario(sys.argv[1])
     sc = base.with_overrides(simulation={"trials": 20, "duration_s": 20})
     sysm = system.compose([sc])
-    p = sysm.params
-    acc = metrics.MetricsAccumulator(sysm.n_records, 20, p.dt, p.filter, layout=p.layout, pose=sysm.pose)
-    acc.set_truth(sysm.trial.truth)
-    rngs = simulate.sensor_rngs(sysm.seeds, [s.name for s in p.sensors])
-    dims = {s.name: s.dim for s in p.sensors}
-    noise = lambda S, sl, out=None: simulate._draw_noise(rngs, dims, S, sl, out)  # noqa: E731
-    run = backend_jax._JaxRun(jax, p, sysm.n_steps, sysm.trial, noise, 250, {}, acc, False)
-    xs = run._inputs(0, run.S)
-    args = (run.params, run.carries[0], run.metrics[0], run.trial_blocks[0], xs[0], run.consts, run.real[0])
-    args = (*args, jnp.asarray(run.S))
+    noise = simulate.noise_draw(sysm)
+    run = backend_jax._JaxRun(jax, sysm.params, sysm.n_steps, sysm.trial, noise, 250, {}, sysm.accumulator(), False)
+    args = (*run.chunk_args(0, run._inputs(0, run.S)[0]), jnp.asarray(run.S))
     lap("build the blocks")
     traced = jax.jit(run.run_chunk).trace(*args)
     lap("trace")

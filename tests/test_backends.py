@@ -181,20 +181,14 @@ def test_the_jax_chunk_program_traces_the_step_once(monkeypatch: pytest.MonkeyPa
     same trace the loop's body reuses (a second trace cost half of a warm start's tracing, 0.3 s for the 3-link
     arm). Traced only, not compiled."""
     pytest.importorskip("jax")
-    from robustrack.loop import closed_loop, metrics
+    from robustrack.loop import closed_loop
     from robustrack.sim import backend_jax, system
 
     jax = backend_jax.setup()
     sysm = system.compose([Scenario().with_overrides(simulation={"trials": 3, "duration_s": 1.0})])
-    p = sysm.params
-    acc = metrics.MetricsAccumulator(sysm.n_records, 3, p.dt, p.filter, layout=p.layout, pose=sysm.pose)
-    acc.set_truth(sysm.trial.truth)
-    rngs = simulate.sensor_rngs(sysm.seeds, [s.name for s in p.sensors])
-    dims = {s.name: s.dim for s in p.sensors}
-    noise = lambda S, sl, out=None: simulate._draw_noise(rngs, dims, S, sl, out)  # noqa: E731
-    run = backend_jax._JaxRun(jax, p, sysm.n_steps, sysm.trial, noise, 50, {}, acc, False)
-    xs = run._inputs(0, run.S)[0]
-    args = (run.params, run.carries[0], run.metrics[0], run.trial_blocks[0], xs, run.consts, run.real[0])
+    noise = simulate.noise_draw(sysm)
+    run = backend_jax._JaxRun(jax, sysm.params, sysm.n_steps, sysm.trial, noise, 50, {}, sysm.accumulator(), False)
+    args = run.chunk_args(0, run._inputs(0, run.S)[0])
     calls = []
     step = closed_loop.step
     monkeypatch.setattr(closed_loop, "step", lambda *a: calls.append(1) or step(*a))

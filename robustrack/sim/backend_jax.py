@@ -539,13 +539,18 @@ class _JaxRun:
         n_steps = self.jnp.asarray(S_real)
         parts = []
         for i, xs in enumerate(self._inputs(c0, S_real)):
-            args = (self.params, self.carries[i], self.metrics[i], self.trial_blocks[i], xs, self.consts, self.real[i])
+            args = self.chunk_args(i, xs)
             if self.compiled is None:
                 self.compiled = self._compile((*args, n_steps))
             self.carries[i], self.metrics[i], recs, sums = self.compiled(*args, n_steps)
             parts.append((recs, sums))
         # The carries and metrics after this chunk (immutable arrays: a later chunk does not change them).
         return _Chunk(c0, S_real, parts, list(self.carries), list(self.metrics))
+
+    def chunk_args(self, i: int, xs: dict[str, Any]) -> tuple[Any, ...]:
+        """Block ``i``'s arguments of :meth:`run_chunk` with the chunk's inputs ``xs`` (:meth:`_inputs`), all but
+        the step count."""
+        return (self.params, self.carries[i], self.metrics[i], self.trial_blocks[i], xs, self.consts, self.real[i])
 
     def wait(self, pending: _Chunk) -> _Chunk:
         """Nothing to wait for yet (:meth:`all_failed` and :meth:`records` block on what they read)."""

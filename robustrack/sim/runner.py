@@ -268,10 +268,8 @@ def execute(
     composed = system.compose([scenario])  # the one build of the run's system
     backend, why = choose_backend(scenario, backend, run_options.get("workers"), composed.params)
     _check_memory(scenario, backend, run_options.get("workers"), scenario_source, out is not None)
-    sim, layout = scenario.simulation, composed.layout
-    acc = MetricsAccumulator(
-        composed.n_records, composed.trials, sim.dt_s, composed.params.filter, layout=layout, pose=composed.pose
-    )
+    layout = composed.layout
+    acc = composed.accumulator()
     writer = None
     if out is not None:
         _check_disk(scenario, Path(out))
@@ -282,7 +280,6 @@ def execute(
         if writer is not None:
             # Claims and locks the path; leaving the block without finish() removes the partial file.
             sinks.append(stack.enter_context(writer))
-        acc.set_truth(composed.trial.truth)  # before the first chunk
         result = simulate.run_system(composed, sinks, progress=progress, backend=backend, **run_options)
         if "workers" not in run_options:  # numpy's own choice of processes, as auto's estimate assumes
             _record_costs(composed, result)
@@ -389,15 +386,7 @@ def metrics_batch(
     """
     composed = system.compose(members)
     sim = members[0].simulation
-    acc = MetricsAccumulator(
-        composed.n_records,
-        composed.trials,
-        sim.dt_s,
-        composed.params.filter,
-        layout=composed.layout,
-        pose=composed.pose,
-    )
-    acc.set_truth(composed.trial.truth)
+    acc = composed.accumulator()
     t0 = time.perf_counter()
     result = simulate.run_system(composed, [acc, *sinks], backend=backend, workers=1)
     wall = time.perf_counter() - t0

@@ -143,6 +143,18 @@ def _draw_noise(
     return drawn
 
 
+def noise_draw(system: System) -> driver.NoiseDraw:
+    """The noise of ``system``'s trials, chunk after chunk: each sensor's streams (:func:`sensor_rngs`) drawn by
+    :func:`_draw_noise`."""
+    dims = {s.name: s.dim for s in system.params.sensors}
+    rngs = sensor_rngs(system.seeds, list(dims))
+
+    def noise(S: int, trials: slice = slice(None), out: dict[str, np.ndarray] | None = None) -> dict[str, np.ndarray]:
+        return _draw_noise(rngs, dims, S, trials, out)
+
+    return noise
+
+
 def _slice_noise(noise: dict[str, np.ndarray], sl: slice) -> dict[str, np.ndarray]:
     return {n: v[:, sl] for n, v in noise.items()}
 
@@ -230,14 +242,10 @@ def run_system(
 ) -> RunResult:
     """Simulate the composed ``system`` (:func:`robustrack.sim.system.compose`); see :func:`run`."""
     params, trial, n_steps = system.params, system.trial, system.n_steps
-    dims = {s.name: s.dim for s in params.sensors}
-    noise_rngs = sensor_rngs(system.seeds, list(dims))
     corrupt_at: dict[int, np.ndarray] = {}
     for index, at in (force_covariance_failure or {}).items():
         corrupt_at.setdefault(at, np.zeros(trial.trials, dtype=bool))[index] = True
-
-    def noise(S: int, trials: slice = slice(None), out: dict[str, np.ndarray] | None = None) -> dict[str, np.ndarray]:
-        return _draw_noise(noise_rngs, dims, S, trials, out)
+    noise = noise_draw(system)
 
     if backend == "jax":
         return _run_jax(params, n_steps, trial, noise, sinks, progress, chunk_steps, corrupt_at)

@@ -21,6 +21,7 @@ from robustrack.config.scenario import Scenario
 from robustrack.core.seeds import trial_rngs
 from robustrack.estimation import srukf, ukf
 from robustrack.loop.closed_loop import LoopParams, TrialParams
+from robustrack.loop.metrics import MetricsAccumulator
 from robustrack.model.layout import StateLayout
 
 __all__ = ["System", "batch_key", "compose", "loop_params", "sample_truth", "trial_params"]
@@ -51,6 +52,14 @@ class System:
     def pose(self) -> bool:
         """The task output is the pose (x, y, theta) of a 3-link arm, else the position (x, y)."""
         return self.params.arm.task == "pose"
+
+    def accumulator(self) -> MetricsAccumulator:
+        """The metrics of a run of this system (its records, trials, step, filter mode and task), the trials'
+        truth set."""
+        p = self.params
+        acc = MetricsAccumulator(self.n_records, self.trials, p.dt, p.filter, layout=p.layout, pose=self.pose)
+        acc.set_truth(self.trial.truth)
+        return acc
 
 
 def loop_params(sc: Scenario) -> LoopParams:
